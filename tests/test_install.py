@@ -5,8 +5,8 @@ from __future__ import annotations
 import importlib.metadata as md
 
 import torch
-from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 
 
 def test_pinned_versions():

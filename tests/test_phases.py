@@ -55,7 +55,9 @@ class TestPhase:
         assert isinstance(p.prey, Region) and p.prey.high == (0.0, 0.0)
 
     def test_round_trip(self):
-        p = Phase(prey=Region((-1, -1), (0, 0)), bunker=Region((0, 0), (0.3, 0.3)), name="x", num_prey=3)
+        p = Phase(
+            prey=Region((-1, -1), (0, 0)), bunker=Region((0, 0), (0.3, 0.3)), name="x", num_prey=3
+        )
         assert Phase.from_dict(json.loads(json.dumps(p.to_dict()))) == p
 
     def test_unknown_key_and_group(self):
@@ -93,7 +95,14 @@ class TestCheckPhases:
 class TestChangeSchedule:
     def test_phase_at(self):
         s = ChangeSchedule(60_000, (10_000, 35_000))
-        assert [s.phase_at(e) for e in (0, 9_999, 10_000, 34_999, 35_000, 59_999)] == [0, 0, 1, 1, 2, 2]
+        assert [s.phase_at(e) for e in (0, 9_999, 10_000, 34_999, 35_000, 59_999)] == [
+            0,
+            0,
+            1,
+            1,
+            2,
+            2,
+        ]
         assert s.num_phases == 3
         with pytest.raises(ValueError, match="episode must be >= 0"):
             s.phase_at(-1)

@@ -104,7 +104,9 @@ def test_specs_are_identical_across_phases(backend):
     bunker = Phase(bunker=Region((-0.2, -0.2), (0.2, 0.2)))
     envs = [make_tag_env(backend, num_envs=3, phases=p, seed=0) for p in ([BOXED], [OTHER, bunker])]
     assert envs[0].full_observation_spec.zero().shape == envs[1].full_observation_spec.zero().shape
-    for a, b in zip(envs[0].output_spec.keys(True, True), envs[1].output_spec.keys(True, True), strict=True):
+    for a, b in zip(
+        envs[0].output_spec.keys(True, True), envs[1].output_spec.keys(True, True), strict=True
+    ):
         assert a == b
         assert envs[0].output_spec[a].shape == envs[1].output_spec[b].shape
         assert envs[0].output_spec[a].dtype == envs[1].output_spec[b].dtype
@@ -139,8 +141,12 @@ def test_bookkeeping_keys(backend):
         n = reward.shape[2]
         expected = reward.reshape(3, 2, env.max_steps, n, 1).cumsum(2).reshape_as(reward)
         torch.testing.assert_close(nxt[group, "episode_reward"], expected)
-        torch.testing.assert_close(nxt[group, "done"], nxt["done"].unsqueeze(-1).expand(-1, -1, n, 1))
+        torch.testing.assert_close(
+            nxt[group, "done"], nxt["done"].unsqueeze(-1).expand(-1, -1, n, 1)
+        )
         torch.testing.assert_close(
             nxt[group, "terminated"], nxt["terminated"].unsqueeze(-1).expand(-1, -1, n, 1)
         )
-    assert nxt["step_count"][:, : env.max_steps].squeeze(-1).tolist()[0] == list(range(1, env.max_steps + 1))
+    assert nxt["step_count"][:, : env.max_steps].squeeze(-1).tolist()[0] == list(
+        range(1, env.max_steps + 1)
+    )

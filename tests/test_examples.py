@@ -1,0 +1,48 @@
+"""Every example runs (with tiny settings), as TorchRL's sota scripts are smoke-tested."""
+
+from __future__ import annotations
+
+import json
+import runpy
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_every_example_is_covered():
+    assert {p.name for p in EXAMPLES.glob("*.py")} == {"dynamic_env_demo.py"}
+
+
+@pytest.mark.parametrize("backend", ["vmas", "mpe"])
+def test_dynamic_env_demo(tmp_path, capsys, backend):
+    args = ["--backend", backend, "--episodes", "24", "--num-envs", "4", "--out", str(tmp_path)]
+    namespace = runpy.run_path(str(EXAMPLES / "dynamic_env_demo.py"), run_name="demo")
+    summary = namespace["main"](args)
+    out = capsys.readouterr().out
+    assert "scheduled change -> phase 1" in out
+    assert set(summary) == {0, 1}
+    x_hi, y_hi = summary[0]["agent"][2:]  # ablation: prey boxed in phase 0 ...
+    assert x_hi <= -0.5 and y_hi <= -0.5
+    assert summary[1]["agent"][2] > -0.5  # ... and anywhere after the change
+    assert (tmp_path / "ablation_phases.png").stat().st_size > 10_000
+
+
+def test_env_benchmark_runs_and_prints_its_json(capsys):
+    """Not a timing test: the script keeps working and reports every field it promises."""
+    bench = runpy.run_path(str(EXAMPLES.parent / "benchmarks" / "bench_envs.py"), run_name="bench")
+    bench["main"](
+        ["--json", "--vmas-envs", "8", "--mpe-envs", "2", "--steps", "25", "--rounds", "1"]
+    )
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in (
+        "vmas_raw_steps_per_s",
+        "vmas_ours_steps_per_s",
+        "vmas_ratio",
+        "mpe_raw_steps_per_s",
+        "mpe_ours_steps_per_s",
+        "mpe_ratio",
+        "mpe_num_envs",
+    ):
+        assert result[key] > 0, key

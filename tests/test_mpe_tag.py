@@ -1,0 +1,114 @@
+"""mpe2 backend: exactly mpe2 by default, phases through mpe2's own env, shaping, the bunker."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from mpe2 import simple_tag_v3
+from mpe2._mpe_utils.simple_env import SimpleEnv
+from mpe2.simple_tag.simple_tag import Scenario as StockTag
+
+from ace_torchrl.envs import MPEDynamicTag, MPETagEnv, Phase, Region
+
+BUNKER = Region((-0.2, -0.2), (0.2, 0.2))
+NAMES = [f"adversary_{i}" for i in range(3)] + [f"agent_{i}" for i in range(3)]
+
+
+@pytest.mark.parametrize("seed", [0, 11])
+def test_world_zero_plays_exactly_what_mpe2_plays(seed):
+    """Same seed, same actions: observations and rewards identical to mpe2's parallel env."""
+    stock = simple_tag_v3.parallel_env(
+        num_good=3, num_adversaries=3, num_obstacles=2, max_cycles=25, continuous_actions=True
+    )
+    obs_s, _ = stock.reset(seed=seed)
+    env = MPETagEnv(num_envs=3, seed=seed)
+    td = env.reset()
+    rng = np.random.default_rng(seed)
+    for t in range(25):
+        for i, name in enumerate(NAMES):
+            group, k = ("adversary", i) if i < 3 else ("agent", i - 3)
+            np.testing.assert_array_equal(td[group, "observation"][0, k].numpy(), obs_s[name])
+        actions = rng.random((6, 5), dtype=np.float32)
+        td["adversary", "action"] = torch.from_numpy(np.tile(actions[:3], (3, 1, 1)))
+        td["agent", "action"] = torch.from_numpy(np.tile(actions[3:], (3, 1, 1)))
+        obs_s, rew_s, _, trunc_s, _ = stock.step({n: actions[i] for i, n in enumerate(NAMES)})
+        td = env.step(td)["next"]
+        rewards = torch.cat([td["adversary", "reward"][0], td["agent", "reward"][0]]).squeeze(-1)
+        np.testing.assert_allclose(rewards.numpy(), [rew_s[n] for n in NAMES], rtol=1e-6)
+        assert bool(td["truncated"][0]) == all(trunc_s.values()) == (t == 24)
+
+
+def test_phases_work_inside_mpe2s_own_env():
+    """MPEDynamicTag is a drop-in mpe2 scenario: set_phase applies at SimpleEnv.reset()."""
+    box = Region((-1.0, -1.0), (-0.5, -0.5))
+    scenario = MPEDynamicTag([Phase(), Phase(prey=box)])
+    world = scenario.make_world(num_good=3, num_adversaries=3, num_obstacles=2)
+    raw = SimpleEnv(scenario=scenario, world=world, max_cycles=25, continuous_actions=True)
+    raw.reset(seed=0)
+    scenario.set_phase(1)
+    assert world.phase_index == 0
+    raw.reset()
+    assert world.phase_index == 1
+    assert all(box.contains(*a.state.p_pos) for a in scenario.good_agents(world))
+
+
+def test_shaping_flags_follow_mpe2s_formulas():
+    env = MPETagEnv(num_envs=1, seed=3, shape_agent_rew=True, shape_adversary_rew=True)
+    plain = MPETagEnv(num_envs=1, seed=3)
+    td, td_p = env.reset(), plain.reset()
+    for t in (td, td_p):
+        t["adversary", "action"] = torch.full((1, 3, 5), 0.5)
+        t["agent", "action"] = torch.full((1, 3, 5), 0.5)
+    out, out_p = env.step(td)["next"], plain.step(td_p)["next"]
+    world = env.worlds[0]
+    adv = [a.state.p_pos for a in world.agents[:3]]
+    prey = [a.state.p_pos for a in world.agents[3:]]
+    hunter_shape = -0.1 * sum(min(np.linalg.norm(p - h) for p in prey) for h in adv)
+    prey_shape = [0.1 * sum(np.linalg.norm(p - h) for h in adv) for p in prey]
+    np.testing.assert_allclose(
+        (out["adversary", "reward"] - out_p["adversary", "reward"]).squeeze().numpy(),
+        [hunter_shape] * 3,
+        rtol=1e-5,
+    )
+    np.testing.assert_allclose(
+        (out["agent", "reward"] - out_p["agent", "reward"]).squeeze().numpy(), prey_shape, rtol=1e-5
+    )
+
+
+def test_bunker_zeroes_exactly_the_hidden_agents_slots():
+    env = MPETagEnv([Phase(bunker=BUNKER)], num_envs=1, seed=0)
+    env.reset()
+    world = env.worlds[0]
+    for i, a in enumerate(world.agents):
+        a.state.p_pos = np.array([-0.8 + 0.3 * i, 0.7])
+    sc = env.scenario
+    for a in world.agents:  # nobody inside: exactly mpe2's observation
+        np.testing.assert_array_equal(sc.observation(a, world), StockTag.observation(sc, a, world))
+    world.agents[1].state.p_pos = np.array([0.05, 0.1])  # hunter 1 inside
+    world.agents[4].state.p_pos = np.array([-0.1, -0.15])  # prey 1 inside
+    assert sc.hidden_agents(world) == [False, True, False, False, True, False]
+    for me, a in enumerate(world.agents):
+        got, ref = sc.observation(a, world), StockTag.observation(sc, a, world)
+        expected = ref.copy()
+        others = [j for j in range(6) if j != me]
+        prey_seen = [j for j in range(3, 6) if j != me]
+        for hidden in (1, 4):
+            if hidden == me:
+                continue
+            slot = 8 + 2 * others.index(hidden)
+            expected[slot : slot + 2] = 0.0
+            if hidden in prey_seen:  # velocities are only observed for prey
+                vslot = 18 + 2 * prey_seen.index(hidden)
+                expected[vslot : vslot + 2] = 0.0
+        np.testing.assert_array_equal(got, expected)
+
+
+def test_actions_are_clipped_like_mpe2():
+    env, twin = MPETagEnv(num_envs=1, seed=1), MPETagEnv(num_envs=1, seed=1)
+    td, td_t = env.reset(), twin.reset()
+    wild = torch.tensor([[[2.0, -1.0, 3.0, 0.5, -4.0]] * 3])
+    td["adversary", "action"], td["agent", "action"] = wild, wild
+    td_t["adversary", "action"] = wild.clamp(0, 1)
+    td_t["agent", "action"] = wild.clamp(0, 1)
+    torch.testing.assert_close(env.step(td)["next"], twin.step(td_t)["next"])
