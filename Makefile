@@ -29,6 +29,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_envs.py --json
+	$(PY) benchmarks/bench_samplers.py --json
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

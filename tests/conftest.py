@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhDelta, ValueOperator
+from torchrl.objectives import DDPGLoss
 
 torch.set_num_threads(2)
 
@@ -48,3 +51,52 @@ def inside(pos: torch.Tensor, region) -> torch.Tensor:
 @pytest.fixture(params=["vmas", "mpe"])
 def backend(request) -> str:
     return request.param
+
+
+def group_ddpg_loss(env, group: str, *, cells: int = 16) -> DDPGLoss:
+    """A TorchRL DDPGLoss for one group of a tag env (per-agent actors, a group critic)."""
+    n, obs_dim = env.full_observation_spec[group, "observation"].shape[-2:]
+    act_spec = env.full_action_spec[group, "action"]
+    act_dim = act_spec.shape[-1]
+    actor_net = MultiAgentMLP(
+        obs_dim,
+        act_dim,
+        n_agents=n,
+        centralized=False,
+        share_params=False,
+        depth=2,
+        num_cells=cells,
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[(group, "observation")], out_keys=[(group, "param")]),
+        in_keys=[(group, "param")],
+        out_keys=[(group, "action")],
+        distribution_class=TanhDelta,
+        distribution_kwargs={"low": act_spec.space.low[0], "high": act_spec.space.high[0]},
+        spec=act_spec,
+    )
+    critic_net = MultiAgentMLP(
+        obs_dim + act_dim,
+        1,
+        n_agents=n,
+        centralized=True,
+        share_params=True,
+        depth=2,
+        num_cells=cells,
+    )
+    cat = TensorDictModule(
+        lambda o, a: torch.cat([o, a], -1),
+        in_keys=[(group, "observation"), (group, "action")],
+        out_keys=[(group, "obs_action")],
+    )
+    value = ValueOperator(
+        critic_net, in_keys=[(group, "obs_action")], out_keys=[(group, "state_action_value")]
+    )
+    loss = DDPGLoss(actor, TensorDictSequential(cat, value), delay_value=True, delay_actor=True)
+    loss.set_keys(
+        state_action_value=(group, "state_action_value"),
+        reward=(group, "reward"),
+        done=(group, "done"),
+        terminated=(group, "terminated"),
+    )
+    return loss

@@ -46,3 +46,27 @@ def test_env_benchmark_runs_and_prints_its_json(capsys):
         "mpe_num_envs",
     ):
         assert result[key] > 0, key
+
+
+def test_sampler_benchmark_runs_and_prints_its_json(capsys):
+    bench = runpy.run_path(
+        str(EXAMPLES.parent / "benchmarks" / "bench_samplers.py"), run_name="bench"
+    )
+    bench["main"](
+        [
+            "--json",
+            "--capacity",
+            "4000",
+            "--batch",
+            "64",
+            "--rounds",
+            "1",
+            "--calls",
+            "5",
+            "--rb-calls",
+            "2",
+        ]
+    )
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for state in ("not_screening", "screening_run", "screening_wrapped", "screening_scattered"):
+        assert result[f"sampler_{state}_ratio"] > 0 and result[f"buffer_{state}_ratio"] > 0

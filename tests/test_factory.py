@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from conftest import group_ddpg_loss
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhDelta, ValueOperator
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 
 import ace_torchrl.envs.mpe_tag as mpe_tag
 import ace_torchrl.envs.vmas_tag as vmas_tag
@@ -30,41 +29,8 @@ def test_every_preset_builds_and_steps_on_both_backends(name, backend):
 def test_collector_batches_feed_a_multi_agent_ddpg_loss(backend):
     """Plain TorchRL: Collector -> replay buffer -> DDPGLoss on one group, keys as expected."""
     env = make_tag_env(backend, num_envs=4, seed=0)
-    group = "adversary"
-    n, obs_dim = env.full_observation_spec[group, "observation"].shape[-2:]
-    act_spec = env.full_action_spec[group, "action"]
-    act_dim = act_spec.shape[-1]
-    actor_net = MultiAgentMLP(
-        obs_dim, act_dim, n_agents=n, centralized=False, share_params=False, depth=2, num_cells=16
-    )
-    actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[(group, "observation")], out_keys=[(group, "param")]),
-        in_keys=[(group, "param")],
-        out_keys=[(group, "action")],
-        distribution_class=TanhDelta,
-        distribution_kwargs={"low": act_spec.space.low[0], "high": act_spec.space.high[0]},
-        spec=act_spec,
-    )
-    critic_net = MultiAgentMLP(
-        obs_dim + act_dim, 1, n_agents=n, centralized=True, share_params=True, depth=2, num_cells=16
-    )
-    cat = TensorDictModule(
-        lambda o, a: torch.cat([o, a], -1),
-        in_keys=[(group, "observation"), (group, "action")],
-        out_keys=[(group, "obs_action")],
-    )
-    value = ValueOperator(
-        critic_net, in_keys=[(group, "obs_action")], out_keys=[(group, "state_action_value")]
-    )
-    critic = TensorDictSequential(cat, value)
-    loss = DDPGLoss(actor, critic, delay_value=True)
+    loss = group_ddpg_loss(env, "adversary")
     SoftUpdate(loss, tau=0.01)
-    loss.set_keys(
-        state_action_value=(group, "state_action_value"),
-        reward=(group, "reward"),
-        done=(group, "done"),
-        terminated=(group, "terminated"),
-    )
     collector = Collector(env, policy=None, frames_per_batch=4 * 25, total_frames=4 * 50)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=32)
     for batch in collector:

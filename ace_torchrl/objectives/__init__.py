@@ -1,0 +1,10 @@
+"""Adaptive Weighting: a LossModule around TorchRL's DDPGLoss, and its reward benchmark."""
+
+from ace_torchrl.objectives.adaptive_weighting import (
+    AW_MODES,
+    AdaptiveWeightingLoss,
+    RewardBenchmark,
+    adaptive_weights,
+)
+
+__all__ = ["AW_MODES", "AdaptiveWeightingLoss", "RewardBenchmark", "adaptive_weights"]

@@ -1,0 +1,265 @@
+"""Experience Screening: ChangePointSampler and ScreenedReplayBuffer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    RandomSampler,
+    TensorDictReplayBuffer,
+)
+
+from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer, WindowTooSmallError
+from ace_torchrl.envs import make_tag_env
+
+STORAGES = {"tensor": LazyTensorStorage, "memmap": LazyMemmapStorage}
+
+
+def data(n: int, tag: float, start: int = 0) -> TensorDict:
+    """``n`` transitions marked with ``tag`` and a running id, with a nested group."""
+    ids = torch.arange(start, start + n, dtype=torch.float32)
+    return TensorDict(
+        {
+            "tag": torch.full((n,), float(tag)),
+            "id": ids,
+            "agent": TensorDict(
+                {"observation": ids[:, None, None].expand(n, 3, 4).clone()}, [n, 3]
+            ),
+            "next": {"agent": TensorDict({"reward": torch.zeros(n, 3, 1)}, [n, 3])},
+        },
+        [n],
+    )
+
+
+def make_rb(storage: str = "tensor", capacity: int = 100, batch: int = 16, seed: int = 0, **kw):
+    gen = torch.Generator().manual_seed(seed)
+    return ScreenedReplayBuffer(
+        storage=STORAGES[storage](capacity), batch_size=batch, generator=gen, **kw
+    )
+
+
+@pytest.fixture(params=sorted(STORAGES))
+def storage(request) -> str:
+    return request.param
+
+
+class TestBeforeAnyChange:
+    def test_is_exactly_random_sampler(self, storage):
+        ours = make_rb(storage, seed=3)
+        ref = TensorDictReplayBuffer(
+            storage=STORAGES[storage](100),
+            sampler=RandomSampler(),
+            batch_size=16,
+            generator=torch.Generator().manual_seed(3),
+        )
+        for rb in (ours, ref):
+            rb.extend(data(70, 0))
+        for _ in range(5):
+            a, b = ours.sample(), ref.sample()
+            torch.testing.assert_close(a["index"], b["index"])
+            assert not a["screened"].any()
+        assert not ours.screening and ours.window_size == 0
+
+
+class TestScreening:
+    def test_only_post_change_slots_uniformly(self, storage):
+        rb = make_rb(storage, capacity=200, batch=64, min_window=8)
+        rb.extend(data(150, 0))
+        rb.mark_change()
+        rb.extend(data(20, 1, start=150))
+        counts = torch.zeros(200)
+        for _ in range(200):
+            batch = rb.sample()
+            assert (batch["tag"] == 1).all() and batch["screened"].all()
+            assert (batch["agent", "observation"][:, :, 0] == batch["id"][:, None]).all()
+            counts += torch.bincount(batch["index"], minlength=200)
+        window = counts[150:170]
+        assert counts[:150].sum() == 0 and counts[170:].sum() == 0
+        # 12,800 draws over 20 slots: 640 each in expectation; a seeded, loose uniformity check
+        assert window.min() > 640 * 0.8 and window.max() < 640 * 1.2
+
+    def test_wrap_around_of_the_circular_writer(self, storage):
+        rb = make_rb(storage, capacity=100, batch=8)
+        rb.extend(data(130, 0))  # full, cursor at 30
+        rb.mark_change()
+        rb.extend(data(50, 1, start=130))  # slots 30..79
+        idx = torch.cat([rb.sample()["index"] for _ in range(50)])
+        assert idx.min() >= 30 and idx.max() <= 79
+        rb.extend(data(40, 1, start=180))  # slots 80..99 then 0..19: still inside the window
+        batch = torch.cat([rb.sample()["tag"] for _ in range(50)])
+        assert (batch == 1).all() and rb.window_size == 90
+
+    def test_storage_not_full_yet(self, storage):
+        rb = make_rb(storage, capacity=1000, batch=4)
+        rb.extend(data(20, 0))
+        rb.mark_change()
+        rb.extend(data(10, 1, start=20))
+        idx = torch.cat([rb.sample()["index"] for _ in range(40)])
+        assert set(idx.tolist()) == set(range(20, 30))
+
+    def test_ends_once_the_storage_is_overwritten(self, storage):
+        rb = make_rb(storage, capacity=100, batch=8)
+        rb.extend(data(100, 0))
+        rb.mark_change()
+        rb.extend(data(99, 1, start=100))
+        assert rb.screening and rb.window_size == 99
+        rb.extend(data(1, 1, start=199))
+        assert not rb.screening and rb.window_size == 0
+        batch = rb.sample()
+        assert not batch["screened"].any() and (batch["tag"] == 1).all()  # D is all new
+        assert len(rb) == 100
+
+    def test_one_write_larger_than_the_storage_ends_it_too(self):
+        rb = make_rb(capacity=50, batch=8)
+        rb.extend(data(50, 0))
+        rb.mark_change()
+        rb.extend(data(120, 1))
+        assert not rb.screening
+
+    def test_new_change_restarts_the_window_mid_screening(self, storage):
+        rb = make_rb(storage, capacity=100, batch=4)
+        rb.extend(data(40, 0))
+        rb.mark_change()
+        rb.extend(data(30, 1, start=40))
+        rb.mark_change()
+        assert rb.screening and rb.window_size == 0 and not rb.can_sample()
+        rb.extend(data(5, 2, start=70))
+        assert (torch.cat([rb.sample()["tag"] for _ in range(20)]) == 2).all()
+        assert rb.sampler.num_changes == 2
+
+    def test_add_single_transitions(self):
+        rb = make_rb(capacity=10, batch=2)
+        rb.extend(data(5, 0))
+        rb.mark_change()
+        rb.add(data(1, 1)[0])
+        rb.add(data(1, 1)[0])
+        assert rb.window_size == 2 and (rb.sample()["tag"] == 1).all()
+
+    def test_empty_resets(self):
+        rb = make_rb(capacity=10, batch=2)
+        rb.extend(data(5, 0))
+        rb.mark_change()
+        rb.empty()
+        assert not rb.screening and len(rb) == 0
+
+
+class TestMinWindow:
+    def test_default_is_the_batch_size(self):
+        rb = make_rb(capacity=100, batch=16)
+        rb.extend(data(50, 0))
+        rb.mark_change()
+        rb.extend(data(15, 1))
+        assert not rb.can_sample()
+        with pytest.raises(
+            WindowTooSmallError, match=r"only 15 transition\(s\).*min_window=16.*can_sample\(\)"
+        ):
+            rb.sample()
+        rb.extend(data(1, 1))
+        assert rb.can_sample() and (rb.sample()["tag"] == 1).all()
+
+    def test_explicit_min_window(self):
+        rb = make_rb(capacity=100, batch=16, min_window=4)
+        rb.extend(data(50, 0))
+        rb.mark_change()
+        rb.extend(data(4, 1))
+        batch = rb.sample()  # 16 draws with replacement from 4 slots
+        assert batch.shape == (16,) and set(batch["index"].tolist()) <= {50, 51, 52, 53}
+
+    def test_plain_torchrl_buffer_with_the_sampler(self):
+        sampler = ChangePointSampler(min_window=2)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(30), sampler=sampler, batch_size=8)
+        rb.extend(data(30, 0))
+        sampler.mark_change()
+        rb.extend(data(3, 1))
+        assert rb.can_sample() and (rb.sample()["tag"] == 1).all()
+        rb.extend(data(27, 1))  # capacity learned from the storage at the first sample
+        assert not sampler.screening
+
+
+class TestState:
+    @staticmethod
+    def _mid_screening(storage):
+        rb = make_rb(storage, capacity=100, batch=8, seed=5)
+        rb.extend(data(130, 0))
+        rb.mark_change()
+        rb.extend(data(25, 1, start=130))
+        rb.sample()
+        return rb
+
+    @staticmethod
+    def _assert_same_future(a, b):
+        for step in range(6):
+            sa, sb = a.sample(), b.sample()
+            torch.testing.assert_close(sa, sb)
+            a.extend(data(20, 2, start=1000 + 20 * step))
+            b.extend(data(20, 2, start=1000 + 20 * step))
+            assert (a.screening, a.window_size) == (b.screening, b.window_size)
+        assert not a.screening  # 25 + 120 > 100: screening ended on both at the same write
+
+    def test_state_dict_round_trip_mid_screening(self, storage):
+        rb = self._mid_screening(storage)
+        fresh = make_rb(storage, capacity=100, batch=8, seed=99)
+        fresh.load_state_dict(rb.state_dict())
+        assert fresh.screening and fresh.window_size == 25
+        assert fresh.sampler.state_dict()["window"].tolist() == list(range(30, 55))
+        self._assert_same_future(rb, fresh)
+
+    def test_dumps_loads_round_trip_mid_screening(self, storage, tmp_path):
+        rb = self._mid_screening(storage)
+        rb.dumps(tmp_path / "rb")
+        fresh = make_rb(storage, capacity=100, batch=8, seed=99)
+        fresh.loads(tmp_path / "rb")
+        assert fresh.screening and fresh.window_size == 25
+        self._assert_same_future(rb, fresh)
+
+    def test_dumps_loads_before_any_change(self, tmp_path):
+        rb = make_rb(capacity=50)
+        rb.extend(data(10, 0))
+        rb.dumps(tmp_path / "rb")
+        fresh = make_rb(capacity=50)
+        fresh.loads(tmp_path / "rb")
+        assert not fresh.screening and len(fresh) == 10
+
+
+def test_real_multi_agent_batches_from_the_env():
+    env = make_tag_env("vmas", num_envs=8, seed=0)
+    rb = make_rb(capacity=8 * 25 * 3, batch=32)
+    rb.extend(env.rollout(25).reshape(-1))
+    rb.mark_change()
+    env.set_phase(0)
+    new = env.rollout(25)
+    new["step_count"] += 1000  # mark the post-change transitions
+    rb.extend(new.reshape(-1))
+    batch = rb.sample()
+    assert (batch["step_count"] >= 1000).all()
+    assert batch["agent", "observation"].shape == (32, 3, 22)
+    assert batch["next", "adversary", "reward"].shape == (32, 3, 1)
+
+
+class TestBadInput:
+    @pytest.mark.parametrize(
+        "kw, name",
+        [
+            ({"min_window": 0}, "min_window"),
+            ({"capacity": -5}, "capacity"),
+            ({"min_window": 2.5}, "min_window"),
+        ],
+    )
+    def test_sampler_arguments(self, kw, name):
+        with pytest.raises(ValueError, match=name):
+            ChangePointSampler(**kw)
+
+    def test_buffer_wants_a_change_point_sampler(self):
+        with pytest.raises(TypeError, match="sampler must be a ChangePointSampler"):
+            ScreenedReplayBuffer(storage=LazyTensorStorage(10), sampler=RandomSampler())
+        with pytest.raises(ValueError, match="min_window must be an int >= 1"):
+            ScreenedReplayBuffer(storage=LazyTensorStorage(10), min_window=0)
+
+    def test_multi_dimensional_storage_refused(self):
+        sampler = ChangePointSampler(100)
+        sampler.mark_change()
+        with pytest.raises(ValueError, match="ndim=1"):
+            sampler.extend(torch.zeros(4, 2, dtype=torch.long))
