@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-slow demo lint format bench clean
+.PHONY: test test-slow demo env-demo lint format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,12 +24,20 @@ test: lint
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
+# A short ACE-D run on VMAS with one change (~1 min on 2 cores); prints each phase's returns.
 demo: $(STAMP)
+	rm -rf demo_out/ace-d
+	$(VENV)/bin/ace-torchrl train --preset ablation --method ace-d --backend vmas \
+		--episodes 12000 --run-dir demo_out/ace-d
+
+# The dynamic environment alone: random actions through one scheduled change, phases drawn.
+env-demo: $(STAMP)
 	$(PY) examples/dynamic_env_demo.py --preset ablation --backend vmas --episodes 64 --out demo_out
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_envs.py --json
 	$(PY) benchmarks/bench_samplers.py --json
+	$(PY) benchmarks/bench_train.py --json
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

@@ -12,7 +12,10 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def test_every_example_is_covered():
-    assert {p.name for p in EXAMPLES.glob("*.py")} == {"dynamic_env_demo.py"}
+    assert {p.name for p in EXAMPLES.glob("*.py")} == {
+        "dynamic_env_demo.py",
+        "components_in_torchrl.py",
+    }
 
 
 @pytest.mark.parametrize("backend", ["vmas", "mpe"])
@@ -27,6 +30,14 @@ def test_dynamic_env_demo(tmp_path, capsys, backend):
     assert x_hi <= -0.5 and y_hi <= -0.5
     assert summary[1]["agent"][2] > -0.5  # ... and anywhere after the change
     assert (tmp_path / "ablation_phases.png").stat().st_size > 10_000
+
+
+def test_components_in_torchrl(capsys):
+    namespace = runpy.run_path(str(EXAMPLES / "components_in_torchrl.py"), run_name="example")
+    last = namespace["main"](["--episodes", "60", "--num-envs", "10"])
+    out = capsys.readouterr().out
+    assert "phase 1  screening True" in out  # the hook fired and ES started
+    assert set(last) == {"adversary", "agent"}
 
 
 def test_env_benchmark_runs_and_prints_its_json(capsys):

@@ -4,7 +4,14 @@ from ace_torchrl.objectives.adaptive_weighting import (
     AW_MODES,
     AdaptiveWeightingLoss,
     RewardBenchmark,
+    TeamRewardBenchmarks,
     adaptive_weights,
 )
 
-__all__ = ["AW_MODES", "AdaptiveWeightingLoss", "RewardBenchmark", "adaptive_weights"]
+__all__ = [
+    "AW_MODES",
+    "AdaptiveWeightingLoss",
+    "RewardBenchmark",
+    "TeamRewardBenchmarks",
+    "adaptive_weights",
+]

@@ -34,7 +34,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import DDPGLoss, LossModule
 
-__all__ = ["AW_MODES", "AdaptiveWeightingLoss", "RewardBenchmark", "adaptive_weights"]
+__all__ = [
+    "AW_MODES",
+    "AdaptiveWeightingLoss",
+    "RewardBenchmark",
+    "TeamRewardBenchmarks",
+    "adaptive_weights",
+]
 
 AWMode = Literal["paper", "one_plus", "normalized"]
 #: The weight formulas, DESIGN.md 2.1.
@@ -49,7 +55,7 @@ def _check_mode(mode: str) -> str:
 
 def adaptive_weights(
     reward: torch.Tensor,
-    mean: float,
+    mean: float | torch.Tensor,
     mode: AWMode = "normalized",
     *,
     eps: float = 1e-8,
@@ -57,6 +63,7 @@ def adaptive_weights(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """AW weights (eq. 13) of ``reward`` against the benchmark ``mean``.
 
+    ``mean`` is a number or a tensor broadcastable to ``reward`` (e.g. one value per agent).
     Returns ``(weights, redrawn)``: ``redrawn`` marks the entries the ``"paper"`` rule
     redrew at random (always all False for ``"normalized"``).
 
@@ -71,9 +78,10 @@ def adaptive_weights(
     """
     _check_mode(mode)
     reward = reward.float()
+    mean = torch.as_tensor(mean, dtype=reward.dtype, device=reward.device)
     diff = reward - mean
     if mode == "normalized":
-        w = diff / (reward.abs() + abs(mean) + eps)
+        w = diff / (reward.abs() + mean.abs() + eps)
         return w, torch.zeros_like(w, dtype=torch.bool)
     denom = reward + mean
     raw = diff / denom
@@ -226,6 +234,60 @@ class RewardBenchmark:
         self.num_changes = int(state["num_changes"])
 
 
+class TeamRewardBenchmarks:
+    """One :class:`RewardBenchmark` per team, read out per agent.
+
+    For a loss whose rewards are laid out ``[B, N]`` over the agents of several teams (the
+    joint MADDPG layout, :class:`~ace_torchrl.modules.JointLayout`): :attr:`value` is ``[N]``,
+    each agent's entry its team's benchmark (NaN while that team has none yet). Each team's
+    benchmark is the mean per-step reward of *its* last ``m`` episodes (DESIGN.md 2.2).
+
+    Args:
+        sizes: ``{team: n_agents}`` in the joint order.
+        m: episodes per benchmark.
+
+    Examples:
+        >>> import torch
+        >>> teams = TeamRewardBenchmarks({"adversary": 2, "agent": 1}, m=1)
+        >>> teams.benchmarks["adversary"].add_episodes(torch.tensor([50.0]), 25)
+        True
+        >>> teams.value
+        tensor([2., 2., nan])
+    """
+
+    def __init__(self, sizes: dict[str, int], m: int = 100) -> None:
+        self.sizes = dict(sizes)
+        self.benchmarks = {team: RewardBenchmark(m) for team in self.sizes}
+
+    @property
+    def value(self) -> torch.Tensor | None:
+        values = [b.value for b in self.benchmarks.values()]
+        if all(v is None for v in values):
+            return None
+        per_team = [float("nan") if v is None else v for v in values]
+        return torch.tensor(per_team).repeat_interleave(torch.tensor(list(self.sizes.values())))
+
+    @property
+    def episodes_since_change(self) -> int:
+        return max(b.episodes_since_change for b in self.benchmarks.values())
+
+    def on_change(self) -> None:
+        for b in self.benchmarks.values():
+            b.on_change()
+
+    def update(self, batch: TensorDictBase, **kwargs: Any) -> bool:
+        """:meth:`RewardBenchmark.update` for every team (its group's keys); any refresh."""
+        refreshed = [b.update(batch, team, **kwargs) for team, b in self.benchmarks.items()]
+        return any(refreshed)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {team: b.state_dict() for team, b in self.benchmarks.items()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for team, b in self.benchmarks.items():
+            b.load_state_dict(state[team])
+
+
 class AdaptiveWeightingLoss(LossModule):
     """A TorchRL :class:`~torchrl.objectives.DDPGLoss` whose actor loss is adaptively weighted.
 
@@ -256,7 +318,8 @@ class AdaptiveWeightingLoss(LossModule):
     Keyword Args:
         mode: ``"paper"``, ``"one_plus"`` or ``"normalized"`` (module docstring). The default,
             ``"normalized"``, is provisional: the ablation run decides it.
-        benchmark: a :class:`RewardBenchmark`; default ``RewardBenchmark(m)``.
+        benchmark: a :class:`RewardBenchmark`, or :class:`TeamRewardBenchmarks` for a loss
+            over several teams; default ``RewardBenchmark(m)``.
         m: episodes per benchmark when ``benchmark`` is not given (100).
         stop_criterion: called with no argument at each active forward; True ends AW.
         max_duration: end AW this many episodes after the change (``None``: no limit).
@@ -321,7 +384,7 @@ class AdaptiveWeightingLoss(LossModule):
         loss: DDPGLoss,
         *,
         mode: AWMode = "normalized",
-        benchmark: RewardBenchmark | None = None,
+        benchmark: RewardBenchmark | TeamRewardBenchmarks | None = None,
         m: int = 100,
         stop_criterion: Callable[[], bool] | None = None,
         max_duration: int | None = None,
@@ -333,8 +396,13 @@ class AdaptiveWeightingLoss(LossModule):
                 f"loss must be a torchrl.objectives.DDPGLoss, got {type(loss).__name__}"
             )
         _check_mode(mode)
-        if benchmark is not None and not isinstance(benchmark, RewardBenchmark):
-            raise TypeError(f"benchmark must be a RewardBenchmark, got {type(benchmark).__name__}")
+        if benchmark is not None and not isinstance(
+            benchmark, (RewardBenchmark, TeamRewardBenchmarks)
+        ):
+            raise TypeError(
+                "benchmark must be a RewardBenchmark or TeamRewardBenchmarks, got "
+                f"{type(benchmark).__name__}"
+            )
         if benchmark is None:
             benchmark = RewardBenchmark(m)  # validates m
         if max_duration is not None and (
@@ -405,7 +473,14 @@ class AdaptiveWeightingLoss(LossModule):
             ones = torch.ones_like(reward, dtype=torch.float32)
             return ones, torch.zeros_like(ones, dtype=torch.bool)
         gen = self._generator if reward.device.type == "cpu" else None
-        return adaptive_weights(reward, mean, self.mode, eps=self.eps, generator=gen)
+        if not isinstance(mean, torch.Tensor):
+            return adaptive_weights(reward, mean, self.mode, eps=self.eps, generator=gen)
+        mean = mean.to(reward.device)
+        known = torch.isfinite(mean)  # teams without a benchmark yet keep unit weights
+        w, redrawn = adaptive_weights(
+            reward, torch.where(known, mean, 0.0), self.mode, eps=self.eps, generator=gen
+        )
+        return torch.where(known, w, 1.0), redrawn & known
 
     # ---------------------------------------------------------------------- forward
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -427,6 +502,8 @@ class AdaptiveWeightingLoss(LossModule):
             redrawn_frac = redrawn.float().mean()
         metadata.update(meta_actor)
         bench = self.benchmark.value
+        if isinstance(bench, torch.Tensor):
+            bench = float(bench.nanmean()) if torch.isfinite(bench).any() else None
         return TensorDict(
             {
                 "loss_actor": loss_actor,

@@ -1,0 +1,108 @@
+"""The ``ace-torchrl`` command line.
+
+    ace-torchrl train --preset ablation --method ace-d --seed 0 --backend vmas \\
+        [--episodes N] [--num-envs N] [--logger csv|wandb|tensorboard] [--device cpu|cuda] \\
+        [--run-dir DIR] [key=value ...]
+
+Bad input is reported as one line naming the option, with exit status 2, before anything
+is built or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    from ace_torchrl.envs import BACKENDS, PRESETS
+    from ace_torchrl.experiments.methods import METHODS
+    from ace_torchrl.experiments.recording import LOGGERS
+
+    parser = argparse.ArgumentParser(prog="ace-torchrl", description="ACE-D experiments on TorchRL")
+    sub = parser.add_subparsers(dest="command", required=True)
+    train = sub.add_parser("train", help="train one method on one preset")
+    train.add_argument("--preset", default="ablation", choices=sorted(PRESETS))
+    train.add_argument("--method", default="ace-d", choices=sorted(METHODS))
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--backend", default="vmas", choices=list(BACKENDS))
+    train.add_argument("--episodes", type=int, default=None, help="scale the preset to N episodes")
+    train.add_argument("--num-envs", type=int, default=None)
+    train.add_argument("--logger", default="csv", choices=list(LOGGERS))
+    train.add_argument("--device", default="cpu")
+    train.add_argument("--run-dir", default=None)
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument("overrides", nargs="*", metavar="key=value", help="any TrainConfig field")
+    return parser
+
+
+def _config(args: argparse.Namespace) -> TrainConfig:
+    fields = {
+        "preset": args.preset,
+        "method": args.method,
+        "seed": args.seed,
+        "backend": args.backend,
+        "episodes": args.episodes,
+        "logger": args.logger,
+        "device": args.device,
+        "run_dir": args.run_dir,
+        "progress": not args.no_progress,
+    }
+    if args.num_envs is not None:
+        fields["num_envs"] = args.num_envs
+    overrides = parse_overrides(args.overrides)
+    clash = set(overrides) & {k for k in fields if k not in ("progress",)}
+    if clash:
+        raise ConfigError(f"{sorted(clash)} given as key=value; use the --option form")
+    return TrainConfig(**fields, **overrides)
+
+
+def _print_summary(summary: dict) -> None:
+    print(
+        f"{summary['preset']} / {summary['method']} / seed {summary['seed']} on {summary['backend']}:"
+    )
+    print(
+        f"  {summary['episodes']} episodes, {summary['env_steps']} env steps, {summary['updates']} updates in {summary['wall_s']:.1f} s"
+    )
+    for change in summary["changes"]:
+        print(f"  change to phase {change['phase']} at episode {change['episode']}")
+    for p in summary["phases"]:
+        h, r = p["hunters_return_last10pct"], p["prey_return_last10pct"]
+        h = "n/a" if h is None else f"{h:7.2f}"
+        r = "n/a" if r is None else f"{r:7.2f}"
+        print(
+            f"  phase {p['phase']} ({p['name']}): {p['episodes']} episodes, last 10%: hunters {h}, prey {r}"
+        )
+    ev = summary.get("final_eval", {})
+    if ev:
+        print("  final evaluation (hunters first; T trained, R random):")
+        for label, teams in ev.items():
+            print(f"    {label}: hunters {teams['hunters']:7.2f}, prey {teams['prey']:7.2f}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command == "train":
+        from ace_torchrl.experiments.runner import Run
+
+        try:
+            run = Run(_config(args))
+        except ConfigError as err:
+            print(f"ace-torchrl: error: {err}", file=sys.stderr)
+            return 2
+        result = run.run()
+        _print_summary(result.summary)
+        print(f"run directory: {result.run_dir}")
+        print(json.dumps({"run_dir": str(result.run_dir)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

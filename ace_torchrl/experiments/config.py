@@ -1,0 +1,300 @@
+"""The run configuration: one flat dataclass, plain values, checked before any work starts.
+
+Defaults follow the original MADDPG's ``simple_tag`` settings (Lowe et al. 2017,
+``openai/maddpg``): 2x64 MLPs, Adam with lr 1e-2, batch 1024, gamma 0.95, tau 0.01, a 1e6
+buffer, one update per 100 environment steps, updates from 1024 x 25 transitions on,
+gradient norms clipped at 0.5. Exploration is Gaussian noise on the actions, annealed
+linearly (MADDPG used Gumbel-softmax on discrete actions; continuous actions need noise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["ConfigError", "TrainConfig", "parse_overrides", "validate"]
+
+
+class ConfigError(ValueError):
+    """A configuration value or combination that cannot run; the message names the field."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run needs; ``config.json`` in the run directory is this, resolved.
+
+    Examples:
+        >>> cfg = TrainConfig(preset="ablation", method="es", episodes=300)
+        >>> cfg.replace(seed=3).seed
+        3
+        >>> TrainConfig.from_dict(cfg.to_dict()) == cfg
+        True
+    """
+
+    # --- what to run
+    preset: str = "ablation"
+    method: str = "ace-d"
+    backend: str = "vmas"
+    seed: int = 0
+    episodes: int | None = None  # None: the preset's; otherwise its schedule is scaled
+    num_envs: int = 500  # divides every preset's change episodes, so changes land exactly
+    device: str = "cpu"
+    max_steps: int = 25
+    # --- MADDPG
+    num_cells: tuple[int, ...] = (64, 64)
+    share_params: bool = False  # one actor and one critic per team instead of per agent
+    lr_actor: float = 1e-2
+    lr_critic: float = 1e-2
+    gamma: float = 0.95
+    tau: float = 0.01
+    batch_size: int = 1024
+    buffer_size: int = 1_000_000
+    update_every: int = 100  # environment steps (transitions) per update
+    updates_per_round: int = 1  # updates each time `update_every` steps have been collected
+    learning_starts: int = 25_600  # transitions in the buffer before the first update
+    max_grad_norm: float = 0.5
+    noise: str = "gaussian"  # or "ou"
+    noise_sigma_init: float = 0.9
+    noise_sigma_end: float = 0.1
+    noise_anneal_fraction: float = 0.5  # of the run's environment steps
+    # --- the methods' own knobs
+    aw_mode: str = "normalized"
+    aw_m: int = 100
+    aw_max_episodes: int | None = None  # None: AW stays on until the next change or the end
+    es_min_window: int | None = None  # None: the batch size
+    per_alpha: float = 0.6
+    per_beta: float = 0.4
+    # --- logging and evaluation
+    logger: str = "csv"  # csv | wandb | tensorboard (metrics.csv is always written)
+    wandb_project: str = "ace-torchrl"
+    wandb_group: str | None = None
+    eval_every: int = 0  # episodes between evaluations; 0: none
+    eval_episodes: int = 100
+    run_dir: str | None = None
+    progress: bool = True
+    # scenario options handed to make_tag_env, over the preset's (e.g. {"mpe_faithful": false})
+    env_options: dict[str, Any] = field(default_factory=dict)
+
+    # ------------------------------------------------------------------- conversion
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["num_cells"] = list(self.num_cells)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        data = dict(data)
+        check_keys(data)
+        if "num_cells" in data:
+            data["num_cells"] = tuple(data["num_cells"])
+        return cls(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def check_keys(data: Mapping[str, Any]) -> None:
+    """Refuse unknown keys, with a "did you mean" for near misses."""
+    for key in data:
+        if key not in FIELDS:
+            near = difflib.get_close_matches(key, FIELDS, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"unknown config key {key!r}{hint}")
+
+
+def _field_type(name: str) -> Any:
+    hints = typing.get_type_hints(TrainConfig)
+    return hints[name]
+
+
+def _coerce(name: str, text: str) -> Any:
+    """Parse ``text`` into the type of field ``name``."""
+    tp = _field_type(name)
+    base, optional = tp, False
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
+        optional = len(members) < len(typing.get_args(tp))
+        base = members[0]
+    if optional and text.lower() in ("none", "null"):
+        return None
+    origin = typing.get_origin(base)
+    try:
+        if base is bool:
+            if text.lower() in ("true", "1", "yes", "on"):
+                return True
+            if text.lower() in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if base is int:
+            return int(text.replace("_", ""))
+        if base is float:
+            return float(text)
+        if base is str:
+            return text
+        if origin is tuple or base is tuple:
+            return tuple(int(v) for v in text.strip("()[] ").split(",") if v.strip())
+        if origin is dict or base is dict:
+            return json.loads(text)
+    except (ValueError, json.JSONDecodeError):
+        pass
+    raise ConfigError(f"{name}={text!r}: expected {_describe(tp)}")
+
+
+def _describe(tp: Any) -> str:
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        return " or ".join(_describe(a) for a in typing.get_args(tp))
+    if tp is type(None):
+        return "None"
+    if typing.get_origin(tp) is tuple:
+        return "a comma-separated list of ints"
+    return getattr(tp, "__name__", str(tp))
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["lr_actor=0.001", "num_cells=128,128"]`` -> typed values, unknown keys refused.
+
+    Examples:
+        >>> parse_overrides(["lr_actor=1e-3", "num_cells=128,128", "aw_max_episodes=none"])
+        {'lr_actor': 0.001, 'num_cells': (128, 128), 'aw_max_episodes': None}
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value")
+        key, text = item.split("=", 1)
+        key = key.strip().replace("-", "_")
+        check_keys({key: None})
+        out[key] = _coerce(key, text.strip())
+    return out
+
+
+def _require(ok: bool, name: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(f"{name}={value!r} is not allowed: {allowed}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Check every field's type and range, and the names it refers to; ``ConfigError`` else."""
+    from ace_torchrl.envs import BACKENDS, PRESETS
+    from ace_torchrl.experiments.methods import METHODS
+    from ace_torchrl.experiments.recording import LOGGERS
+    from ace_torchrl.objectives import AW_MODES
+
+    _require(cfg.preset in PRESETS, "preset", cfg.preset, f"one of {sorted(PRESETS)}")
+    _require(cfg.method in METHODS, "method", cfg.method, f"one of {sorted(METHODS)}")
+    _require(cfg.backend in BACKENDS, "backend", cfg.backend, f"one of {list(BACKENDS)}")
+    _require(_is_int(cfg.seed) and cfg.seed >= 0, "seed", cfg.seed, "an int >= 0")
+    if cfg.episodes is not None:
+        _require(
+            _is_int(cfg.episodes) and cfg.episodes >= 1,
+            "episodes",
+            cfg.episodes,
+            "an int >= 1 or None",
+        )
+        changes = len(PRESETS[cfg.preset].schedule.change_episodes)
+        _require(
+            cfg.episodes > changes,
+            "episodes",
+            cfg.episodes,
+            f"more than the preset's {changes} change(s), so that every phase gets episodes",
+        )
+    for name in (
+        "num_envs",
+        "max_steps",
+        "batch_size",
+        "buffer_size",
+        "update_every",
+        "updates_per_round",
+        "aw_m",
+        "eval_episodes",
+    ):
+        value = getattr(cfg, name)
+        _require(_is_int(value) and value >= 1, name, value, "an int >= 1")
+    for name in ("learning_starts", "eval_every"):
+        value = getattr(cfg, name)
+        _require(_is_int(value) and value >= 0, name, value, "an int >= 0")
+    for name in ("aw_max_episodes", "es_min_window"):
+        value = getattr(cfg, name)
+        _require(
+            value is None or (_is_int(value) and value >= 1), name, value, "an int >= 1 or None"
+        )
+    _require(
+        isinstance(cfg.num_cells, tuple)
+        and len(cfg.num_cells) >= 1
+        and all(_is_int(c) and c >= 1 for c in cfg.num_cells),
+        "num_cells",
+        cfg.num_cells,
+        "a non-empty list of ints >= 1",
+    )
+    for name in ("lr_actor", "lr_critic"):
+        value = getattr(cfg, name)
+        _require(_is_num(value) and value > 0, name, value, "a number > 0")
+    _require(_is_num(cfg.gamma) and 0 < cfg.gamma <= 1, "gamma", cfg.gamma, "a number in (0, 1]")
+    _require(_is_num(cfg.tau) and 0 < cfg.tau <= 1, "tau", cfg.tau, "a number in (0, 1]")
+    _require(
+        _is_num(cfg.max_grad_norm) and cfg.max_grad_norm >= 0,
+        "max_grad_norm",
+        cfg.max_grad_norm,
+        "a number >= 0 (0: no clipping)",
+    )
+    _require(
+        cfg.batch_size <= cfg.buffer_size,
+        "batch_size",
+        cfg.batch_size,
+        f"at most buffer_size={cfg.buffer_size}",
+    )
+    _require(cfg.noise in ("gaussian", "ou"), "noise", cfg.noise, "'gaussian' or 'ou'")
+    for name in ("noise_sigma_init", "noise_sigma_end"):
+        value = getattr(cfg, name)
+        _require(_is_num(value) and value >= 0, name, value, "a number >= 0")
+    _require(
+        _is_num(cfg.noise_anneal_fraction) and 0 < cfg.noise_anneal_fraction <= 1,
+        "noise_anneal_fraction",
+        cfg.noise_anneal_fraction,
+        "a number in (0, 1]",
+    )
+    _require(cfg.aw_mode in AW_MODES, "aw_mode", cfg.aw_mode, f"one of {list(AW_MODES)}")
+    _require(
+        _is_num(cfg.per_alpha) and cfg.per_alpha >= 0, "per_alpha", cfg.per_alpha, "a number >= 0"
+    )
+    _require(
+        _is_num(cfg.per_beta) and 0 <= cfg.per_beta <= 1,
+        "per_beta",
+        cfg.per_beta,
+        "a number in [0, 1]",
+    )
+    _require(cfg.logger in LOGGERS, "logger", cfg.logger, f"one of {list(LOGGERS)}")
+    _require(
+        isinstance(cfg.device, str) and (cfg.device == "cpu" or cfg.device.startswith("cuda")),
+        "device",
+        cfg.device,
+        "'cpu', 'cuda' or 'cuda:N'",
+    )
+    _require(isinstance(cfg.progress, bool), "progress", cfg.progress, "true or false")
+    _require(isinstance(cfg.share_params, bool), "share_params", cfg.share_params, "true or false")
+    _require(
+        isinstance(cfg.env_options, dict),
+        "env_options",
+        cfg.env_options,
+        "a dict of scenario options",
+    )

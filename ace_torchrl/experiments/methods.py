@@ -1,0 +1,119 @@
+"""The methods the paper compares, each a small declaration of what happens at a change.
+
+A method picks a sampler, whether the actor loss is adaptively weighted, and the actions the
+runner takes when the environment changes. Adding one is one entry::
+
+    register(Method("es-reset-noise", "ES, exploration noise restarted",
+                    sampler="screened", on_change=("mark_change", "reset_noise")))
+
+Change actions (the runner implements each):
+
+* ``mark_change``: Experience Screening starts (``ScreenedReplayBuffer.mark_change``).
+* ``aw_on_change``: Adaptive Weighting switches on, its benchmark restarts.
+* ``reset_buffer``: the replay buffer is emptied.
+* ``reset_networks``: actors, critics and their targets are re-initialised.
+* ``reset_optimizers``: fresh Adam states.
+* ``reset_noise``: the exploration noise anneals again from its initial scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+__all__ = ["CHANGE_ACTIONS", "METHODS", "Method", "get_method", "register"]
+
+CHANGE_ACTIONS: tuple[str, ...] = (
+    "mark_change",
+    "aw_on_change",
+    "reset_buffer",
+    "reset_networks",
+    "reset_optimizers",
+    "reset_noise",
+)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A training method: sampler, loss and what to do at an environment change.
+
+    Examples:
+        >>> get_method("ace-d").on_change
+        ('mark_change', 'aw_on_change')
+        >>> get_method("ma-s").sampler
+        'uniform'
+    """
+
+    name: str
+    description: str
+    sampler: Literal["uniform", "screened", "per"] = "uniform"
+    adaptive_weighting: bool = False
+    on_change: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.sampler not in ("uniform", "screened", "per"):
+            raise ValueError(
+                f"sampler must be 'uniform', 'screened' or 'per', got {self.sampler!r}"
+            )
+        unknown = set(self.on_change) - set(CHANGE_ACTIONS)
+        if unknown:
+            raise ValueError(
+                f"unknown change action(s) {sorted(unknown)}; allowed {list(CHANGE_ACTIONS)}"
+            )
+        if "mark_change" in self.on_change and self.sampler != "screened":
+            raise ValueError("mark_change needs sampler='screened'")
+        if "aw_on_change" in self.on_change and not self.adaptive_weighting:
+            raise ValueError("aw_on_change needs adaptive_weighting=True")
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register(method: Method) -> Method:
+    """Add ``method`` to :data:`METHODS` (its name must be new)."""
+    if method.name in METHODS:
+        raise ValueError(f"a method called {method.name!r} is already registered")
+    METHODS[method.name] = method
+    return method
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``; ``ValueError`` listing the known ones otherwise."""
+    try:
+        return METHODS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {name!r}") from None
+
+
+for _m in (
+    Method(
+        "ma-s",
+        "MADDPG retrained from scratch at each change: fresh networks, optimisers, buffer, noise",
+        on_change=("reset_networks", "reset_optimizers", "reset_buffer", "reset_noise"),
+    ),
+    Method("ma-d", "MADDPG that simply continues"),
+    Method("es", "MADDPG + Experience Screening", sampler="screened", on_change=("mark_change",)),
+    Method(
+        "aw",
+        "MADDPG + Adaptive Weighting",
+        adaptive_weighting=True,
+        on_change=("aw_on_change",),
+    ),
+    Method(
+        "ace-d",
+        "ACE-D: MADDPG + Experience Screening + Adaptive Weighting",
+        sampler="screened",
+        adaptive_weighting=True,
+        on_change=("mark_change", "aw_on_change"),
+    ),
+    Method("per", "MADDPG with TorchRL's PrioritizedSampler, continuing", sampler="per"),
+    Method(
+        "reset-buffer", "MADDPG that empties its buffer at a change", on_change=("reset_buffer",)
+    ),
+    Method(
+        "reset-nets",
+        "MADDPG that re-initialises its networks at a change, keeping its buffer",
+        on_change=("reset_networks", "reset_optimizers"),
+    ),
+):
+    register(_m)

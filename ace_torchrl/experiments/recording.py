@@ -1,0 +1,171 @@
+"""Where a run's numbers go: ``metrics.csv`` always, a TorchRL logger when asked.
+
+* :class:`MetricsCSV`: one row per logged step, a fixed header, flushed on every row.
+* :func:`make_logger`: TorchRL's ``WandbLogger`` (offline by itself when there is no
+  account or no network, never blocking on it) or ``TensorboardLogger``, wrapped so that a
+  logger failure is reported once and never stops the run (:class:`SafeLogger`).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import socket
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ace_torchrl.experiments.config import ConfigError
+
+__all__ = ["LOGGERS", "MetricsCSV", "SafeLogger", "make_logger", "wandb_online"]
+
+_log = logging.getLogger("ace_torchrl")
+
+#: Values of ``TrainConfig.logger``.
+LOGGERS: tuple[str, ...] = ("csv", "wandb", "tensorboard")
+
+
+class MetricsCSV:
+    """Append rows with a fixed set of columns to a CSV file (header written once).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "metrics.csv"
+        >>> out = MetricsCSV(path, ["episodes", "loss"])
+        >>> out.write({"episodes": 10, "loss": 0.5}); out.write({"episodes": 20})
+        >>> path.read_text().splitlines()
+        ['episodes,loss', '10,0.5', '20,']
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = list(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._file = self.path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=self.columns, extrasaction="ignore")
+        if new:
+            self._writer.writeheader()
+            self._file.flush()
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        clean = {}
+        for k, v in row.items():
+            if isinstance(v, float):
+                v = "" if math.isnan(v) else float(f"{v:.6g}")
+            clean[k] = v
+        self._writer.writerow(clean)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class SafeLogger:
+    """A TorchRL logger whose failures are logged once and otherwise ignored."""
+
+    def __init__(self, logger: Any) -> None:
+        self.logger = logger
+        self._failed = False
+
+    def _guard(self, name: str, *args: Any, **kwargs: Any) -> None:
+        if self._failed:
+            return
+        try:
+            getattr(self.logger, name)(*args, **kwargs)
+        except Exception as err:  # a logger must never kill a training run
+            self._failed = True
+            _log.warning(
+                "logger %s failed (%s); continuing with metrics.csv only",
+                type(self.logger).__name__,
+                err,
+            )
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        self._guard("log_scalar", name, value, step=step)
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        self._guard("log_metrics", dict(metrics), step=step)
+
+    def log_hparams(self, cfg: Mapping[str, Any]) -> None:
+        self._guard("log_hparams", dict(cfg))
+
+    def finish(self) -> None:
+        experiment = getattr(self.logger, "experiment", None)
+        if experiment is not None and hasattr(experiment, "finish"):
+            try:
+                experiment.finish()
+            except Exception as err:  # pragma: no cover - best effort
+                _log.warning("logger finish failed: %s", err)
+
+
+def wandb_online(timeout: float = 2.0) -> bool:
+    """Whether wandb can log online: credentials exist and its server answers quickly."""
+    if os.environ.get("WANDB_MODE", "").lower() in ("offline", "dryrun", "disabled"):
+        return False
+    has_key = bool(os.environ.get("WANDB_API_KEY"))
+    netrc = Path.home() / ".netrc"
+    if not has_key and netrc.exists():
+        has_key = "api.wandb.ai" in netrc.read_text(errors="ignore")
+    if not has_key:
+        return False
+    host = os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai").split("//")[-1].split("/")[0]
+    try:
+        socket.create_connection((host, 443), timeout=timeout).close()
+    except OSError:
+        return False
+    return True
+
+
+def make_logger(
+    kind: str,
+    run_dir: Path,
+    exp_name: str,
+    *,
+    project: str = "ace-torchrl",
+    group: str | None = None,
+    job_type: str | None = None,
+    config: Mapping[str, Any] | None = None,
+) -> SafeLogger | None:
+    """The TorchRL logger for ``kind`` (``None`` for ``"csv"``: metrics.csv suffices)."""
+    if kind not in LOGGERS:
+        raise ConfigError(f"logger must be one of {list(LOGGERS)}, got {kind!r}")
+    if kind == "csv":
+        return None
+    if kind == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise ConfigError(
+                "logger='tensorboard' needs the tensorboard package: pip install tensorboard"
+            ) from None
+        from torchrl.record.loggers import TensorboardLogger
+
+        logger = SafeLogger(TensorboardLogger(exp_name, log_dir=str(run_dir / "tensorboard")))
+    else:
+        import wandb
+        from torchrl.record.loggers import WandbLogger
+
+        offline = not wandb_online()
+        if offline:
+            os.environ["WANDB_MODE"] = "offline"
+            _log.info(
+                "wandb: no account or no network; logging offline (sync later with `wandb sync`)"
+            )
+        os.environ.setdefault("WANDB_SILENT", "true")
+        logger = SafeLogger(
+            WandbLogger(
+                exp_name,
+                offline=offline,
+                save_dir=str(run_dir),
+                project=project,
+                group=group,
+                job_type=job_type,
+                log_env_packages=False,
+                settings=wandb.Settings(init_timeout=60, silent=True),
+            )
+        )
+    if config is not None:
+        logger.log_hparams(config)
+    return logger

@@ -1,0 +1,520 @@
+"""The MADDPG co-evolution runner: one readable loop over TorchRL's pieces.
+
+One iteration, top to bottom (:meth:`Run.run`)::
+
+    batch = next(collector)                       # TorchRL Collector, exploration noise on
+    buffer.extend(joint_transitions(batch))       # both teams' transitions, one buffer
+    aw.benchmark.update(batch)                    # AW methods: finished episodes -> benchmark
+    for _ in range(due_updates):                  # one update per `update_every` env steps
+        agent.update(buffer.sample())             # DDPGLoss (AW-wrapped) -> Adam -> SoftUpdate
+    hook.step(episodes)                           # a scheduled change -> the method's actions
+    metrics.write(row)                            # metrics.csv (+ wandb / TensorBoard)
+
+The method (:mod:`ace_torchrl.experiments.methods`) decides the sampler, whether the loss is
+AW-wrapped and what happens at a change; the loop itself never branches on the method name.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import (
+    LazyTensorStorage,
+    RandomSampler,
+    TensorDictPrioritizedReplayBuffer,
+    TensorDictReplayBuffer,
+)
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.envs import HUNTER_GROUP, PREY_GROUP, get_preset
+from ace_torchrl.envs.presets import Preset
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, validate
+from ace_torchrl.experiments.maddpg import LOG_KEYS, MADDPG
+from ace_torchrl.experiments.methods import Method, get_method
+from ace_torchrl.experiments.recording import MetricsCSV, make_logger
+from ace_torchrl.modules import JointPolicy
+from ace_torchrl.trainers import EnvChangeHook
+
+__all__ = ["METRIC_COLUMNS", "PAIRINGS", "Run", "RunResult", "evaluate", "train"]
+
+TEAMS = {HUNTER_GROUP: "hunters", PREY_GROUP: "prey"}
+#: Evaluation pairings: (label, trained groups). The label's first letter is the hunters'
+#: (T = trained, R = random), the second the prey's.
+PAIRINGS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("TT", (HUNTER_GROUP, PREY_GROUP)),
+    ("TR", (HUNTER_GROUP,)),
+    ("RT", (PREY_GROUP,)),
+    ("RR", ()),
+)
+METRIC_COLUMNS: tuple[str, ...] = (
+    "episodes",
+    "env_steps",
+    "phase",
+    "episodes_in_row",
+    "hunters_return",
+    "prey_return",
+    "updates",
+    "updates_skipped",
+    "loss_actor",
+    "loss_value",
+    "aw_active",
+    "aw_weight_mean",
+    "aw_weight_abs_mean",
+    "aw_redrawn_frac",
+    "aw_benchmark_hunters",
+    "aw_benchmark_prey",
+    "es_screening",
+    "es_window",
+    "buffer_len",
+    "noise_sigma",
+    "env_steps_per_s",
+    "wall_s",
+    *(f"eval_{p}_{team}" for p, _ in PAIRINGS for team in ("hunters", "prey")),
+)
+
+
+@dataclass
+class RunResult:
+    """What :func:`train` returns: the run directory and the summary written there."""
+
+    run_dir: Path
+    summary: dict[str, Any]
+
+
+def train(config: TrainConfig) -> RunResult:
+    """Run one training run end to end; see :class:`Run`.
+
+    Examples:
+        >>> import tempfile
+        >>> cfg = TrainConfig(preset="ablation", method="ace-d", episodes=40, num_envs=10,
+        ...                   batch_size=64, learning_starts=500, num_cells=(16, 16),
+        ...                   run_dir=tempfile.mkdtemp(), progress=False)
+        >>> result = train(cfg)
+        >>> [p["phase"] for p in result.summary["phases"]]
+        [0, 1]
+    """
+    return Run(config).run()
+
+
+@torch.no_grad()
+def evaluate(env, agent: MADDPG, *, phase: int, trained: tuple[str, ...]) -> dict[str, float]:
+    """Mean episode return per team over one deterministic episode in each of ``env``'s worlds.
+
+    Groups not in ``trained`` act uniformly at random; trained ones use their actor without
+    noise.
+    """
+    env.set_phase(phase)
+    random_groups = [g for g in agent.layout.groups if g not in trained]
+    policy = JointPolicy(agent.actor, random_groups=random_groups)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(env.max_steps, policy, auto_reset=True, break_when_any_done=False)
+    return {
+        TEAMS[g]: td["next", g, "episode_reward"][:, -1].mean().item() for g in agent.layout.groups
+    }
+
+
+#: Minibatches drawn per buffer call: ``sample(8 * batch)`` split in 8 is the same draw
+#: (uniform, with replacement, independent) as 8 calls, at a fraction of the per-call cost.
+SAMPLE_CHUNK = 8
+
+
+def minibatches(buffer, n: int, batch_size: int, chunk: int = SAMPLE_CHUNK):
+    """Yield up to ``n`` minibatches of ``batch_size``, drawn ``chunk`` at a time.
+
+    Stops early (yielding fewer) when the buffer cannot serve a batch, e.g. while an
+    Experience Screening window is still below its ``min_window``.
+    """
+    left = n
+    while left > 0:
+        k = min(chunk, left)
+        if not buffer.can_sample(batch_size):
+            return
+        yield from (
+            buffer.sample(batch_size * k).split(batch_size)
+            if k > 1
+            else (buffer.sample(batch_size),)
+        )
+        left -= k
+
+
+class Run:
+    """One training run: builds everything from a :class:`TrainConfig`, then :meth:`run`.
+
+    Attributes worth knowing: ``env``, ``agent`` (:class:`MADDPG`), ``buffer``, ``collector``,
+    ``hook`` (:class:`~ace_torchrl.trainers.EnvChangeHook`), ``method``, ``preset``,
+    ``run_dir``.
+    """
+
+    def __init__(self, config: TrainConfig) -> None:
+        validate(config)
+        self.config = cfg = config
+        self.method: Method = get_method(cfg.method)
+        preset = get_preset(cfg.preset)
+        self.preset: Preset = preset if cfg.episodes is None else preset.with_episodes(cfg.episodes)
+        self.schedule = self.preset.schedule
+        torch.manual_seed(cfg.seed)
+        self.env = self._make_env(num_envs=cfg.num_envs, seed=cfg.seed)  # may refuse env_options
+        self.run_dir = self._prepare_run_dir()  # nothing is written before this point
+        aw_options = None
+        if self.method.adaptive_weighting:
+            aw_options = {
+                "mode": cfg.aw_mode,
+                "m": cfg.aw_m,
+                "max_duration": cfg.aw_max_episodes,
+                "seed": cfg.seed,
+            }
+        self.agent = MADDPG(
+            self.env,
+            num_cells=cfg.num_cells,
+            share_params=cfg.share_params,
+            lr_actor=cfg.lr_actor,
+            lr_critic=cfg.lr_critic,
+            gamma=cfg.gamma,
+            tau=cfg.tau,
+            max_grad_norm=cfg.max_grad_norm,
+            adaptive_weighting=aw_options,
+            prioritized=self.method.sampler == "per",
+            device=cfg.device,
+        )
+        self.layout = self.agent.layout
+        self.buffer = self._make_buffer()
+        self.frames_per_batch = cfg.num_envs * cfg.max_steps
+        total_frames = self.schedule.num_episodes * cfg.max_steps
+        self.explore, self.noise = self.agent.exploration_policy(
+            self.env,
+            kind=cfg.noise,
+            sigma_init=cfg.noise_sigma_init,
+            sigma_end=cfg.noise_sigma_end,
+            annealing_frames=int(cfg.noise_anneal_fraction * total_frames),
+        )
+        env = self.env
+        if cfg.noise == "ou":
+            from torchrl.envs import InitTracker, TransformedEnv
+
+            env = TransformedEnv(self.env, InitTracker())
+        self.collector = Collector(
+            env,
+            self.explore,
+            frames_per_batch=self.frames_per_batch,
+            total_frames=-1,
+            auto_register_policy_transforms=False,  # OU's InitTracker is added above
+        )
+        self.logger = make_logger(
+            cfg.logger,
+            self.run_dir,
+            f"{cfg.preset}-{cfg.method}-seed{cfg.seed}",
+            project=cfg.wandb_project,
+            group=cfg.wandb_group or cfg.preset,
+            job_type=cfg.method,
+            config=cfg.to_dict(),
+        )
+        self.hook = EnvChangeHook(
+            self.schedule,
+            self.env,
+            on_change=self._on_change,
+            collector=self.collector,
+            logger=self.logger,
+        )
+        self.metrics = MetricsCSV(self.run_dir / "metrics.csv", METRIC_COLUMNS)
+        self._eval_env = None
+        # counters
+        self.episodes = 0
+        self.env_steps = 0
+        self.updates = 0
+        self._credit = 0.0
+        self._returns: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        self._phase_wall: dict[int, float] = defaultdict(float)
+        self._next_eval = cfg.eval_every if cfg.eval_every else None
+        self._noise_frames = 0
+
+    # --------------------------------------------------------------------- set-up
+    def _make_env(self, *, num_envs: int, seed: int):
+        cfg = self.config
+        try:
+            return self.preset.make_env(
+                cfg.backend,
+                num_envs=num_envs,
+                seed=seed,
+                device=cfg.device,
+                max_steps=cfg.max_steps,
+                **cfg.env_options,
+            )
+        except ValueError as err:  # an env option make_tag_env refuses
+            raise ConfigError(f"env_options: {err}") from None
+
+    def _prepare_run_dir(self) -> Path:
+        cfg = self.config
+        run_dir = (
+            Path(cfg.run_dir)
+            if cfg.run_dir
+            else Path("runs") / cfg.preset / cfg.method / f"seed{cfg.seed}"
+        )
+        if (run_dir / "metrics.csv").exists():
+            raise ConfigError(
+                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv); choose another"
+            )
+        run_dir.mkdir(parents=True, exist_ok=True)
+        resolved = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes).to_dict()
+        resolved["resolved_schedule"] = self.schedule.to_dict()
+        (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, sort_keys=True))
+        return run_dir
+
+    def _make_buffer(self):
+        cfg = self.config
+        storage = LazyTensorStorage(cfg.buffer_size, device=cfg.device)
+        generator = torch.Generator().manual_seed(cfg.seed)
+        # no batch_size here: the runner always asks for its size (chunks of minibatches)
+        common = {"storage": storage, "generator": generator}
+        common["transform"] = PackTransitions()  # one gather per minibatch
+        if self.method.sampler == "screened":
+            # min_window defaults to the *update* batch, not to the chunked request's size
+            return ScreenedReplayBuffer(min_window=cfg.es_min_window or cfg.batch_size, **common)
+        if self.method.sampler == "per":
+            return TensorDictPrioritizedReplayBuffer(
+                alpha=cfg.per_alpha, beta=cfg.per_beta, priority_key="td_error", **common
+            )
+        return TensorDictReplayBuffer(sampler=RandomSampler(), **common)
+
+    # ------------------------------------------------------------- change actions
+    def _on_change(self, phase: int, episodes: int) -> None:
+        """Run the method's change actions, in its declared order."""
+        for action in self.method.on_change:
+            getattr(self, f"_action_{action}")()
+
+    def _action_mark_change(self) -> None:
+        self.buffer.mark_change()
+
+    def _action_aw_on_change(self) -> None:
+        self.agent.aw.on_change()
+
+    def _action_reset_buffer(self) -> None:
+        self.buffer.empty()
+
+    def _action_reset_networks(self) -> None:
+        self.agent.reset_networks()
+
+    def _action_reset_optimizers(self) -> None:
+        self.agent.make_optimizers()
+
+    def _action_reset_noise(self) -> None:
+        self._noise_frames = 0
+        self._anneal_noise(0)
+
+    def _anneal_noise(self, frames: int) -> None:
+        """Linear annealing of the noise scale over ``noise_anneal_fraction`` of the run.
+
+        (TorchRL's ``module.step(frames)`` loops once per frame; this sets the value directly.)
+        """
+        cfg = self.config
+        self._noise_frames += frames
+        horizon = max(
+            1, int(cfg.noise_anneal_fraction * self.schedule.num_episodes * cfg.max_steps)
+        )
+        frac = min(1.0, self._noise_frames / horizon)
+        value = cfg.noise_sigma_init + frac * (cfg.noise_sigma_end - cfg.noise_sigma_init)
+        for module in self.noise:
+            scale = module.sigma if hasattr(module, "sigma") else module.eps  # Gaussian / OU
+            scale.data.fill_(value)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> RunResult:
+        cfg = self.config
+        total = self.schedule.num_episodes
+        progress = _progress(total, enabled=cfg.progress)
+        start = last = time.perf_counter()
+        try:
+            for batch in self.collector:
+                collect_s = time.perf_counter() - last  # policy + env steps for this batch
+                phase = self.hook.phase  # the phase this batch was played in
+                finished = self._record_episodes(batch)
+                self.env_steps += batch.numel()
+
+                self.buffer.extend(self.layout.joint_transitions(batch).reshape(-1))
+                if self.agent.aw is not None:
+                    self.agent.aw.benchmark.update(batch)
+                self._anneal_noise(batch.numel())
+                losses, skipped, n_updates = self._train_step(batch.numel())
+
+                self.hook.step(self.episodes)
+                row = self._row(phase, finished, losses, n_updates, skipped, start)
+                row["env_steps_per_s"] = batch.numel() / max(collect_s, 1e-9)
+                self._maybe_evaluate(row)
+                self.metrics.write(row)
+                if self.logger is not None:
+                    self.logger.log_metrics(
+                        {f"train/{k}": v for k, v in row.items() if _finite(v)}, step=self.episodes
+                    )
+                self._phase_wall[phase] += time.perf_counter() - last
+                last = time.perf_counter()
+                progress.update(finished["count"])
+                progress.set_postfix(
+                    phase=self.hook.phase,
+                    hunters=f"{row['hunters_return']:.1f}",
+                    prey=f"{row['prey_return']:.1f}",
+                )
+                if self.episodes >= total:
+                    break
+        finally:
+            progress.close()
+            self.collector.shutdown()
+            self.metrics.close()
+        summary = self._summary(time.perf_counter() - start)
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if self.logger is not None:
+            self.logger.finish()
+        return RunResult(self.run_dir, summary)
+
+    def _record_episodes(self, batch: TensorDictBase) -> dict[str, Any]:
+        """Team returns (sum over the episode, mean over the team) of the finished episodes."""
+        done = batch.get(("next", "done")).squeeze(-1)
+        count = int(done.sum())
+        out: dict[str, Any] = {"count": count}
+        if count:
+            phases = batch.get(("next", "phase"))[done].reshape(-1).tolist()
+            for group, team in TEAMS.items():
+                ret = batch.get(("next", group, "episode_reward"))[done]
+                ret = ret.reshape(count, -1).mean(-1).tolist()
+                out[team] = sum(ret) / count
+                for p, r in zip(phases, ret, strict=True):
+                    self._returns[p][team].append(r)
+        self.episodes += count
+        return out
+
+    def _train_step(self, frames: int) -> tuple[dict[str, float], int, int]:
+        """The updates due after ``frames`` new env steps; returns mean losses, skipped, done."""
+        cfg = self.config
+        self._credit += frames * cfg.updates_per_round / cfg.update_every
+        due = int(self._credit)
+        self._credit -= due
+        sums: dict[str, torch.Tensor] = {}
+        done = 0
+        ready = len(self.buffer) >= max(cfg.learning_starts, cfg.batch_size)
+        chunk = 1 if self.method.sampler == "per" else SAMPLE_CHUNK  # PER: fresh priorities
+        for sample in minibatches(self.buffer, due if ready else 0, cfg.batch_size, chunk):
+            out = self.agent.update(sample)
+            if self.method.sampler == "per":
+                self.buffer.update_priority(
+                    sample.get("index"), sample.get("td_error").detach().amax(-1)
+                )
+            for key in LOG_KEYS:
+                if key in out.keys():
+                    value = out.get(key).detach().float()
+                    sums[key] = sums[key] + value if key in sums else value
+            done += 1
+        self.updates += done
+        means = {k: (v / done).item() for k, v in sums.items()} if done else {}
+        return means, due - done, done
+
+    def _row(self, phase, finished, losses, n_updates, skipped, start) -> dict[str, Any]:
+        nan = float("nan")
+        aw = self.agent.aw
+        row: dict[str, Any] = {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "phase": phase,
+            "episodes_in_row": finished["count"],
+            "hunters_return": finished.get("hunters", nan),
+            "prey_return": finished.get("prey", nan),
+            "updates": self.updates,
+            "updates_skipped": skipped,
+            "loss_actor": losses.get("loss_actor", nan),
+            "loss_value": losses.get("loss_value", nan),
+            "aw_active": int(aw.active) if aw is not None else "",
+            "aw_weight_mean": losses.get("weight_mean", nan) if aw is not None else nan,
+            "aw_weight_abs_mean": losses.get("weight_abs_mean", nan) if aw is not None else nan,
+            "aw_redrawn_frac": losses.get("weight_redrawn_frac", nan) if aw is not None else nan,
+            "buffer_len": len(self.buffer),
+            "wall_s": time.perf_counter() - start,
+        }
+        if aw is not None:
+            for group, team in TEAMS.items():
+                value = aw.benchmark.benchmarks[group].value
+                row[f"aw_benchmark_{team}"] = nan if value is None else value
+        if isinstance(self.buffer, ScreenedReplayBuffer):
+            row["es_screening"] = int(self.buffer.screening)
+            row["es_window"] = self.buffer.window_size
+        module = self.noise[0]
+        row["noise_sigma"] = float(module.sigma if hasattr(module, "sigma") else module.eps)
+        return row
+
+    # ---------------------------------------------------------------- evaluation
+    def _maybe_evaluate(self, row: dict[str, Any]) -> None:
+        if self._next_eval is None or self.episodes < self._next_eval:
+            return
+        while self._next_eval <= self.episodes:
+            self._next_eval += self.config.eval_every
+        for label, trained in PAIRINGS:
+            for team, value in self.evaluate(trained).items():
+                row[f"eval_{label}_{team}"] = value
+
+    def evaluate(self, trained: tuple[str, ...]) -> dict[str, float]:
+        """Deterministic evaluation in the current phase (see :func:`evaluate`)."""
+        if self._eval_env is None:
+            cfg = self.config
+            self._eval_env = self._make_env(num_envs=cfg.eval_episodes, seed=cfg.seed + 10_000)
+        return evaluate(self._eval_env, self.agent, phase=self.hook.phase, trained=trained)
+
+    # ------------------------------------------------------------------- summary
+    def _summary(self, wall: float) -> dict[str, Any]:
+        phases = []
+        for p in range(len(self.preset.phases)):
+            returns = self._returns.get(p, {})
+            n = len(returns.get("hunters", []))
+            tail = max(1, math.ceil(0.1 * n)) if n else 0
+            entry: dict[str, Any] = {"phase": p, "name": self.preset.phases[p].name, "episodes": n}
+            for team in ("hunters", "prey"):
+                values = returns.get(team, [])[-tail:] if n else []
+                entry[f"{team}_return_last10pct"] = sum(values) / len(values) if values else None
+            entry["wall_s"] = round(self._phase_wall.get(p, 0.0), 3)
+            phases.append(entry)
+        final_eval = {label: self.evaluate(trained) for label, trained in PAIRINGS}
+        return {
+            "preset": self.config.preset,
+            "method": self.config.method,
+            "backend": self.config.backend,
+            "seed": self.config.seed,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_s": round(wall, 3),
+            "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
+            "scheduled_changes": list(self.schedule.change_episodes),
+            "phases": phases,
+            "final_eval": final_eval,
+        }
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class _NoProgress:
+    def update(self, n: int) -> None:
+        pass
+
+    def set_postfix(self, **kwargs: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, *, enabled: bool):
+    if not enabled:
+        return _NoProgress()
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return _NoProgress()
+    return tqdm(total=total, unit="ep", file=sys.stderr, dynamic_ncols=True, mininterval=1.0)

@@ -1,0 +1,404 @@
+"""MADDPG's networks for every agent of every team at once, as TorchRL modules.
+
+MADDPG gives each agent its own deterministic actor and a centralised critic that reads the
+observations and actions of *all* agents. Evaluating 6 small MLPs one after the other is
+dominated by Python and dispatch overhead; here every layer of all agents is one batched
+matrix product (``torch.baddbmm`` over the agent dimension), and both teams live in one
+*joint* layout so that one TorchRL ``DDPGLoss`` updates everybody in a single step.
+
+The joint layout (:class:`JointLayout`) puts the agents of all groups side by side:
+``("joint", "observation")`` is ``[B, N, D]`` with each observation zero-padded to the largest
+``D``, ``("joint", "action")`` is ``[B, N, A]``, and rewards/done flags are ``[B, N, 1]``.
+
+The critic follows MADDPG's actor update exactly: when a batch carries the actions that were
+actually taken (``("joint", "behaviour_action")``), critic ``i`` sees agent ``i``'s action
+from the key ``("joint", "action")`` (the current policy's, inside ``DDPGLoss.loss_actor``)
+and every other agent's from the replay buffer. Without it (the target computation on
+``"next"``) all actions come from ``("joint", "action")``: every team's target actor.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+__all__ = ["JOINT", "JointActor", "JointCritic", "JointLayout", "JointPolicy", "StackedMLP"]
+
+#: The sub-tensordict that holds the joint layout.
+JOINT = "joint"
+
+
+class StackedMLP(nn.Module):
+    """``n`` independent MLPs evaluated together: one ``baddbmm`` per layer.
+
+    Args:
+        n: number of MLPs (agents).
+        in_features, out_features: sizes of each MLP.
+
+    Keyword Args:
+        num_cells: hidden sizes (default ``(64, 64)``, MADDPG's).
+        activation: hidden activation class (default ``nn.ReLU``).
+        slots: which parameter set each of the ``n`` MLPs uses (``None``: its own). E.g.
+            ``[0, 0, 0, 1, 1, 1]`` shares one set per team.
+
+    Input ``[n, B, in_features]``, output ``[n, B, out_features]``.
+
+    Examples:
+        >>> net = StackedMLP(6, 10, 2)
+        >>> net(torch.zeros(6, 32, 10)).shape
+        torch.Size([6, 32, 2])
+        >>> shared = StackedMLP(6, 10, 2, slots=[0, 0, 0, 1, 1, 1])
+        >>> shared.weights[0].shape
+        torch.Size([2, 10, 64])
+    """
+
+    def __init__(
+        self,
+        n: int,
+        in_features: int,
+        out_features: int,
+        *,
+        num_cells: Sequence[int] = (64, 64),
+        activation: type[nn.Module] = nn.ReLU,
+        slots: Sequence[int] | None = None,
+    ) -> None:
+        super().__init__()
+        if slots is None:
+            slots = list(range(n))
+        if len(slots) != n:
+            raise ValueError(f"slots must have one entry per MLP ({n}), got {len(slots)}")
+        n_sets = max(slots) + 1
+        self.n = n
+        self.register_buffer(
+            "slots", torch.as_tensor(list(slots), dtype=torch.long), persistent=False
+        )
+        self._shared = n_sets != n or list(slots) != list(range(n))
+        sizes = [in_features, *num_cells, out_features]
+        self.weights = nn.ParameterList(
+            nn.Parameter(torch.empty(n_sets, i, o)) for i, o in itertools.pairwise(sizes)
+        )
+        self.biases = nn.ParameterList(nn.Parameter(torch.empty(n_sets, 1, o)) for o in sizes[1:])
+        self.activation = activation()
+        self._relu = activation is nn.ReLU
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """``nn.Linear``'s default initialisation, for every MLP."""
+        with torch.no_grad():
+            for w, b in zip(self.weights, self.biases, strict=True):
+                bound = 1.0 / math.sqrt(w.shape[1])
+                w.uniform_(-bound, bound)
+                b.uniform_(-bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if self._shared:
+                w, b = w[self.slots], b[self.slots]
+            x = torch.baddbmm(b, x, w)
+            if k < last:
+                # in place for ReLU: baddbmm's backward does not need its output
+                x = torch.relu_(x) if self._relu else self.activation(x)
+        return x
+
+
+class JointLayout:
+    """How the groups of a multi-agent env map onto the joint ``[B, N, ...]`` layout.
+
+    Args:
+        groups: ``{group: (n_agents, obs_dim, action_dim)}`` in a fixed order.
+        action_low, action_high: the action bounds (scalars, the same for every group).
+
+    Examples:
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> layout.n_agents, layout.obs_dim, layout.critic_in_features
+        (6, 24, 150)
+    """
+
+    def __init__(
+        self,
+        groups: dict[str, tuple[int, int, int]],
+        action_low: float,
+        action_high: float,
+    ) -> None:
+        self.groups = dict(groups)
+        self.sizes = {g: n for g, (n, _, _) in self.groups.items()}
+        self.n_agents = sum(self.sizes.values())
+        self.obs_dim = max(d for _, d, _ in self.groups.values())
+        act_dims = {a for _, _, a in self.groups.values()}
+        if len(act_dims) != 1:
+            raise ValueError(f"every group must have the same action size, got {sorted(act_dims)}")
+        self.action_dim = act_dims.pop()
+        self.action_low = float(action_low)
+        self.action_high = float(action_high)
+        mask = torch.zeros(self.n_agents, self.obs_dim, dtype=torch.bool)
+        slots, start = [], 0
+        for k, (n, d, _) in enumerate(self.groups.values()):
+            mask[start : start + n, :d] = True
+            slots += [k] * n
+            start += n
+        self.obs_mask = mask
+        self.team_slots = slots  # group index of each agent
+        self.critic_in_features = int(mask.sum()) + self.n_agents * self.action_dim
+
+    @classmethod
+    def from_env(cls, env) -> JointLayout:
+        """Read the groups, sizes and bounds from a TorchRL multi-agent env's specs."""
+        groups = {}
+        low = high = None
+        for g in env.full_action_spec.keys():
+            n, a = env.full_action_spec[g, "action"].shape[-2:]
+            d = env.full_observation_spec[g, "observation"].shape[-1]
+            groups[g] = (n, d, a)
+            space = env.full_action_spec[g, "action"].space
+            low, high = float(space.low.min()), float(space.high.max())
+        return cls(groups, low, high)
+
+    def joint_observation(self, td: TensorDictBase) -> torch.Tensor:
+        """``[..., N, D]`` from the groups' ``(group, "observation")``, zero-padded."""
+        parts = []
+        for g, (_, d, _) in self.groups.items():
+            obs = td.get((g, "observation"))
+            if d < self.obs_dim:
+                obs = nn.functional.pad(obs, (0, self.obs_dim - d))
+            parts.append(obs)
+        return torch.cat(parts, dim=-2)
+
+    def split(self, joint: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Split a ``[..., N, X]`` tensor back into the groups."""
+        return dict(zip(self.groups, joint.split(list(self.sizes.values()), dim=-2), strict=True))
+
+    def joint_transitions(self, batch: TensorDictBase) -> TensorDict:
+        """The compact joint transitions a replay buffer needs, from a collector batch.
+
+        Keys: ``("joint", "observation"|"action")`` and ``("next", "joint",
+        "observation"|"reward"|"done"|"terminated")``, plus ``"phase"`` when present.
+        """
+        groups = list(self.groups)
+        nxt = batch.get("next")
+        joint = {
+            "observation": self.joint_observation(batch),
+            "action": torch.cat([batch.get((g, "action")) for g in groups], dim=-2),
+        }
+        joint_next = {
+            "observation": self.joint_observation(nxt),
+            "reward": torch.cat([nxt.get((g, "reward")) for g in groups], dim=-2),
+            "done": torch.cat([nxt.get((g, "done")) for g in groups], dim=-2),
+            "terminated": torch.cat([nxt.get((g, "terminated")) for g in groups], dim=-2),
+        }
+        out = TensorDict(
+            {JOINT: joint, "next": {JOINT: joint_next}},
+            batch_size=batch.batch_size,
+            device=batch.device,
+        )
+        if "phase" in batch.keys():
+            out.set("phase", batch.get("phase"))
+        return out
+
+
+class JointActor(nn.Module):
+    """Every agent's deterministic actor: ``[..., N, D]`` observations to ``[..., N, A]`` actions.
+
+    A :class:`StackedMLP` with ``tanh`` outputs mapped onto ``[low, high]``.
+
+    Examples:
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> actor = JointActor(layout)
+        >>> actor(torch.zeros(8, 6, 24)).shape
+        torch.Size([8, 6, 2])
+    """
+
+    def __init__(
+        self,
+        layout: JointLayout,
+        *,
+        num_cells: Sequence[int] = (64, 64),
+        share_params: bool = False,
+    ) -> None:
+        super().__init__()
+        self.layout = layout
+        self.mlp = StackedMLP(
+            layout.n_agents,
+            layout.obs_dim,
+            layout.action_dim,
+            num_cells=num_cells,
+            slots=layout.team_slots if share_params else None,
+        )
+        self.register_buffer("low", torch.tensor(layout.action_low), persistent=False)
+        self.register_buffer(
+            "scale", torch.tensor(layout.action_high - layout.action_low), persistent=False
+        )
+
+    def reset_parameters(self) -> None:
+        """Re-initialise every actor (``nn.Linear``'s default initialisation)."""
+        self.mlp.reset_parameters()
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-2]
+        x = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1).contiguous()  # [N, B, D]
+        pre = self.mlp(x)
+        #: the pre-``tanh`` outputs of the last call (MADDPG's actor regulariser reads them)
+        self.last_preactivation = pre
+        y = torch.tanh(pre).transpose(0, 1)  # [B, N, A]
+        y = self.low + self.scale * (y + 1) * 0.5
+        return y.reshape(*lead, *y.shape[-2:])
+
+
+class JointCritic(TensorDictModuleBase):
+    """Every agent's centralised critic ``Q_i(o_1..o_N, a_1..a_N)``, evaluated together.
+
+    Reads ``("joint", "observation")``, ``("joint", "action")`` and, when present,
+    ``("joint", "behaviour_action")`` (see the module docstring); writes
+    ``("joint", "state_action_value")`` ``[B, N, 1]``. Each critic is an MLP over all
+    ``layout.critic_in_features`` real inputs (the padding is dropped).
+
+    The first layer is computed without materialising each critic's input: its observation
+    part is one matrix product shared by all critics, its action part one more, plus a small
+    per-critic correction for the agent's own action when it differs from the stored one.
+
+    Examples:
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> critic = JointCritic(layout)
+        >>> td = TensorDict({"joint": {"observation": torch.zeros(4, 6, 24),
+        ...                            "action": torch.zeros(4, 6, 2)}}, [4])
+        >>> critic(td)["joint", "state_action_value"].shape
+        torch.Size([4, 6, 1])
+    """
+
+    in_keys = [(JOINT, "observation"), (JOINT, "action"), (JOINT, "behaviour_action")]  # noqa: RUF012
+    out_keys = [(JOINT, "state_action_value")]  # noqa: RUF012
+
+    def __init__(
+        self,
+        layout: JointLayout,
+        *,
+        num_cells: Sequence[int] = (64, 64),
+        share_params: bool = False,
+    ) -> None:
+        super().__init__()
+        if len(num_cells) < 1:
+            raise ValueError("num_cells must hold at least one hidden size")
+        self.layout = layout
+        n, a = layout.n_agents, layout.action_dim
+        slots = layout.team_slots if share_params else list(range(n))
+        self.first = StackedMLP(
+            n, layout.critic_in_features, num_cells[0], num_cells=(), slots=slots
+        )
+        self.rest = StackedMLP(n, num_cells[0], 1, num_cells=tuple(num_cells[1:]), slots=slots)
+        self.n_obs = int(layout.obs_mask.sum())
+        # flat positions of the real (unpadded) observation entries in [N * D]
+        self.register_buffer(
+            "obs_index", layout.obs_mask.reshape(-1).nonzero().squeeze(-1), persistent=False
+        )
+        # rows of critic i's first layer that read agent i's own action
+        own = torch.arange(n).unsqueeze(-1) * a + torch.arange(a) + self.n_obs
+        self.register_buffer("own_rows", own, persistent=False)
+        self.register_buffer("agents", torch.arange(n).unsqueeze(-1), persistent=False)
+        self._cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def reset_parameters(self) -> None:
+        """Re-initialise every critic (``nn.Linear``'s default initialisation)."""
+        self.first.reset_parameters()
+        self.rest.reset_parameters()
+        self._cache.clear()
+
+    def _observation_part(
+        self, flat_obs: torch.Tensor, w: torch.Tensor, b: torch.Tensor
+    ) -> torch.Tensor:
+        """``b + obs_real @ W_obs`` for every critic, ``[N, B, width]``, reused when possible.
+
+        ``DDPGLoss`` evaluates the online critic on the sampled observations twice per update
+        (in ``loss_value`` and, with detached weights, in ``loss_actor``): the same storage
+        and the same parameter versions. The second call reuses the first's product
+        (detached: ``loss_actor`` never trains the critic), which saves the update's largest
+        matrix product. The key is the observations' storage and version counter and the
+        first-layer parameters' storage and version counters (an optimiser step bumps them);
+        an entry holds a reference to its observations, so their memory cannot be reused by
+        another batch while it lives.
+        """
+        w_param, b_param = self.first.weights[0], self.first.biases[0]
+        key = (
+            flat_obs.data_ptr(),
+            flat_obs._version,  # in-place edits of the observations invalidate the entry
+            flat_obs.shape,
+            flat_obs.stride(),
+            w_param.data_ptr(),
+            w_param._version,
+            b_param.data_ptr(),
+            b_param._version,
+        )
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit[1]
+        rows = flat_obs.index_select(1, self.obs_index)
+        out = torch.baddbmm(b, rows.unsqueeze(0).expand(w.shape[0], -1, -1), w[:, : self.n_obs])
+        if len(self._cache) >= 2:  # the online and the target critic calls of one update
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = (flat_obs, out.detach())
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get((JOINT, "observation"))
+        act = tensordict.get((JOINT, "action"))
+        behaviour = tensordict.get((JOINT, "behaviour_action"), None)
+        lead = obs.shape[:-2]
+        n = self.layout.n_agents
+        w, b = self.first.weights[0], self.first.biases[0]
+        if self.first._shared:
+            w, b = w[self.first.slots], b[self.first.slots]
+        flat_obs = obs.reshape(-1, obs.shape[-2] * obs.shape[-1])
+        act = act.reshape(-1, n * act.shape[-1])
+        stored = act if behaviour is None else behaviour.reshape(act.shape)
+        # first layer, [N, B, width]: observations, then the stored actions, of all agents
+        h = self._observation_part(flat_obs, w, b)
+        h = torch.baddbmm(h, stored.unsqueeze(0).expand(n, -1, -1), w[:, self.n_obs :])
+        if behaviour is not None and stored.data_ptr() != act.data_ptr():
+            # critic i: agent i's own action from `action`, the others' as stored
+            own_delta = (act - stored).view(-1, n, self.layout.action_dim).transpose(0, 1)
+            h = h.baddbmm(own_delta, w[self.agents, self.own_rows])
+        q = self.rest(torch.relu_(h)).transpose(0, 1)  # [B, N, 1]
+        tensordict.set((JOINT, "state_action_value"), q.reshape(*lead, n, 1))
+        return tensordict
+
+
+class JointPolicy(TensorDictModuleBase):
+    """The collector's policy: group observations in, group actions out, one joint actor.
+
+    Reads ``(group, "observation")`` for every group, runs :class:`JointActor` once and
+    writes ``(group, "action")``. Stack TorchRL exploration modules (e.g.
+    ``AdditiveGaussianModule(action_key=(group, "action"))``) after it.
+
+    Args:
+        actor: the joint actor (shared with the loss: its weights are the trained ones).
+        random_groups: groups that act uniformly at random instead (for evaluation pairings).
+    """
+
+    def __init__(self, actor: JointActor, *, random_groups: Sequence[str] = ()) -> None:
+        super().__init__()
+        self.actor = actor
+        layout = actor.layout
+        self.layout = layout
+        unknown = set(random_groups) - set(layout.groups)
+        if unknown:
+            raise ValueError(
+                f"random_groups {sorted(unknown)} are not groups of {list(layout.groups)}"
+            )
+        self.random_groups = tuple(random_groups)
+        self.in_keys = [(g, "observation") for g in layout.groups]
+        self.out_keys = [(g, "action") for g in layout.groups]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = self.layout.split(self.actor(self.layout.joint_observation(tensordict)))
+        for g, a in actions.items():
+            if g in self.random_groups:
+                a = self.layout.action_low + (
+                    self.layout.action_high - self.layout.action_low
+                ) * torch.rand_like(a)
+            tensordict.set((g, "action"), a)
+        return tensordict

@@ -1,0 +1,164 @@
+"""The environment-change hook: fires the scheduled changes of a dynamic environment.
+
+:class:`EnvChangeHook` counts completed episodes and, when the count reaches a change of the
+:class:`~ace_torchrl.envs.ChangeSchedule`, switches the environment's phase, tells whoever
+listens (the replay buffer's ``mark_change``, the AW loss's ``on_change``, the resets of
+MA-S, a logger...) and records the event. Trigger logic in the style of Stable-Baselines3's
+``EveryNTimesteps``; state and registration as TorchRL's ``TrainerHookBase``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from tensordict import TensorDictBase
+from torchrl.trainers import TrainerHookBase
+
+from ace_torchrl.envs.phases import ChangeSchedule
+
+__all__ = ["EnvChangeHook"]
+
+ChangeCallback = Callable[[int, int], None]  # (new phase index, episodes so far)
+
+
+class EnvChangeHook(TrainerHookBase):
+    """Switch a dynamic environment's phase on the episode count, exactly once per change.
+
+    The change fires at the first check at or after its scheduled episode (with a collector
+    yielding whole episodes of ``num_envs`` worlds, exactly at it when ``num_envs`` divides
+    the schedule). Firing calls ``env.set_phase(k)``; when a ``collector`` is given it is also
+    reset, so that the very next batch is played in the new phase (TorchRL's collectors
+    reset finished worlds before yielding, i.e. before the hook could have switched).
+
+    Args:
+        schedule: the change schedule.
+        env: anything with ``set_phase(int)`` (``make_tag_env``'s envs; a ``TransformedEnv``
+            forwards it).
+
+    Keyword Args:
+        on_change: callables ``f(phase, episodes)`` run after the switch, in order.
+        collector: a TorchRL collector to reset after the switch.
+        logger: a TorchRL logger; each change is logged as ``env/phase`` at the episode.
+        done_key: where :meth:`count` finds finished episodes in a batch.
+
+    Use it in a hand-written loop (``hook.count(batch)`` then ``hook.step()``, or
+    ``hook.step(episodes)``) or register it on TorchRL's ``Trainer``: :meth:`register`
+    counts in ``"batch_process"`` and checks in ``"post_steps"``, after the batch's updates.
+
+    Examples:
+        >>> from ace_torchrl.envs import ChangeSchedule
+        >>> seen = []
+        >>> hook = EnvChangeHook(ChangeSchedule(100, (40, 80)), _PhaseLog(seen),
+        ...                      on_change=[lambda p, e: seen.append(("cb", p, e))])
+        >>> for episodes in (20, 40, 60, 100):
+        ...     _ = hook.step(episodes)
+        >>> seen
+        [('set_phase', 1), ('cb', 1, 40), ('set_phase', 2), ('cb', 2, 100)]
+        >>> hook.fired
+        [(1, 40), (2, 100)]
+    """
+
+    def __init__(
+        self,
+        schedule: ChangeSchedule,
+        env: Any,
+        *,
+        on_change: Sequence[ChangeCallback] | ChangeCallback = (),
+        collector: Any = None,
+        logger: Any = None,
+        done_key: Any = ("next", "done"),
+    ) -> None:
+        if not isinstance(schedule, ChangeSchedule):
+            raise TypeError(f"schedule must be a ChangeSchedule, got {type(schedule).__name__}")
+        if not hasattr(env, "set_phase"):
+            raise TypeError(f"env must have set_phase(int); {type(env).__name__} has not")
+        phases = getattr(env, "phases", None)
+        if phases is not None and len(phases) < schedule.num_phases:
+            raise ValueError(
+                f"the schedule walks through {schedule.num_phases} phases but env has {len(phases)}"
+            )
+        self.schedule = schedule
+        self.env = env
+        self.callbacks: list[ChangeCallback] = (
+            [on_change] if callable(on_change) else list(on_change)
+        )
+        self.collector = collector
+        self.logger = logger
+        self.done_key = done_key
+        self.episodes = 0
+        self.fired: list[tuple[int, int]] = []  # (phase, episode at which it fired)
+
+    @property
+    def phase(self) -> int:
+        """The phase the schedule has reached (changes fired so far)."""
+        return len(self.fired)
+
+    @property
+    def next_change(self) -> int | None:
+        """The episode of the next change, ``None`` after the last."""
+        changes = self.schedule.change_episodes
+        return changes[self.phase] if self.phase < len(changes) else None
+
+    def count(self, batch: TensorDictBase) -> TensorDictBase:
+        """Add the episodes that finished in ``batch`` to the count; returns ``batch``."""
+        self.episodes += int(batch.get(self.done_key).sum())
+        return batch
+
+    def step(self, episodes: int | None = None) -> list[int]:
+        """Fire every change due at ``episodes`` (default: the count); returns the new phases."""
+        if episodes is not None:
+            self.episodes = int(episodes)
+        new: list[int] = []
+        while (nxt := self.next_change) is not None and self.episodes >= nxt:
+            phase = self.phase + 1
+            self.fired.append((phase, self.episodes))
+            self.env.set_phase(phase)
+            new.append(phase)
+        if new:
+            if self.collector is not None:
+                self.collector.reset()
+            for phase in new:
+                for cb in self.callbacks:
+                    cb(phase, self.episodes)
+                if self.logger is not None:
+                    self.logger.log_scalar("env/phase", phase, step=self.episodes)
+        return new
+
+    # --------------------------------------------------------------------- trainer API
+    def register(self, trainer, name: str = "env_change") -> None:
+        """Count in ``"batch_process"``, fire in ``"post_steps"``; checkpointed with the trainer."""
+        if self.collector is None:
+            self.collector = getattr(trainer, "collector", None)
+        trainer.register_op("batch_process", self.count)
+        trainer.register_op("post_steps", self.step)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "fired": list(self.fired),
+            "schedule": self.schedule.to_dict(),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        schedule = ChangeSchedule.from_dict(state_dict["schedule"])
+        if schedule != self.schedule:
+            raise ValueError(
+                f"the saved hook ran schedule {schedule.to_dict()}, this one is "
+                f"{self.schedule.to_dict()}"
+            )
+        self.episodes = int(state_dict["episodes"])
+        self.fired = [(int(p), int(e)) for p, e in state_dict["fired"]]
+        if self.fired:  # the env must play the phase the run had reached
+            self.env.set_phase(self.fired[-1][0])
+
+
+class _PhaseLog:
+    """A stand-in env for the docstring example: records ``set_phase`` calls."""
+
+    def __init__(self, log: list) -> None:
+        self.log = log
+
+    def set_phase(self, index: int) -> None:
+        self.log.append(("set_phase", index))

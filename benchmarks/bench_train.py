@@ -1,0 +1,220 @@
+"""Training throughput: our runner against a TorchRL-reference MADDPG loop.
+
+Both train both teams of VMAS dynamic simple_tag (3 hunters, 3 prey) with identical networks
+(2x64), batch (1024), update schedule (one update per 100 env steps from 25,600 transitions
+on) and number of worlds, for the same number of env steps. The reference is
+``benchmarks/torchrl_reference.py`` (TorchRL's competitive multi-agent DDPG tutorial, with
+critics over all agents as ours). Reported:
+
+* ``ours_env_steps_per_s`` / ``reference_env_steps_per_s`` and ``speedup``: whole loops
+  (collection, buffer, updates), each in a fresh process;
+* ``ours_update_ms`` / ``reference_update_ms`` and ``update_speedup``: one update of every
+  agent (sample, losses, backward, optimisers, soft update), medians over rounds that
+  alternate between the two in one process (machine noise hits both alike);
+* ``flop_floor_update_ms``: the update's matrix-product FLOPs at the float32 matrix-product
+  rate measured in this run on the update's own shapes (``matmul_gflops``);
+* ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
+  step, one update per 100 steps, the loop's other overhead per step);
+* ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer.
+
+    python benchmarks/bench_train.py --json      # last line: one JSON object
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+PAPER_STEPS = 750_000
+
+
+def matmul_gflops(batch: int, hidden: int = 64, in_critic: int = 150, n: int = 6) -> float:
+    """Float32 rate of the update's own batched matrix products (best of several repeats)."""
+    shapes = [(n, batch, in_critic, hidden), (n, batch, hidden, hidden), (n, batch, 24, hidden)]
+    flops = sum(2 * b * m * k * o for b, m, k, o in shapes)
+    tensors = [(torch.randn(b, m, k), torch.randn(b, k, o)) for b, m, k, o in shapes]
+    best = float("inf")
+    for _ in range(7):
+        start = time.perf_counter()
+        for _ in range(20):
+            for x, w in tensors:
+                torch.bmm(x, w)
+        best = min(best, (time.perf_counter() - start) / 20)
+    return flops / best / 1e9
+
+
+def update_flops(
+    batch: int, obs: int = 24, act: int = 2, hidden: int = 64, n: int = 6, critic_in: int = 150
+) -> float:
+    """Matrix-product FLOPs of one MADDPG update of all ``n`` agents.
+
+    A = all actors' forward, C = all critics' forward. Target: A + C. Critic step: C forward
+    + 2C backward. Actor step: A + C forward, C backward to the actions, 2A backward.
+    Total 4A + 6C.
+    """
+    a = 2 * batch * n * (obs * hidden + hidden * hidden + hidden * act)
+    c = 2 * batch * n * (critic_in * hidden + hidden * hidden + hidden)
+    return 4 * a + 6 * c
+
+
+def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, float]:
+    """Median ms of one update, ours and the reference's, measured in alternating rounds."""
+    sys.path.insert(0, str(HERE))
+    from torchrl.data import LazyTensorStorage
+    from torchrl_reference import ReferenceMADDPG
+
+    from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+    from ace_torchrl.envs import make_tag_env
+    from ace_torchrl.experiments.maddpg import MADDPG
+    from ace_torchrl.experiments.runner import SAMPLE_CHUNK, minibatches
+
+    env = make_tag_env("vmas", num_envs=num_envs, seed=0)
+    agent = MADDPG(env)
+    rb = ScreenedReplayBuffer(
+        storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
+    )
+    ref = ReferenceMADDPG(env, batch_size=batch, buffer_size=200_000)
+    with torch.no_grad():
+        ours_data = agent.layout.joint_transitions(env.rollout(25, agent.policy)).reshape(-1)
+        ref_data = env.rollout(25, ref.policy).reshape(-1)
+    while len(rb) < 8 * batch:
+        rb.extend(ours_data)
+        ref.buffer.extend(ref_data)
+
+    def ours() -> None:  # the runner's hot path: SAMPLE_CHUNK minibatches per buffer call
+        for sample in minibatches(rb, SAMPLE_CHUNK, batch):
+            agent.update(sample)
+
+    times: dict[str, list[float]] = {"ours": [], "reference": []}
+    ours()  # warm-up
+    for _ in range(3):
+        ref.update()
+    for _ in range(rounds):
+        for name, fn, n in (("ours", ours, SAMPLE_CHUNK), ("reference", ref.update, 2)):
+            start = time.perf_counter()
+            fn() if name == "ours" else [fn() for _ in range(n)]
+            times[name].append((time.perf_counter() - start) / n * 1e3)
+    return statistics.median(times["ours"]), statistics.median(times["reference"])
+
+
+# The whole loops run in fresh processes so that their memory and caches are their own.
+_OURS = """
+import json, resource, sys, time, torch
+torch.set_num_threads({threads})
+from ace_torchrl.experiments import TrainConfig, Run
+run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
+                      batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False))
+start = time.perf_counter()
+result = run.run()
+wall = result.summary["wall_s"]
+rows = [l.split(",") for l in open({run_dir!r} + "/metrics.csv").read().splitlines()]
+head = rows[0]
+rates = [float(r[head.index("env_steps_per_s")]) for r in rows[1:]]
+print(json.dumps({{"env_steps": run.env_steps, "wall_s": wall, "updates": run.updates,
+                  "collect_steps_per_s": sorted(rates)[len(rates) // 2],
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+"""
+
+_REFERENCE = """
+import json, sys, torch
+torch.set_num_threads({threads})
+sys.path.insert(0, {here!r})
+from torchrl_reference import run
+from ace_torchrl.envs import make_tag_env
+env = make_tag_env("vmas", num_envs={num_envs}, seed=0)
+print(json.dumps(run(env, {steps}, batch_size={batch}, buffer_size={buffer})))
+"""
+
+
+def _subprocess(code: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description="training throughput benchmark")
+    parser.add_argument("--json", action="store_true", help="print one JSON object last")
+    parser.add_argument("--num-envs", type=int, default=500)
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--steps", type=int, default=200_000, help="env steps of each whole loop")
+    parser.add_argument("--buffer", type=int, default=1_000_000)
+    parser.add_argument("--rounds", type=int, default=15, help="alternating update-timing rounds")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    steps = max(args.num_envs * 25, args.steps - args.steps % (args.num_envs * 25))
+
+    gflops = matmul_gflops(args.batch)
+    floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
+    ours_ms, ref_ms = update_times_ms(args.num_envs, args.batch, args.rounds)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ours = _subprocess(
+            _OURS.format(
+                threads=args.threads,
+                episodes=steps // 25,
+                num_envs=args.num_envs,
+                batch=args.batch,
+                buffer=args.buffer,
+                run_dir=str(Path(tmp) / "run"),
+            )
+        )
+    ref = _subprocess(
+        _REFERENCE.format(
+            threads=args.threads,
+            here=str(HERE),
+            num_envs=args.num_envs,
+            steps=steps,
+            batch=args.batch,
+            buffer=args.buffer,
+        )
+    )
+    ours_rate = ours["env_steps"] / ours["wall_s"]
+    ref_rate = ref["env_steps"] / ref["wall_s"]
+    # 750k env steps: collection at its measured rate, one update (measured) per 100 steps,
+    # and the loop's remaining overhead per env step (buffer writes, bookkeeping) as measured
+    collect_s = ours["env_steps"] / ours["collect_steps_per_s"]
+    other_per_step = (
+        max(0.0, ours["wall_s"] - collect_s - ours["updates"] * ours_ms / 1e3) / ours["env_steps"]
+    )
+    projected = PAPER_STEPS / ours["collect_steps_per_s"] + PAPER_STEPS / 100 * ours_ms / 1e3
+    projected += PAPER_STEPS * other_per_step
+    result = {
+        "ours_env_steps_per_s": round(ours_rate, 1),
+        "reference_env_steps_per_s": round(ref_rate, 1),
+        "speedup": round(ours_rate / ref_rate, 2),
+        "ours_update_ms": round(ours_ms, 2),
+        "reference_update_ms": round(ref_ms, 2),
+        "update_speedup": round(ref_ms / ours_ms, 2),
+        "flop_floor_update_ms": round(floor_ms, 2),
+        "matmul_gflops": round(gflops, 1),
+        "update_gflop": round(update_flops(args.batch) / 1e9, 3),
+        "num_envs": args.num_envs,
+        "update_every": 100,
+        "batch": args.batch,
+        "loop_env_steps": steps,
+        "ours_updates": ours["updates"],
+        "reference_updates": ref["updates"],
+        "paper_scale_projected_s": round(projected, 1),
+        "peak_rss_mb": round(ours["peak_rss_mb"], 1),
+        "buffer": args.buffer,
+        "threads": args.threads,
+    }
+    if not args.json:
+        for k, v in result.items():
+            print(f"{k:28s} {v}")
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()

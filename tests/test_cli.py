@@ -1,0 +1,95 @@
+"""The ace-torchrl command line: a tiny run, and one-line refusals of bad input."""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+
+import pytest
+
+from ace_torchrl.experiments.cli import main
+
+TINY = [
+    "--episodes",
+    "60",
+    "--num-envs",
+    "10",
+    "--no-progress",
+    "batch_size=64",
+    "buffer_size=5000",
+    "learning_starts=300",
+    "num_cells=16,16",
+    "eval_episodes=8",
+]
+
+
+def test_console_script_is_installed():
+    scripts = {e.name: e.value for e in md.entry_points(group="console_scripts")}
+    assert scripts["ace-torchrl"] == "ace_torchrl.experiments.cli:main"
+
+
+def test_train_writes_the_run_directory_and_prints_phases(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    code = main(
+        [
+            "train",
+            "--preset",
+            "ablation",
+            "--method",
+            "es",
+            "--seed",
+            "1",
+            "--run-dir",
+            str(run_dir),
+            *TINY,
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    assert (
+        "phase 0 (prey in lower-left box): 20 episodes" in out
+        and "phase 1 (all random): 40 episodes" in out
+    )
+    assert "change to phase 1 at episode 20" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
+    assert summary["seed"] == 1 and config["batch_size"] == 64 and config["num_cells"] == [16, 16]
+    assert (run_dir / "metrics.csv").exists()
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["gamma=1.5"], "gamma=1.5 is not allowed: a number in (0, 1]"),
+        (["lr_actr=0.1"], "unknown config key 'lr_actr'; did you mean 'lr_actor'?"),
+        (["batch_size=ten"], "batch_size='ten': expected int"),
+        (
+            ["batch_size=2000", "buffer_size=1000"],
+            "batch_size=2000 is not allowed: at most buffer_size=1000",
+        ),
+        (["seed=3"], "use the --option form"),
+        (["tau"], "must look like key=value"),
+        (["--episodes", "1"], "episodes=1 is not allowed"),
+        (["--num-envs", "0"], "num_envs=0 is not allowed: an int >= 1"),
+        (["aw_mode=softmax"], "aw_mode='softmax' is not allowed"),
+        (["noise=brownian"], "noise='brownian' is not allowed"),
+        (["--device", "tpu"], "device='tpu' is not allowed"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, words):
+    run_dir = tmp_path / "run"
+    code = main(["train", "--run-dir", str(run_dir), "--no-progress", *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.startswith("ace-torchrl: error:") and words in err and "\n" not in err
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    "args", [["--method", "maddpg"], ["--preset", "tag"], ["--backend", "gym"]]
+)
+def test_unknown_choices_exit_2(args, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["train", *args])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err

@@ -1,0 +1,114 @@
+"""EnvChangeHook: fires each scheduled change exactly once, in a loop and on TorchRL's Trainer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.trainers import Trainer
+
+from ace_torchrl.envs import ChangeSchedule, make_tag_env
+from ace_torchrl.trainers import EnvChangeHook
+
+
+class Recorder:
+    def __init__(self):
+        self.calls = []
+
+    def set_phase(self, index):
+        self.calls.append(("set_phase", index))
+
+    def reset(self):
+        self.calls.append(("reset",))
+
+
+def test_fires_exactly_at_the_scheduled_episodes_once():
+    env = Recorder()
+    fired = []
+    hook = EnvChangeHook(
+        ChangeSchedule(100, (30, 60)), env, on_change=lambda p, e: fired.append((p, e))
+    )
+    for episodes in range(0, 101, 10):
+        hook.step(episodes)
+        hook.step(episodes)  # a repeated check never fires again
+    assert fired == [(1, 30), (2, 60)]
+    assert env.calls == [("set_phase", 1), ("set_phase", 2)]
+    assert hook.phase == 2 and hook.next_change is None
+
+
+def test_changes_passed_at_once_fire_in_order_and_reset_the_collector_once():
+    env, collector = Recorder(), Recorder()
+    order = []
+    hook = EnvChangeHook(
+        ChangeSchedule(100, (10, 20)),
+        env,
+        collector=collector,
+        on_change=[lambda p, e: order.append(p)],
+    )
+    assert hook.step(50) == [1, 2]
+    assert order == [1, 2] and collector.calls == [("reset",)]
+
+
+def test_counts_episodes_from_batches():
+    schedule = ChangeSchedule(20, (8,))
+    env = make_tag_env("vmas", num_envs=4, seed=0, schedule=schedule)
+    hook = EnvChangeHook(schedule, env)
+    batch = env.rollout(25, break_when_any_done=False)
+    hook.count(batch)
+    assert hook.episodes == 4 and hook.step() == []
+    hook.count(batch)
+    assert hook.step() == [1] and env.phase == 1
+
+
+def test_state_round_trip_never_fires_twice():
+    env = Recorder()
+    hook = EnvChangeHook(ChangeSchedule(100, (30, 60)), env)
+    hook.step(40)
+    restored_env = Recorder()
+    restored = EnvChangeHook(ChangeSchedule(100, (30, 60)), restored_env)
+    restored.load_state_dict(hook.state_dict())
+    assert restored_env.calls == [("set_phase", 1)]  # the env is put back in phase 1
+    assert restored.step(45) == [] and restored.step(60) == [2]
+    with pytest.raises(ValueError, match="schedule"):
+        EnvChangeHook(ChangeSchedule(100, (50,)), Recorder()).load_state_dict(hook.state_dict())
+
+
+def test_bad_arguments():
+    with pytest.raises(TypeError, match="schedule must be a ChangeSchedule"):
+        EnvChangeHook((30,), Recorder())
+    with pytest.raises(TypeError, match="env must have set_phase"):
+        EnvChangeHook(ChangeSchedule(10, (5,)), object())
+    with pytest.raises(ValueError, match="2 phases but env has 1"):
+        EnvChangeHook(ChangeSchedule(10, (5,)), make_tag_env("vmas", num_envs=1, seed=0))
+
+
+def test_registers_on_torchrls_trainer():
+    """The hook on TorchRL's own Trainer: the env changes phase at the scheduled episode."""
+    schedule = ChangeSchedule(16, (8,))
+    env = make_tag_env("vmas", num_envs=4, seed=0, schedule=schedule)
+    collector = Collector(env, policy=None, frames_per_batch=4 * 25, total_frames=4 * 25 * 4)
+    dummy = torch.nn.Linear(1, 1)
+
+    class NoLoss(torch.nn.Module):
+        def forward(self, td):
+            from tensordict import TensorDict
+
+            return TensorDict({"loss": dummy.weight.sum() * 0}, [])
+
+    trainer = Trainer(
+        collector=collector,
+        total_frames=4 * 25 * 4,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=NoLoss(),
+        optimizer=torch.optim.SGD(dummy.parameters(), lr=0.0),
+        progress_bar=False,
+        save_trainer_file=None,
+    )
+    phases = []
+    hook = EnvChangeHook(
+        ChangeSchedule(16, (8,)), env, on_change=lambda p, e: phases.append((p, e))
+    )
+    hook.register(trainer, "env_change")
+    trainer.train()
+    assert phases == [(1, 8)] and env.phase == 1 and hook.episodes == 16

@@ -1,0 +1,178 @@
+"""The joint MADDPG networks equal their naive per-agent definitions."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ace_torchrl.envs import make_tag_env
+from ace_torchrl.modules import JointActor, JointCritic, JointLayout, JointPolicy, StackedMLP
+
+LAYOUT = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+
+
+def naive_mlp(x, weights, biases, i):
+    """Agent ``i``'s MLP, one layer at a time, from stacked parameters."""
+    for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        x = x @ w[i] + b[i, 0]
+        if k < len(weights) - 1:
+            x = torch.relu(x)
+    return x
+
+
+def joint_batch(n=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, 6, 24, generator=g)
+    obs[:, 3:, 22:] = 0.0  # prey padding
+    return obs, torch.rand(n, 6, 2, generator=g) * 2 - 1, torch.rand(n, 6, 2, generator=g) * 2 - 1
+
+
+class TestStackedMLP:
+    def test_equals_separate_mlps(self):
+        torch.manual_seed(0)
+        net = StackedMLP(4, 5, 3, num_cells=(7, 6))
+        x = torch.randn(4, 10, 5)
+        out = net(x)
+        for i in range(4):
+            torch.testing.assert_close(out[i], naive_mlp(x[i], net.weights, net.biases, i))
+
+    def test_shared_slots_share_parameters(self):
+        net = StackedMLP(4, 5, 3, slots=[0, 0, 1, 1])
+        x = torch.randn(1, 10, 5).expand(4, -1, -1)
+        out = net(x)
+        torch.testing.assert_close(out[0], out[1])
+        assert not torch.allclose(out[1], out[2])
+        with pytest.raises(ValueError, match="slots must have one entry per MLP"):
+            StackedMLP(4, 5, 3, slots=[0, 1])
+
+
+class TestJointCritic:
+    def naive(self, critic, obs, act, behaviour):
+        """Critic i over [all real observations, all actions with agent i's own from act]."""
+        mask = LAYOUT.obs_mask
+        flat_obs = torch.stack([o[mask] for o in obs])  # [B, 138]
+        weights = [critic.first.weights[0], *critic.rest.weights]
+        biases = [critic.first.biases[0], *critic.rest.biases]
+        out = []
+        for i in range(6):
+            a = act.clone() if behaviour is None else behaviour.clone()
+            a[:, i] = act[:, i]
+            x = torch.cat([flat_obs, a.flatten(1)], -1)
+            out.append(naive_mlp(x, weights, biases, int(critic.first.slots[i])))
+        return torch.stack(out, 1)  # [B, 6, 1]
+
+    @pytest.mark.parametrize("with_behaviour", [False, True])
+    @pytest.mark.parametrize("share", [False, True])
+    def test_equals_the_naive_maddpg_critic(self, with_behaviour, share):
+        torch.manual_seed(1)
+        critic = JointCritic(LAYOUT, num_cells=(32, 16), share_params=share)
+        obs, act, behaviour = joint_batch()
+        td = TensorDict({"joint": {"observation": obs, "action": act}}, [16])
+        if with_behaviour:
+            td["joint", "behaviour_action"] = behaviour
+        got = critic(td)["joint", "state_action_value"]
+        torch.testing.assert_close(
+            got, self.naive(critic, obs, act, behaviour if with_behaviour else None)
+        )
+
+    def test_reads_all_150_inputs_and_ignores_padding(self):
+        assert LAYOUT.critic_in_features == 150
+        critic = JointCritic(LAYOUT)
+        obs, act, _ = joint_batch()
+
+        def q(o, a):
+            return critic(TensorDict({"joint": {"observation": o, "action": a}}, [16]))[
+                "joint", "state_action_value"
+            ]
+
+        base = q(obs, act)
+        prey_obs = obs.clone()
+        prey_obs[:, 4, :5] += 1.0  # a prey's observation changes every hunter's Q
+        assert (q(prey_obs, act)[:, :3] - base[:, :3]).abs().min() > 0
+        hunter_act = act.clone()
+        hunter_act[:, 0] *= -1  # a hunter's action changes every prey's Q
+        assert (q(obs, hunter_act)[:, 3:] - base[:, 3:]).abs().min() > 0
+        padded = obs.clone()
+        padded[:, 3:, 22:] = 5.0  # padding is not an input
+        torch.testing.assert_close(q(padded, act), base)
+
+    def test_cached_observation_part_is_never_stale(self):
+        critic = JointCritic(LAYOUT)
+        obs, act, behaviour = joint_batch()
+
+        def q(o):
+            td = TensorDict(
+                {"joint": {"observation": o, "action": act, "behaviour_action": behaviour}}, [16]
+            )
+            return critic(td)["joint", "state_action_value"]
+
+        first = q(obs)
+        assert len(critic._cache) == 1
+        torch.testing.assert_close(q(obs.detach()), first)  # a hit: same storage, same weights
+        assert len(critic._cache) == 1
+        obs[:, 0, 0] += 1.0  # in place: must miss
+        assert not torch.allclose(q(obs), first)
+        with torch.no_grad():
+            critic.first.weights[0].mul_(2.0)  # an optimiser step: must miss
+        torch.testing.assert_close(q(obs), self.naive(critic, obs, act, behaviour))
+
+    def test_actor_gradient_only_through_the_own_action(self):
+        critic = JointCritic(LAYOUT)
+        obs, act, behaviour = joint_batch()
+        act = act.requires_grad_()
+        td = TensorDict(
+            {"joint": {"observation": obs, "action": act, "behaviour_action": behaviour}}, [16]
+        )
+        q = critic(td)["joint", "state_action_value"]
+        for i in range(6):
+            (grad,) = torch.autograd.grad(q[:, i].sum(), act, retain_graph=True)
+            others = [j for j in range(6) if j != i]
+            assert grad[:, others].abs().max() == 0 and grad[:, i].abs().max() > 0
+
+
+class TestJointActorAndPolicy:
+    def test_agents_act_on_their_own_observation_only(self):
+        actor = JointActor(LAYOUT)
+        obs, _, _ = joint_batch()
+        base = actor(obs)
+        moved = obs.clone()
+        moved[:, 2] += 1.0
+        diff = (actor(moved) - base).abs().amax((0, 2))
+        assert diff[2] > 0 and diff[[0, 1, 3, 4, 5]].max() == 0
+        assert ((base >= -1) & (base <= 1)).all()
+
+    def test_bounds_follow_the_layout(self):
+        layout = JointLayout({"adversary": (3, 24, 5), "agent": (3, 22, 5)}, 0.0, 1.0)
+        y = JointActor(layout)(torch.randn(64, 6, 24) * 10)
+        assert y.min() >= 0 and y.max() <= 1
+
+    def test_layout_from_env_and_transitions(self, backend):
+        env = make_tag_env(backend, num_envs=3, seed=0)
+        layout = JointLayout.from_env(env)
+        assert layout.sizes == {"adversary": 3, "agent": 3} and layout.obs_dim == 24
+        policy = JointPolicy(JointActor(layout))
+        with torch.no_grad():
+            batch = env.rollout(4, policy)
+        joint = layout.joint_transitions(batch)
+        assert joint["joint", "observation"].shape == (3, 4, 6, 24)
+        torch.testing.assert_close(
+            joint["joint", "observation"][..., 3:, :22], batch["agent", "observation"]
+        )
+        assert (joint["joint", "observation"][..., 3:, 22:] == 0).all()
+        torch.testing.assert_close(
+            joint["next", "joint", "reward"][..., :3, :], batch["next", "adversary", "reward"]
+        )
+        torch.testing.assert_close(
+            layout.split(joint["joint", "action"])["agent"], batch["agent", "action"]
+        )
+
+    def test_random_groups(self):
+        env = make_tag_env("vmas", num_envs=64, seed=0)
+        layout = JointLayout.from_env(env)
+        policy = JointPolicy(JointActor(layout), random_groups=["agent"])
+        td = policy(env.reset())
+        prey = td["agent", "action"]
+        assert prey.std() > 0.4  # uniform in [-1, 1]: std 0.577
+        with pytest.raises(ValueError, match="are not groups"):
+            JointPolicy(JointActor(layout), random_groups=["prey"])

@@ -1,0 +1,155 @@
+"""The runner: every method on both backends, change actions, run directory, evaluation."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from ace_torchrl.experiments import METHODS, Run, TrainConfig, get_method, register
+from ace_torchrl.experiments.methods import Method
+from ace_torchrl.experiments.runner import METRIC_COLUMNS
+
+
+def tiny(tmp_path, **overrides) -> TrainConfig:
+    """60 ablation episodes (change at 20) with 10 worlds: a whole run in ~2 s."""
+    base = dict(
+        preset="ablation",
+        method="ace-d",
+        backend="vmas",
+        episodes=60,
+        num_envs=10,
+        batch_size=64,
+        buffer_size=5000,
+        learning_starts=300,
+        num_cells=(16, 16),
+        aw_m=10,
+        eval_episodes=8,
+        run_dir=str(tmp_path / "run"),
+        progress=False,
+    )
+    base.update(overrides)
+    return TrainConfig(**base)
+
+
+def rows(run_dir) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_runs_on_both_backends(tmp_path, backend, method):
+    result = Run(tiny(tmp_path, method=method, backend=backend)).run()
+    s = result.summary
+    assert s["changes"] == [{"phase": 1, "episode": 20}]
+    assert [p["episodes"] for p in s["phases"]] == [20, 40]
+    assert s["updates"] > 0 and s["env_steps"] == 60 * 25
+    assert set(s["final_eval"]) == {"TT", "TR", "RT", "RR"}
+    table = rows(result.run_dir)
+    assert [int(r["episodes"]) for r in table] == list(range(10, 61, 10))
+    assert [int(r["phase"]) for r in table] == [0, 0, 1, 1, 1, 1]
+    config = json.loads((result.run_dir / "config.json").read_text())
+    assert config["method"] == method and config["episodes"] == 60
+    assert config["resolved_schedule"] == {"num_episodes": 60, "change_episodes": [20]}
+
+
+def test_method_actions_are_visible_in_the_metrics(tmp_path):
+    table = rows(Run(tiny(tmp_path, method="ace-d")).run().run_dir)
+    # the change fires at the end of the 2nd iteration (its batch was still phase 0); rows
+    # show the state at the end of their iteration
+    assert [r["phase"] for r in table[:3]] == ["0", "0", "1"]
+    assert [r["es_screening"] for r in table[:3]] == ["0", "1", "1"]
+    assert [r["aw_active"] for r in table[:3]] == ["0", "1", "1"]
+    assert [int(r["es_window"]) for r in table[:3]] == [0, 0, 10 * 25]
+    plain = rows(Run(tiny(tmp_path / "b", method="ma-d")).run().run_dir)
+    assert plain[3]["es_screening"] == "" and plain[3]["aw_active"] == ""
+
+
+def test_ma_s_really_reinitialises_at_the_change(tmp_path):
+    run = Run(tiny(tmp_path, method="ma-s", episodes=120, learning_starts=200))
+    seen = {}
+
+    def before(phase, episodes):
+        seen["params"] = [
+            p.detach().clone() for p in run.agent.actor_params + run.agent.critic_params
+        ]
+        seen["buffer"] = len(run.buffer)
+        seen["opt_state"] = len(run.agent.optimizer.state)
+
+    def after(phase, episodes):
+        fresh = run.agent.actor_params + run.agent.critic_params
+        seen["changed"] = all(
+            (a - b).abs().max() > 0 for a, b in zip(fresh, seen["params"], strict=True)
+        )
+        seen["buffer_after"] = len(run.buffer)
+        seen["opt_after"] = len(run.agent.optimizer.state)
+        seen["sigma"] = float(run.noise[0].sigma)
+
+    run.hook.callbacks.insert(0, before)
+    run.hook.callbacks.append(after)
+    run.run()
+    assert seen["buffer"] > 0 and seen["buffer_after"] == 0
+    assert seen["opt_state"] > 0 and seen["opt_after"] == 0
+    assert seen["changed"]
+    assert seen["sigma"] == pytest.approx(run.config.noise_sigma_init)
+
+
+def test_per_really_uses_priorities(tmp_path):
+    run = Run(tiny(tmp_path, method="per"))
+    run.run()
+    sampler = run.buffer._sampler
+    n = len(run.buffer)
+    priorities = torch.tensor([sampler._sum_tree[i] for i in range(n)])
+    assert priorities.std() > 0  # updated from TD errors, not the uniform default
+    assert run.agent.ddpg.use_prioritized_weights is True
+
+
+def test_the_critics_see_every_agent(tmp_path):
+    run = Run(tiny(tmp_path))
+    assert run.agent.critic.layout.critic_in_features == 150  # 3*24 + 3*22 obs + 6*2 actions
+
+
+def test_evaluation_every_n_episodes(tmp_path):
+    table = rows(Run(tiny(tmp_path, eval_every=30)).run().run_dir)
+    evaluated = [r["episodes"] for r in table if r["eval_TR_hunters"]]
+    assert evaluated == ["30", "60"]
+    assert set(METRIC_COLUMNS) == set(table[0])
+
+
+def test_a_new_method_is_one_entry(tmp_path):
+    name = "es-fresh-noise"
+    if name not in METHODS:
+        register(
+            Method(
+                name,
+                "ES with the noise restarted",
+                sampler="screened",
+                on_change=("mark_change", "reset_noise"),
+            )
+        )
+    result = Run(tiny(tmp_path, method=name)).run()
+    assert result.summary["method"] == name
+    assert get_method(name).on_change == ("mark_change", "reset_noise")
+    with pytest.raises(ValueError, match="already registered"):
+        register(Method(name, "again"))
+    with pytest.raises(ValueError, match="mark_change needs sampler='screened'"):
+        Method("bad", "x", on_change=("mark_change",))
+
+
+def test_refuses_to_overwrite_a_run(tmp_path):
+    Run(tiny(tmp_path)).run()
+    with pytest.raises(ValueError, match="already holds a run"):
+        Run(tiny(tmp_path))
+
+
+def test_same_seed_same_run(tmp_path):
+    a = Run(tiny(tmp_path / "a", seed=3)).run().summary
+    b = Run(tiny(tmp_path / "b", seed=3)).run().summary
+    for key in ("phases", "final_eval", "updates"):
+        assert a[key] == b[key] or (
+            key == "phases"
+            and [{k: v for k, v in p.items() if k != "wall_s"} for p in a[key]]
+            == [{k: v for k, v in p.items() if k != "wall_s"} for p in b[key]]
+        )
