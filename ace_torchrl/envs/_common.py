@@ -32,7 +32,13 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ace_torchrl.envs.phases import Phase
 
-__all__ = ["HUNTER_GROUP", "PREY_GROUP", "EpisodeBookkeeping", "PhaseController"]
+__all__ = [
+    "HUNTER_GROUP",
+    "PREY_GROUP",
+    "EpisodeBookkeeping",
+    "PhaseController",
+    "PhasedTagEnvMixin",
+]
 
 #: TorchRL group of the hunters (``simple_tag``'s adversaries).
 HUNTER_GROUP = "adversary"
@@ -223,3 +229,43 @@ class EpisodeBookkeeping:
                 device=self.device,
             )
         return TensorDict(source, batch_size=(self.num_envs,), device=self.device)
+
+
+class PhasedTagEnvMixin:
+    """The phase API of both backends' TorchRL envs.
+
+    Needs ``self.scenario`` (``phases``, ``phase``, ``set_phase``), ``self._book`` (an
+    :class:`EpisodeBookkeeping`) and two accessors: ``_entities()`` (one world's agents and
+    landmarks) and ``_active_phase_tensor()`` (``[num_envs]``).
+    """
+
+    @property
+    def phases(self) -> tuple[Phase, ...]:
+        """The phases this environment walks through."""
+        return self.scenario.phases
+
+    @property
+    def phase(self) -> int:
+        """The phase the next reset starts."""
+        return self.scenario.phase
+
+    def set_phase(self, index: int) -> None:
+        """Start phase ``index`` at each world's next reset; running episodes are untouched."""
+        self.scenario.set_phase(index)
+
+    @property
+    def active_phases(self) -> torch.Tensor:
+        """``[num_envs]`` the phase each world is playing now."""
+        return self._active_phase_tensor().clone()
+
+    @property
+    def max_steps(self) -> int:
+        """Episode length: an episode is truncated after this many steps."""
+        return self._book.max_steps
+
+    @property
+    def entity_counts(self) -> dict[str, int]:
+        """``{"hunters": ..., "prey": ..., "obstacles": ...}``."""
+        agents, landmarks = self._entities()
+        n_adv = sum(bool(a.adversary) for a in agents)
+        return {"hunters": n_adv, "prey": len(agents) - n_adv, "obstacles": len(landmarks)}

@@ -29,6 +29,7 @@ from ace_torchrl.envs._common import (
     PREY_GROUP,
     EpisodeBookkeeping,
     PhaseController,
+    PhasedTagEnvMixin,
     check_int,
 )
 from ace_torchrl.envs.phases import Phase, check_phases
@@ -182,7 +183,7 @@ def _uniform(rng: np.random.Generator, low, high, dim: int) -> np.ndarray:
     return rng.uniform(np.asarray(low), np.asarray(high))
 
 
-class MPETagEnv(EnvBase):
+class MPETagEnv(PhasedTagEnvMixin, EnvBase):
     """A batch of mpe2 dynamic ``simple_tag`` worlds as one TorchRL environment.
 
     Groups ``"adversary"`` (hunters) and ``"agent"`` (prey), keys as
@@ -307,40 +308,11 @@ class MPETagEnv(EnvBase):
         self._obs_dims = dims
 
     # ---------------------------------------------------------------------- phases
-    @property
-    def phases(self) -> tuple[Phase, ...]:
-        """The phases this environment walks through."""
-        return self.scenario.phases
+    def _entities(self) -> tuple[list, list]:
+        return self.worlds[0].agents, self.worlds[0].landmarks
 
-    @property
-    def entity_counts(self) -> dict[str, int]:
-        """``{"hunters": ..., "prey": ..., "obstacles": ...}``."""
-        world = self.worlds[0]
-        n_adv = sum(a.adversary for a in world.agents)
-        return {
-            "hunters": n_adv,
-            "prey": len(world.agents) - n_adv,
-            "obstacles": len(world.landmarks),
-        }
-
-    @property
-    def max_steps(self) -> int:
-        """Episode length: an episode is truncated after this many steps."""
-        return self._book.max_steps
-
-    @property
-    def phase(self) -> int:
-        """The phase the next reset starts."""
-        return self.scenario.phase
-
-    def set_phase(self, index: int) -> None:
-        """Start phase ``index`` at each world's next reset; running episodes are untouched."""
-        self.scenario.set_phase(index)
-
-    @property
-    def active_phases(self) -> torch.Tensor:
-        """``[num_envs]`` the phase each world is playing now."""
-        return self._active.clone()
+    def _active_phase_tensor(self) -> torch.Tensor:
+        return self._active
 
     def _set_seed(self, seed: int | None) -> None:
         base = 0 if seed is None else int(seed)

@@ -42,6 +42,7 @@ from ace_torchrl.envs._common import (
     PREY_GROUP,
     EpisodeBookkeeping,
     PhaseController,
+    PhasedTagEnvMixin,
     check_int,
 )
 from ace_torchrl.envs.phases import GROUPS, Phase, check_phases
@@ -356,7 +357,7 @@ class VmasDynamicTag(_VmasSimpleTag):
         self._obs_cache = None
 
 
-class VmasTagEnv(VmasEnv):
+class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
     """TorchRL's :class:`~torchrl.envs.VmasEnv` over :class:`VmasDynamicTag`.
 
     Groups ``"adversary"`` (hunters) and ``"agent"`` (prey); keys as described in
@@ -465,40 +466,11 @@ class VmasTagEnv(VmasEnv):
         self._book.add_observation_specs(obs_spec)
         self.full_observation_spec_unbatched = obs_spec
 
-    @property
-    def phases(self) -> tuple[Phase, ...]:
-        """The phases this environment walks through."""
-        return self.scenario.phases
+    def _entities(self) -> tuple[list, list]:
+        return self._env.world.agents, self._env.world.landmarks
 
-    @property
-    def entity_counts(self) -> dict[str, int]:
-        """``{"hunters": ..., "prey": ..., "obstacles": ...}``."""
-        world = self._env.world
-        n_adv = sum(a.adversary for a in world.agents)
-        return {
-            "hunters": n_adv,
-            "prey": len(world.agents) - n_adv,
-            "obstacles": len(world.landmarks),
-        }
-
-    @property
-    def max_steps(self) -> int:
-        """Episode length: an episode is truncated after this many steps."""
-        return self._book.max_steps
-
-    @property
-    def phase(self) -> int:
-        """The phase the next reset starts."""
-        return self.scenario.phase
-
-    def set_phase(self, index: int) -> None:
-        """Start phase ``index`` at each world's next reset; running episodes are untouched."""
-        self.scenario.set_phase(index)
-
-    @property
-    def active_phases(self) -> torch.Tensor:
-        """``[num_envs]`` the phase each world is playing now."""
-        return self.scenario.active_phases.clone()
+    def _active_phase_tensor(self) -> torch.Tensor:
+        return self.scenario.active_phases
 
     def _set_seed(self, seed: int | None) -> None:
         super()._set_seed(seed)
