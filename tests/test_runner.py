@@ -153,3 +153,40 @@ def test_same_seed_same_run(tmp_path):
             and [{k: v for k, v in p.items() if k != "wall_s"} for p in a[key]]
             == [{k: v for k, v in p.items() if k != "wall_s"} for p in b[key]]
         )
+
+
+def test_ornstein_uhlenbeck_noise_option(tmp_path):
+    run = Run(tiny(tmp_path, noise="ou", method="ma-d"))
+    assert type(run.noise[0]).__name__ == "OrnsteinUhlenbeckProcessModule"
+    result = run.run()
+    assert result.summary["updates"] > 0
+    sigma = [float(r["noise_sigma"]) for r in rows(result.run_dir)]
+    assert sigma == sorted(sigma, reverse=True) and sigma[0] > sigma[-1]  # annealed
+
+
+def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc credentials
+    import time
+
+    start = time.perf_counter()
+    result = Run(tiny(tmp_path, logger="wandb", method="ma-d")).run()
+    assert time.perf_counter() - start < 120
+    offline = list((result.run_dir / "wandb").glob("offline-run-*"))
+    assert offline, list(result.run_dir.iterdir())
+    assert (result.run_dir / "metrics.csv").exists()
+
+
+def test_tensorboard_logger_or_a_clear_error(tmp_path):
+    import importlib.util
+
+    from ace_torchrl.experiments import ConfigError
+
+    if importlib.util.find_spec("tensorboard") is None:
+        with pytest.raises(ConfigError, match="pip install tensorboard"):
+            Run(tiny(tmp_path, logger="tensorboard"))
+        assert not (tmp_path / "run").exists()
+    else:
+        result = Run(tiny(tmp_path, logger="tensorboard")).run()
+        assert any((result.run_dir / "tensorboard").rglob("events.out.tfevents*"))

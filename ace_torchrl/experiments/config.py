@@ -64,7 +64,7 @@ class TrainConfig:
     noise_sigma_end: float = 0.1
     noise_anneal_fraction: float = 0.5  # of the run's environment steps
     # --- the methods' own knobs
-    aw_mode: str = "normalized"
+    aw_mode: str = "one_plus"  # provisional: see AdaptiveWeightingLoss's `mode`
     aw_m: int = 100
     aw_max_episodes: int | None = None  # None: AW stays on until the next change or the end
     es_min_window: int | None = None  # None: the batch size
@@ -284,6 +284,13 @@ def validate(cfg: TrainConfig) -> None:
         "a number in [0, 1]",
     )
     _require(cfg.logger in LOGGERS, "logger", cfg.logger, f"one of {list(LOGGERS)}")
+    if cfg.logger == "tensorboard":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ConfigError(
+                "logger='tensorboard' needs the tensorboard package: pip install tensorboard"
+            )
     _require(
         isinstance(cfg.device, str) and (cfg.device == "cpu" or cfg.device.startswith("cuda")),
         "device",

@@ -230,7 +230,9 @@ class MADDPG:
         loss.backward()
         if self.max_grad_norm is not None:  # actors and critics clipped separately, as MADDPG
             for group in self.optimizer.param_groups:
-                torch.nn.utils.clip_grad_norm_(group["params"], self.max_grad_norm, foreach=True)
+                params = group["params"]
+                norm = torch.nn.utils.get_total_norm([p.grad for p in params], foreach=True)
+                torch.nn.utils.clip_grads_with_norm_(params, self.max_grad_norm, norm, foreach=True)
         self.optimizer.step()
         self.updater.step()
         return out

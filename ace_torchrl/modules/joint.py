@@ -357,7 +357,7 @@ class JointCritic(TensorDictModuleBase):
         stored = act if behaviour is None else behaviour.reshape(act.shape)
         # first layer, [N, B, width]: observations, then the stored actions, of all agents
         h = self._observation_part(flat_obs, w, b)
-        h = torch.baddbmm(h, stored.unsqueeze(0).expand(n, -1, -1), w[:, self.n_obs :])
+        h = torch.bmm(stored.unsqueeze(0).expand(n, -1, -1), w[:, self.n_obs :]).add_(h)
         if behaviour is not None and stored.data_ptr() != act.data_ptr():
             # critic i: agent i's own action from `action`, the others' as stored
             own_delta = (act - stored).view(-1, n, self.layout.action_dim).transpose(0, 1)

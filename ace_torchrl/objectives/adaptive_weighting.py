@@ -317,7 +317,10 @@ class AdaptiveWeightingLoss(LossModule):
 
     Keyword Args:
         mode: ``"paper"``, ``"one_plus"`` or ``"normalized"`` (module docstring). The default,
-            ``"normalized"``, is provisional: the ablation run decides it.
+            ``"one_plus"``, is provisional until the paper-scale ablation: in short runs the
+            two signed modes turned most of the hunters' (sparse, mostly-zero) rewards into
+            negative weights, i.e. gradient *descent* on Q for most samples, and learning
+            collapsed (README, "Adaptive Weighting").
         benchmark: a :class:`RewardBenchmark`, or :class:`TeamRewardBenchmarks` for a loss
             over several teams; default ``RewardBenchmark(m)``.
         m: episodes per benchmark when ``benchmark`` is not given (100).
@@ -383,7 +386,7 @@ class AdaptiveWeightingLoss(LossModule):
         self,
         loss: DDPGLoss,
         *,
-        mode: AWMode = "normalized",
+        mode: AWMode = "one_plus",
         benchmark: RewardBenchmark | TeamRewardBenchmarks | None = None,
         m: int = 100,
         stop_criterion: Callable[[], bool] | None = None,
