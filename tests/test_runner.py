@@ -25,12 +25,13 @@ def tiny(tmp_path, **overrides) -> TrainConfig:
         buffer_size=5000,
         learning_starts=300,
         num_cells=(16, 16),
-        aw_m=10,
         eval_episodes=8,
         run_dir=str(tmp_path / "run"),
         progress=False,
     )
     base.update(overrides)
+    if get_method(base["method"]).adaptive_weighting:
+        base.setdefault("aw_m", 10)
     return TrainConfig(**base)
 
 

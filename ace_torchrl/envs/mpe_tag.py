@@ -318,6 +318,14 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         base = 0 if seed is None else int(seed)
         self._rngs = [seeding.np_random(base + i)[0] for i in range(self.num_envs)]
 
+    def get_rng_state(self) -> dict:
+        """Every world's generator state (for exact resumes)."""
+        return {"worlds": [rng.bit_generator.state for rng in self._rngs]}
+
+    def set_rng_state(self, state: dict) -> None:
+        for rng, s in zip(self._rngs, state["worlds"], strict=True):
+            rng.bit_generator.state = s
+
     # ------------------------------------------------------------------- reset/step
     def _observe(self) -> dict[str, torch.Tensor]:
         n_h = self._n_hunters

@@ -476,6 +476,23 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         super()._set_seed(seed)
         self.scenario.seed_spawns(0 if seed is None else seed)
 
+    def get_rng_state(self) -> dict:
+        """Every random state a reset draws from (for exact resumes)."""
+        from vmas.simulator.environment.environment import Environment
+
+        return {
+            "spawn": self.scenario._gen.get_state(),
+            "vmas": [
+                s.clone() if hasattr(s, "clone") else s for s in Environment.vmas_random_state
+            ],
+        }
+
+    def set_rng_state(self, state: dict) -> None:
+        from vmas.simulator.environment.environment import Environment
+
+        self.scenario._gen.set_state(state["spawn"])
+        Environment.vmas_random_state[:] = list(state["vmas"])
+
     # ------------------------------------------------------------------- reset/step
     def _observations(self) -> dict[str, torch.Tensor]:
         teams = self.scenario.observe_teams()

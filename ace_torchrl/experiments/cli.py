@@ -2,10 +2,13 @@
 
     ace-torchrl train --preset ablation --method ace-d --seed 0 --backend vmas \\
         [--episodes N] [--num-envs N] [--logger csv|wandb|tensorboard] [--device cpu|cuda] \\
-        [--run-dir DIR] [key=value ...]
+        [--run-dir DIR] [--checkpoint-every N] [key=value ...]
+    ace-torchrl resume RUN_DIR
 
-Bad input is reported as one line naming the option, with exit status 2, before anything
-is built or written.
+Exit status: 0 done; 2 bad input (one line naming the option, before anything is built or
+written); 1 a fault stopped the run (a NaN, an unwritable checkpoint: one line, the last
+good checkpoint named); 130 / 143 SIGINT / SIGTERM (a checkpoint was written; the line says
+how to resume).
 """
 
 from __future__ import annotations
@@ -37,8 +40,13 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--logger", default="csv", choices=list(LOGGERS))
     train.add_argument("--device", default="cpu")
     train.add_argument("--run-dir", default=None)
+    train.add_argument(
+        "--checkpoint-every", type=int, default=None, help="episodes between checkpoints"
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("overrides", nargs="*", metavar="key=value", help="any TrainConfig field")
+    resume = sub.add_parser("resume", help="continue a run from its newest complete checkpoint")
+    resume.add_argument("run_dir")
     return parser
 
 
@@ -56,6 +64,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     }
     if args.num_envs is not None:
         fields["num_envs"] = args.num_envs
+    if args.checkpoint_every is not None:
+        fields["checkpoint_every"] = args.checkpoint_every
     overrides = parse_overrides(args.overrides)
     clash = set(overrides) & {k for k in fields if k not in ("progress",)}
     if clash:
@@ -89,18 +99,24 @@ def _print_summary(summary: dict) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.command == "train":
-        from ace_torchrl.experiments.runner import Run
+    from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
-        try:
-            run = Run(_config(args))
-        except ConfigError as err:
-            print(f"ace-torchrl: error: {err}", file=sys.stderr)
-            return 2
+    try:
+        run = Run(_config(args)) if args.command == "train" else Run.resume(args.run_dir)
+    except ConfigError as err:
+        print(f"ace-torchrl: error: {err}", file=sys.stderr)
+        return 2
+    try:
         result = run.run()
-        _print_summary(result.summary)
-        print(f"run directory: {result.run_dir}")
-        print(json.dumps({"run_dir": str(result.run_dir)}))
+    except Interrupted as err:
+        print(f"ace-torchrl: interrupted: {err}", file=sys.stderr)
+        return 128 + err.signum
+    except TrainingError as err:
+        print(f"ace-torchrl: stopped: {err}", file=sys.stderr)
+        return 1
+    _print_summary(result.summary)
+    print(f"run directory: {result.run_dir}")
+    print(json.dumps({"run_dir": str(result.run_dir)}))
     return 0
 
 

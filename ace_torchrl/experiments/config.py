@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ConfigError", "TrainConfig", "parse_overrides", "validate"]
+__all__ = ["ConfigError", "TrainConfig", "parse_overrides", "schema", "validate"]
 
 
 class ConfigError(ValueError):
@@ -64,12 +64,13 @@ class TrainConfig:
     noise_sigma_end: float = 0.1
     noise_anneal_fraction: float = 0.5  # of the run's environment steps
     # --- the methods' own knobs
-    aw_mode: str = "one_plus"  # provisional: see AdaptiveWeightingLoss's `mode`
-    aw_m: int = 100
+    # (None: the default below; setting one for a method without its mechanism is refused)
+    aw_mode: str | None = None  # "one_plus", provisional: see AdaptiveWeightingLoss's `mode`
+    aw_m: int | None = None  # 100 episodes per benchmark
     aw_max_episodes: int | None = None  # None: AW stays on until the next change or the end
     es_min_window: int | None = None  # None: the batch size
-    per_alpha: float = 0.6
-    per_beta: float = 0.4
+    per_alpha: float | None = None  # 0.6
+    per_beta: float | None = None  # 0.4
     # --- logging and evaluation
     logger: str = "csv"  # csv | wandb | tensorboard (metrics.csv is always written)
     wandb_project: str = "ace-torchrl"
@@ -77,6 +78,7 @@ class TrainConfig:
     eval_every: int = 0  # episodes between evaluations; 0: none
     eval_episodes: int = 100
     run_dir: str | None = None
+    checkpoint_every: int = 5000  # episodes between checkpoints (0: only at the end)
     progress: bool = True
     # scenario options handed to make_tag_env, over the preset's (e.g. {"mpe_faithful": false})
     env_options: dict[str, Any] = field(default_factory=dict)
@@ -103,6 +105,25 @@ class TrainConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def schema() -> dict[str, str]:
+    """Every config field and its type, as written into ``config.json`` for resume checks."""
+    hints = typing.get_type_hints(TrainConfig)
+    return {name: str(hints[name]) for name in FIELDS}
+
+
+def schema_difference(saved: Mapping[str, str]) -> list[str]:
+    """How a saved schema differs from this code's, as readable lines (empty: the same)."""
+    current = schema()
+    lines = [f"field {k!r} is new in this version" for k in current if k not in saved]
+    lines += [f"field {k!r} no longer exists" for k in saved if k not in current]
+    lines += [
+        f"field {k!r} changed type ({saved[k]} -> {current[k]})"
+        for k in current
+        if k in saved and saved[k] != current[k]
+    ]
+    return lines
 
 
 def check_keys(data: Mapping[str, Any]) -> None:
@@ -225,15 +246,14 @@ def validate(cfg: TrainConfig) -> None:
         "buffer_size",
         "update_every",
         "updates_per_round",
-        "aw_m",
         "eval_episodes",
     ):
         value = getattr(cfg, name)
         _require(_is_int(value) and value >= 1, name, value, "an int >= 1")
-    for name in ("learning_starts", "eval_every"):
+    for name in ("learning_starts", "eval_every", "checkpoint_every"):
         value = getattr(cfg, name)
         _require(_is_int(value) and value >= 0, name, value, "an int >= 0")
-    for name in ("aw_max_episodes", "es_min_window"):
+    for name in ("aw_m", "aw_max_episodes", "es_min_window"):
         value = getattr(cfg, name)
         _require(
             value is None or (_is_int(value) and value >= 1), name, value, "an int >= 1 or None"
@@ -273,16 +293,43 @@ def validate(cfg: TrainConfig) -> None:
         cfg.noise_anneal_fraction,
         "a number in (0, 1]",
     )
-    _require(cfg.aw_mode in AW_MODES, "aw_mode", cfg.aw_mode, f"one of {list(AW_MODES)}")
     _require(
-        _is_num(cfg.per_alpha) and cfg.per_alpha >= 0, "per_alpha", cfg.per_alpha, "a number >= 0"
+        cfg.aw_mode is None or cfg.aw_mode in AW_MODES,
+        "aw_mode",
+        cfg.aw_mode,
+        f"one of {list(AW_MODES)} or None",
     )
     _require(
-        _is_num(cfg.per_beta) and 0 <= cfg.per_beta <= 1,
+        cfg.per_alpha is None or (_is_num(cfg.per_alpha) and cfg.per_alpha >= 0),
+        "per_alpha",
+        cfg.per_alpha,
+        "a number >= 0 or None",
+    )
+    _require(
+        cfg.per_beta is None or (_is_num(cfg.per_beta) and 0 <= cfg.per_beta <= 1),
         "per_beta",
         cfg.per_beta,
-        "a number in [0, 1]",
+        "a number in [0, 1] or None",
     )
+    method = METHODS[cfg.method]
+    mechanisms = (
+        (
+            "Adaptive Weighting",
+            ("aw_mode", "aw_m", "aw_max_episodes"),
+            lambda m: m.adaptive_weighting,
+        ),
+        ("Experience Screening", ("es_min_window",), lambda m: m.sampler == "screened"),
+        ("prioritized replay", ("per_alpha", "per_beta"), lambda m: m.sampler == "per"),
+    )
+    for what, names, uses in mechanisms:
+        for name in names:
+            value = getattr(cfg, name)
+            if value is not None and not uses(method):
+                users = sorted(m.name for m in METHODS.values() if uses(m))
+                raise ConfigError(
+                    f"{name}={value!r} is a {what} option, but method {cfg.method!r} has no "
+                    f"{what}; methods with it: {users}"
+                )
     _require(cfg.logger in LOGGERS, "logger", cfg.logger, f"one of {list(LOGGERS)}")
     if cfg.logger == "tensorboard":
         import importlib.util

@@ -30,7 +30,18 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from ace_torchrl.modules import JOINT, JointActor, JointCritic, JointLayout, JointPolicy
 from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
 
-__all__ = ["MADDPG"]
+__all__ = ["MADDPG", "NonFiniteError"]
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, a gradient or a reward became NaN or infinite; ``what`` names which."""
+
+    def __init__(self, what: str, value: float) -> None:
+        self.what = what
+        self.value = value
+        kind = "nan" if value != value else "inf"
+        super().__init__(f"{what} became {kind}")
+
 
 #: The scalar entries of a loss output worth logging (the rest are per-sample tensors).
 LOG_KEYS = (
@@ -219,6 +230,10 @@ class MADDPG:
         """
         sample.set((JOINT, "behaviour_action"), sample.get((JOINT, "action")))
         out = self.loss(sample)
+        for key in ("loss_value", "loss_actor"):
+            value = out[key].detach()
+            if not torch.isfinite(value):
+                raise NonFiniteError(key, float(value))
         loss = out["loss_actor"] + out["loss_value"]
         if self.actor_reg:
             # MADDPG's 1e-3 * mean(pre-tanh output^2): the actor's last call was the one
@@ -228,10 +243,12 @@ class MADDPG:
             loss = loss + self.actor_reg * reg
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if self.max_grad_norm is not None:  # actors and critics clipped separately, as MADDPG
-            for group in self.optimizer.param_groups:
-                params = group["params"]
-                norm = torch.nn.utils.get_total_norm([p.grad for p in params], foreach=True)
+        for group in self.optimizer.param_groups:  # actors and critics clipped separately
+            params = group["params"]
+            norm = torch.nn.utils.get_total_norm([p.grad for p in params], foreach=True)
+            if not torch.isfinite(norm):  # before any parameter is touched
+                raise NonFiniteError(f"the gradient of the {group['name']}", float(norm))
+            if self.max_grad_norm is not None:
                 torch.nn.utils.clip_grads_with_norm_(params, self.max_grad_norm, norm, foreach=True)
         self.optimizer.step()
         self.updater.step()

@@ -39,9 +39,14 @@ class MetricsCSV:
         ['episodes,loss', '10,0.5', '20,']
     """
 
-    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+    def __init__(
+        self, path: str | Path, columns: Sequence[str], *, keep_rows: int | None = None
+    ) -> None:
         self.path = Path(path)
         self.columns = list(columns)
+        if keep_rows is not None and self.path.exists():
+            self._truncate(keep_rows)
+        self.rows = max(0, len(self.path.read_text().splitlines()) - 1) if self.path.exists() else 0
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._file = self.path.open("a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self.columns, extrasaction="ignore")
@@ -57,6 +62,15 @@ class MetricsCSV:
             clean[k] = v
         self._writer.writerow(clean)
         self._file.flush()
+        self.rows += 1
+
+    def _truncate(self, rows: int) -> None:
+        """Keep the header and the first ``rows`` rows (a resume drops what came after its
+        checkpoint), written atomically."""
+        lines = self.path.read_text().splitlines(keepends=True)
+        tmp = self.path.with_suffix(".csv.tmp")
+        tmp.write_text("".join(lines[: rows + 1]))
+        os.replace(tmp, self.path)
 
     def close(self) -> None:
         self._file.close()

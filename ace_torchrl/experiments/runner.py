@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from collections import defaultdict
@@ -34,29 +35,40 @@ from torchrl.data import (
     TensorDictPrioritizedReplayBuffer,
     TensorDictReplayBuffer,
 )
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
-from ace_torchrl.envs import HUNTER_GROUP, PREY_GROUP, get_preset
+from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import Preset
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, validate
-from ace_torchrl.experiments.maddpg import LOG_KEYS, MADDPG
+from ace_torchrl.experiments.config import (
+    ConfigError,
+    TrainConfig,
+    schema,
+    validate,
+)
+from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
+from ace_torchrl.experiments.maddpg import LOG_KEYS, MADDPG, NonFiniteError
 from ace_torchrl.experiments.methods import Method, get_method
+from ace_torchrl.experiments.persistence import (
+    Interrupted,
+    Persistence,
+    TrainingError,
+    restore_signal_handlers,
+)
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger
-from ace_torchrl.modules import JointPolicy
 from ace_torchrl.trainers import EnvChangeHook
 
-__all__ = ["METRIC_COLUMNS", "PAIRINGS", "Run", "RunResult", "evaluate", "train"]
+__all__ = [
+    "METRIC_COLUMNS",
+    "PAIRINGS",
+    "Interrupted",
+    "Run",
+    "RunResult",
+    "TrainingError",
+    "evaluate",
+    "train",
+]
 
-TEAMS = {HUNTER_GROUP: "hunters", PREY_GROUP: "prey"}
-#: Evaluation pairings: (label, trained groups). The label's first letter is the hunters'
-#: (T = trained, R = random), the second the prey's.
-PAIRINGS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("TT", (HUNTER_GROUP, PREY_GROUP)),
-    ("TR", (HUNTER_GROUP,)),
-    ("RT", (PREY_GROUP,)),
-    ("RR", ()),
-)
+
 METRIC_COLUMNS: tuple[str, ...] = (
     "episodes",
     "env_steps",
@@ -107,23 +119,6 @@ def train(config: TrainConfig) -> RunResult:
     return Run(config).run()
 
 
-@torch.no_grad()
-def evaluate(env, agent: MADDPG, *, phase: int, trained: tuple[str, ...]) -> dict[str, float]:
-    """Mean episode return per team over one deterministic episode in each of ``env``'s worlds.
-
-    Groups not in ``trained`` act uniformly at random; trained ones use their actor without
-    noise.
-    """
-    env.set_phase(phase)
-    random_groups = [g for g in agent.layout.groups if g not in trained]
-    policy = JointPolicy(agent.actor, random_groups=random_groups)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(env.max_steps, policy, auto_reset=True, break_when_any_done=False)
-    return {
-        TEAMS[g]: td["next", g, "episode_reward"][:, -1].mean().item() for g in agent.layout.groups
-    }
-
-
 #: Minibatches drawn per buffer call: ``sample(8 * batch)`` split in 8 is the same draw
 #: (uniform, with replacement, independent) as 8 calls, at a fraction of the per-call cost.
 SAMPLE_CHUNK = 8
@@ -148,7 +143,7 @@ def minibatches(buffer, n: int, batch_size: int, chunk: int = SAMPLE_CHUNK):
         left -= k
 
 
-class Run:
+class Run(Persistence):
     """One training run: builds everything from a :class:`TrainConfig`, then :meth:`run`.
 
     Attributes worth knowing: ``env``, ``agent`` (:class:`MADDPG`), ``buffer``, ``collector``,
@@ -156,21 +151,24 @@ class Run:
     ``run_dir``.
     """
 
-    def __init__(self, config: TrainConfig) -> None:
+    def __init__(self, config: TrainConfig, *, _resuming: bool = False) -> None:
         validate(config)
         self.config = cfg = config
+        self._resuming = _resuming
         self.method: Method = get_method(cfg.method)
         preset = get_preset(cfg.preset)
         self.preset: Preset = preset if cfg.episodes is None else preset.with_episodes(cfg.episodes)
         self.schedule = self.preset.schedule
         torch.manual_seed(cfg.seed)
         self.env = self._make_env(num_envs=cfg.num_envs, seed=cfg.seed)  # may refuse env_options
-        self.run_dir = self._prepare_run_dir()  # nothing is written before this point
+        # nothing is written before this point
+        self.run_dir = Path(cfg.run_dir) if _resuming else self._prepare_run_dir()
+        cfg = self.config  # resolved (run_dir, episodes)
         aw_options = None
         if self.method.adaptive_weighting:
             aw_options = {
-                "mode": cfg.aw_mode,
-                "m": cfg.aw_m,
+                "mode": cfg.aw_mode or "one_plus",
+                "m": cfg.aw_m or 100,
                 "max_duration": cfg.aw_max_episodes,
                 "seed": cfg.seed,
             }
@@ -226,8 +224,10 @@ class Run:
             collector=self.collector,
             logger=self.logger,
         )
-        self.metrics = MetricsCSV(self.run_dir / "metrics.csv", METRIC_COLUMNS)
+        self.metrics: MetricsCSV | None = None  # opened by run(), after a resume's restore
         self._eval_env = None
+        self._stop: int | None = None  # a signal asked the run to stop
+        self._metrics_keep_rows: int | None = None  # set by a resume
         # counters
         self.episodes = 0
         self.env_steps = 0
@@ -237,6 +237,7 @@ class Run:
         self._phase_wall: dict[int, float] = defaultdict(float)
         self._next_eval = cfg.eval_every if cfg.eval_every else None
         self._noise_frames = 0
+        self._elapsed = 0.0
 
     # --------------------------------------------------------------------- set-up
     def _make_env(self, *, num_envs: int, seed: int):
@@ -264,9 +265,19 @@ class Run:
             raise ConfigError(
                 f"run_dir={str(run_dir)!r} already holds a run (metrics.csv); choose another"
             )
-        run_dir.mkdir(parents=True, exist_ok=True)
-        resolved = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes).to_dict()
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            probe = run_dir / f".write-test-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as err:
+            raise ConfigError(
+                f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
+            ) from None
+        self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
+        resolved = cfg.to_dict()
         resolved["resolved_schedule"] = self.schedule.to_dict()
+        resolved["schema"] = schema()
         (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, sort_keys=True))
         return run_dir
 
@@ -282,7 +293,10 @@ class Run:
             return ScreenedReplayBuffer(min_window=cfg.es_min_window or cfg.batch_size, **common)
         if self.method.sampler == "per":
             return TensorDictPrioritizedReplayBuffer(
-                alpha=cfg.per_alpha, beta=cfg.per_beta, priority_key="td_error", **common
+                alpha=0.6 if cfg.per_alpha is None else cfg.per_alpha,
+                beta=0.4 if cfg.per_beta is None else cfg.per_beta,
+                priority_key="td_error",
+                **common,
             )
         return TensorDictReplayBuffer(sampler=RandomSampler(), **common)
 
@@ -329,14 +343,31 @@ class Run:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> RunResult:
+        """Train to the end of the schedule (from a checkpoint when resuming); returns the result.
+
+        Raises:
+            Interrupted: SIGINT or SIGTERM arrived; a checkpoint was written first.
+            TrainingError: a loss, a gradient or a reward became non-finite, or a checkpoint
+                could not be written; the last good checkpoint stays loadable.
+        """
         cfg = self.config
         total = self.schedule.num_episodes
-        progress = _progress(total, enabled=cfg.progress)
-        start = last = time.perf_counter()
+        if self.metrics is None:
+            self.metrics = MetricsCSV(
+                self.run_dir / "metrics.csv", METRIC_COLUMNS, keep_rows=self._metrics_keep_rows
+            )
+        progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
+        start = last = time.perf_counter() - self._elapsed
+        next_checkpoint = self._next_checkpoint()
+        handlers = self._install_signal_handlers()
+        summary_path = self.run_dir / "summary.json"
         try:
+            if self.episodes >= total and summary_path.exists():  # resumed after its end
+                return RunResult(self.run_dir, json.loads(summary_path.read_text()))
             for batch in self.collector:
                 collect_s = time.perf_counter() - last  # policy + env steps for this batch
                 phase = self.hook.phase  # the phase this batch was played in
+                self._check_rewards(batch)
                 finished = self._record_episodes(batch)
                 self.env_steps += batch.numel()
 
@@ -356,7 +387,6 @@ class Run:
                         {f"train/{k}": v for k, v in row.items() if _finite(v)}, step=self.episodes
                     )
                 self._phase_wall[phase] += time.perf_counter() - last
-                last = time.perf_counter()
                 progress.update(finished["count"])
                 progress.set_postfix(
                     phase=self.hook.phase,
@@ -365,15 +395,43 @@ class Run:
                 )
                 if self.episodes >= total:
                     break
+                self._elapsed = time.perf_counter() - start
+                if self._stop is not None:
+                    path = self.checkpoint()
+                    raise Interrupted(self._stop, self.run_dir, path, self.episodes)
+                if next_checkpoint is not None and self.episodes >= next_checkpoint:
+                    self.checkpoint()
+                    self.collector.reset()  # a resume starts here too (see checkpoint())
+                    next_checkpoint = self._next_checkpoint()
+                last = time.perf_counter()
+            self._elapsed = time.perf_counter() - start
+            summary = self._summary(self._elapsed)
+            # summary.json first, then the end checkpoint: a kill between them resumes from the
+            # previous checkpoint and rewrites the same summary
+            tmp = summary_path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(summary, indent=2))
+            os.replace(tmp, summary_path)
+            self.checkpoint()
+        except NonFiniteError as err:
+            raise TrainingError(
+                f"{err} at episode {self.episodes} (update {self.updates}); {self._last_good()}"
+            ) from err
         finally:
+            restore_signal_handlers(handlers)
             progress.close()
             self.collector.shutdown()
             self.metrics.close()
-        summary = self._summary(time.perf_counter() - start)
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         if self.logger is not None:
             self.logger.finish()
         return RunResult(self.run_dir, summary)
+
+    # --------------------------------------------------------------- the steps
+    def _check_rewards(self, batch: TensorDictBase) -> None:
+        for group in self.layout.groups:
+            reward = batch.get(("next", group, "reward"))
+            if not torch.isfinite(reward).all():
+                bad = reward[~torch.isfinite(reward)][0].item()
+                raise NonFiniteError(f"the reward of group {group!r}", bad)
 
     def _record_episodes(self, batch: TensorDictBase) -> dict[str, Any]:
         """Team returns (sum over the episode, mean over the team) of the finished episodes."""
@@ -510,11 +568,18 @@ class _NoProgress:
         pass
 
 
-def _progress(total: int, *, enabled: bool):
+def _progress(total: int, *, enabled: bool, initial: int = 0):
     if not enabled:
         return _NoProgress()
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency
         return _NoProgress()
-    return tqdm(total=total, unit="ep", file=sys.stderr, dynamic_ncols=True, mininterval=1.0)
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit="ep",
+        file=sys.stderr,
+        dynamic_ncols=True,
+        mininterval=1.0,
+    )

@@ -1,0 +1,96 @@
+"""Atomic checkpoints in a run directory.
+
+A checkpoint is a directory ``checkpoints/ckpt-<episodes>``. It is written in full under a
+temporary name (``checkpoints/.tmp-...``), every file and the directory fsync'ed, a
+``COMPLETE`` marker written last, and only then renamed into place (a rename is atomic on
+POSIX); the previous checkpoint is deleted only after that. A process killed at any moment
+therefore leaves the newest *complete* checkpoint loadable, and at most a stale temporary
+directory, which the next write or resume removes.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["CheckpointError", "latest_checkpoint", "write_checkpoint"]
+
+MARKER = "COMPLETE"
+
+
+class CheckpointError(RuntimeError):
+    """Writing or reading a checkpoint failed; the message says what and where."""
+
+
+def _fsync_tree(root: Path) -> None:
+    for dirpath, _, files in os.walk(root):
+        for name in files:
+            with open(Path(dirpath) / name, "rb") as f:
+                os.fsync(f.fileno())
+        _fsync_dir(Path(dirpath))
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    """The complete checkpoints of a run, oldest first."""
+    root = Path(run_dir) / "checkpoints"
+    if not root.exists():
+        return []
+    found = [p for p in root.glob("ckpt-*") if p.is_dir() and (p / MARKER).exists()]
+    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest complete checkpoint, ``None`` if there is none."""
+    found = checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def clean_temporary(run_dir: Path) -> None:
+    """Remove what an interrupted write left behind."""
+    root = Path(run_dir) / "checkpoints"
+    for tmp in root.glob(".tmp-*") if root.exists() else []:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_checkpoint(
+    run_dir: Path, episodes: int, fill: Callable[[Path], None], *, keep: int = 1
+) -> Path:
+    """Write ``checkpoints/ckpt-<episodes>`` atomically; ``fill(tmp_dir)`` writes its files.
+
+    Keeps the ``keep`` newest complete checkpoints. Raises :class:`CheckpointError` on any
+    I/O failure (full disk, unwritable directory), leaving earlier checkpoints untouched.
+    """
+    root = Path(run_dir) / "checkpoints"
+    final = root / f"ckpt-{episodes:09d}"
+    tmp = root / f".tmp-ckpt-{episodes:09d}-{os.getpid()}"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        clean_temporary(run_dir)
+        tmp.mkdir()
+        fill(tmp)
+        (tmp / MARKER).write_text(str(episodes))
+        _fsync_tree(tmp)
+        if final.exists():  # a re-written checkpoint of the same episode (e.g. after resume)
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+        _fsync_dir(root)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        reason = "the disk is full" if err.errno == errno.ENOSPC else err.strerror or str(err)
+        raise CheckpointError(
+            f"could not write checkpoint {final} ({reason}); the previous checkpoint is intact"
+        ) from err
+    for old in checkpoints(run_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final

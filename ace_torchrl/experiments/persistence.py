@@ -1,0 +1,192 @@
+"""Checkpoints, resume and signals for :class:`~ace_torchrl.experiments.runner.Run`.
+
+Every checkpoint is taken at a batch boundary and, in a run that goes on, followed by a full
+collector reset; a resume restores everything and performs that same reset. Interrupted
+(SIGKILL included) and uninterrupted runs therefore play the same episodes and write the
+same ``metrics.csv`` and ``summary.json`` (``tests/test_resume.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import threading
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ace_torchrl.experiments.checkpoint import (
+    CheckpointError,
+    clean_temporary,
+    latest_checkpoint,
+    write_checkpoint,
+)
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, schema_difference
+
+__all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
+
+
+class TrainingError(RuntimeError):
+    """The run stopped on a fault (e.g. a NaN); the message says what, when, and how to resume."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT or SIGTERM stopped the run after writing a checkpoint."""
+
+    def __init__(self, signum: int, run_dir: Path, checkpoint: Path, episodes: int) -> None:
+        self.signum = signum
+        name = signal.Signals(signum).name
+        super().__init__(
+            f"{name} at episode {episodes}: checkpoint written to {checkpoint}; "
+            f"resume with: ace-torchrl resume {run_dir}"
+        )
+
+
+class Persistence:
+    """What :class:`~ace_torchrl.experiments.runner.Run` needs to survive: state, checkpoints,
+    resume, signal handling. Mixed into ``Run``; it reads the run's attributes."""
+
+    # ------------------------------------------------------------- checkpoints
+    def _next_checkpoint(self) -> int | None:
+        every = self.config.checkpoint_every
+        return None if not every else (self.episodes // every + 1) * every
+
+    def _last_good(self) -> str:
+        path = latest_checkpoint(self.run_dir)
+        return f"the last good checkpoint is {path}" if path else "no checkpoint was written yet"
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resume needs besides the replay buffer (written with its own dumps)."""
+        return {
+            "config": self.config.to_dict(),
+            "agent": self.agent.state_dict(),
+            "noise": [m.state_dict() for m in self.noise],
+            "hook": self.hook.state_dict(),
+            "counters": {
+                "episodes": self.episodes,
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "credit": self._credit,
+                "noise_frames": self._noise_frames,
+                "next_eval": self._next_eval,
+                "metrics_rows": self.metrics.rows if self.metrics is not None else 0,
+                "elapsed": self._elapsed,
+            },
+            "returns": {
+                p: {t: list(v) for t, v in teams.items()} for p, teams in self._returns.items()
+            },
+            "phase_wall": dict(self._phase_wall),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+                "env": self.env.get_rng_state(),
+                "eval_env": None if self._eval_env is None else self._eval_env.get_rng_state(),
+            },
+        }
+
+    def checkpoint(self) -> Path:
+        """Write an atomic checkpoint of the whole run (see :mod:`.checkpoint`).
+
+        Every checkpoint is taken at a batch boundary and, in a run that goes on, followed by
+        a full collector reset, which is exactly where a resume starts: restore, then reset.
+        Interrupted and uninterrupted runs therefore play the same episodes.
+        """
+        state = self.state_dict()
+
+        def fill(tmp: Path) -> None:
+            torch.save(state, tmp / "state.pt")
+            self.buffer.dumps(tmp / "buffer")
+
+        try:
+            return write_checkpoint(self.run_dir, self.episodes, fill)
+        except (OSError, CheckpointError) as err:
+            raise TrainingError(str(err)) from err
+
+    @classmethod
+    def resume(cls, run_dir: str | Path) -> Persistence:
+        """A run rebuilt from ``run_dir``'s newest complete checkpoint, ready to :meth:`run`.
+
+        Refuses (``ConfigError``) when there is no complete checkpoint, when this code's
+        config schema differs from the one the run was started with, or when
+        ``config.json`` no longer matches the config the checkpoint was taken with.
+        """
+        run_dir = Path(run_dir)
+        config_path = run_dir / "config.json"
+        if not config_path.exists():
+            raise ConfigError(f"{str(run_dir)!r} is not a run directory (no config.json)")
+        saved = json.loads(config_path.read_text())
+        diff = schema_difference(saved.pop("schema", {}))
+        if diff:
+            raise ConfigError(
+                f"the run in {str(run_dir)!r} was made by another version of the config schema: "
+                + "; ".join(diff)
+            )
+        saved.pop("resolved_schedule", None)
+        config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
+        clean_temporary(run_dir)
+        ckpt = latest_checkpoint(run_dir)
+        if ckpt is None:
+            raise ConfigError(f"{str(run_dir)!r} has no complete checkpoint to resume from")
+        state = torch.load(ckpt / "state.pt", weights_only=False)
+        changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
+        if changed:
+            detail = ", ".join(
+                f"{k}: {state['config'].get(k)!r} -> {getattr(config, k)!r}" for k in changed
+            )
+            raise ConfigError(f"config.json no longer matches the run's checkpoint ({detail})")
+        run = cls(config, _resuming=True)
+        run._restore(ckpt, state)
+        return run
+
+    def _restore(self, ckpt: Path, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        for module, module_state in zip(self.noise, state["noise"], strict=True):
+            module.load_state_dict(module_state)
+        self.hook.load_state_dict(state["hook"])  # puts the env in the phase it had reached
+        self.buffer.loads(ckpt / "buffer")
+        c = state["counters"]
+        self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
+        self._credit, self._noise_frames, self._next_eval = (
+            c["credit"],
+            c["noise_frames"],
+            c["next_eval"],
+        )
+        self._elapsed = c["elapsed"]
+        self._returns = defaultdict(lambda: defaultdict(list))
+        for p, teams in state["returns"].items():
+            for team, values in teams.items():
+                self._returns[int(p)][team] = list(values)
+        self._phase_wall = defaultdict(float, {int(k): v for k, v in state["phase_wall"].items()})
+        self._metrics_keep_rows = c["metrics_rows"]  # run() drops the rows after this checkpoint
+        rng = state["rng"]
+        if rng["eval_env"] is not None:
+            self.evaluate(())  # builds the evaluation env; its state is restored next
+            self._eval_env.set_rng_state(rng["eval_env"])
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        self.env.set_rng_state(rng["env"])
+        self.collector.reset()  # where the interrupted run went on after this checkpoint
+
+    # ----------------------------------------------------------------- signals
+    def _install_signal_handlers(self) -> dict[int, Any]:
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def stop(signum, frame):  # finish the iteration, checkpoint, then stop
+            self._stop = signum
+
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, stop)
+        return previous
+
+
+def restore_signal_handlers(previous: dict[int, Any]) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)

@@ -1,0 +1,281 @@
+"""Runs that survive: kill -9 at any moment and resume to the same result; faults; signals."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from ace_torchrl.experiments import ConfigError, Run, TrainConfig, get_method
+from ace_torchrl.experiments.checkpoint import CheckpointError, latest_checkpoint
+from ace_torchrl.experiments.runner import Interrupted, TrainingError
+
+TIMING = {"wall_s", "env_steps_per_s"}  # the only columns that may differ between two runs
+
+
+def config(run_dir: Path, **overrides) -> TrainConfig:
+    base = dict(
+        preset="ablation",
+        method="ace-d",
+        backend="vmas",
+        episodes=60,
+        num_envs=10,
+        batch_size=64,
+        buffer_size=5000,
+        learning_starts=300,
+        num_cells=(16, 16),
+        eval_episodes=8,
+        eval_every=30,
+        checkpoint_every=20,
+        run_dir=str(run_dir),
+        progress=False,
+    )
+    base.update(overrides)
+    if get_method(base["method"]).adaptive_weighting:
+        base.setdefault("aw_m", 10)
+    return TrainConfig(**base)
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+def comparable(summary: dict) -> dict:
+    out = {k: v for k, v in summary.items() if k != "wall_s"}
+    out["phases"] = [{k: v for k, v in p.items() if k != "wall_s"} for p in summary["phases"]]
+    return out
+
+
+CHILD = """
+import sys, time
+from pathlib import Path
+import ace_torchrl.experiments.checkpoint as ck
+from ace_torchrl.experiments import Run, TrainConfig
+cfg = TrainConfig.from_dict({config!r})
+stall_at = {stall_at!r}
+if stall_at is not None:  # stall inside the write of checkpoint `stall_at`, to be killed there
+    original = ck._fsync_tree
+    def stalling(root):
+        if root.name.startswith(f".tmp-ckpt-{{stall_at:09d}}"):
+            (Path(cfg.run_dir) / "STALLED").write_text("")
+            time.sleep(120)
+        original(root)
+    ck._fsync_tree = stalling
+Run(cfg).run()
+"""
+
+
+def kill_child(cfg: TrainConfig, *, wait_for: str, stall_at: int | None = None) -> None:
+    code = CHILD.format(config=cfg.to_dict(), stall_at=stall_at)
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.time() + 240
+    target = Path(cfg.run_dir) / wait_for
+    while not target.exists():
+        if child.poll() is not None:
+            raise AssertionError(
+                f"the child ended before {wait_for}: {child.stderr.read().decode()[-2000:]}"
+            )
+        assert time.time() < deadline, f"{wait_for} never appeared"
+        time.sleep(0.02)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("whole") / "run"
+    result = Run(config(run_dir)).run()
+    return comparable(result.summary), rows(run_dir)
+
+
+@pytest.mark.parametrize(
+    "wait_for, stall_at",
+    [
+        ("checkpoints/ckpt-000000020/COMPLETE", None),  # killed between checkpoints
+        ("STALLED", 40),  # killed while checkpoint 40 is being written
+    ],
+    ids=["between-checkpoints", "during-a-checkpoint-write"],
+)
+def test_sigkill_then_resume_equals_the_uninterrupted_run(
+    tmp_path, uninterrupted, wait_for, stall_at
+):
+    run_dir = tmp_path / "run"
+    kill_child(config(run_dir), wait_for=wait_for, stall_at=stall_at)
+    assert not (run_dir / "summary.json").exists()
+    if stall_at is not None:
+        assert list((run_dir / "checkpoints").glob(".tmp-*"))  # the half-written one
+    assert latest_checkpoint(run_dir).name == "ckpt-000000020"
+    result = Run.resume(run_dir).run()
+    summary, table = uninterrupted
+    assert comparable(result.summary) == summary
+    assert rows(run_dir) == table  # no duplicated, no missing rows
+    assert [int(r["episodes"]) for r in rows(run_dir)] == list(range(10, 61, 10))
+    assert not list((run_dir / "checkpoints").glob(".tmp-*"))
+
+
+def test_the_hook_never_fires_twice_or_skips_across_a_resume(tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = config(run_dir, preset="continuous_1", episodes=120, checkpoint_every=30)
+    kill_child(cfg, wait_for="checkpoints/ckpt-000000030/COMPLETE")
+    summary = Run.resume(run_dir).run().summary
+    assert summary["changes"] == [{"phase": 1, "episode": 20}, {"phase": 2, "episode": 70}]
+
+
+def test_resuming_a_finished_run_changes_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    first = Run(config(run_dir)).run().summary
+    again = Run.resume(run_dir).run().summary
+    assert again == first
+    assert len(rows(run_dir)) == 6
+
+
+def test_resume_refuses_a_changed_config_or_schema(tmp_path):
+    run_dir = tmp_path / "run"
+    Run(config(run_dir, episodes=40)).run()
+    saved = json.loads((run_dir / "config.json").read_text())
+    edited = dict(saved, lr_actor=0.5)
+    (run_dir / "config.json").write_text(json.dumps(edited))
+    with pytest.raises(
+        ConfigError, match=r"no longer matches the run's checkpoint \(lr_actor: 0.01 -> 0.5\)"
+    ):
+        Run.resume(run_dir)
+    schema = dict(saved["schema"])
+    schema["old_field"] = "int"
+    del schema["tau"]
+    (run_dir / "config.json").write_text(json.dumps(dict(saved, schema=schema)))
+    with pytest.raises(
+        ConfigError, match=r"'tau' is new in this version.*'old_field' no longer exists"
+    ):
+        Run.resume(run_dir)
+    with pytest.raises(ConfigError, match="not a run directory"):
+        Run.resume(tmp_path / "nothing")
+
+
+def test_resume_without_a_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    kill_child(config(run_dir), wait_for="metrics.csv")
+    with pytest.raises(ConfigError, match="no complete checkpoint"):
+        Run.resume(run_dir)
+
+
+def test_nan_in_a_reward_stops_with_its_name_and_episode(tmp_path):
+    run = Run(config(tmp_path / "run"))
+    original = run.env._step
+    calls = {"n": 0}
+
+    def poisoned(td):
+        out = original(td)
+        calls["n"] += 1
+        if calls["n"] == 25 * 3 + 5:  # inside the 4th batch, after the checkpoint at 20
+            out["agent", "reward"][0, 0] = float("nan")
+        return out
+
+    run.env._step = poisoned
+    with pytest.raises(
+        TrainingError,
+        match=r"the reward of group 'agent' became nan at episode 30.*last good checkpoint is .*ckpt-000000020",
+    ):
+        run.run()
+    assert Run.resume(tmp_path / "run").episodes == 20  # still loadable
+
+
+def test_nan_in_a_loss_or_gradient_stops_before_touching_the_parameters(tmp_path):
+    run = Run(config(tmp_path / "run"))
+    with torch.no_grad():
+        run.agent.critic.rest.weights[0][0, 0, 0] = float("inf")
+    with pytest.raises(
+        TrainingError,
+        match=r"(loss_value|loss_actor|gradient of the \w+) became (nan|inf) at episode \d+",
+    ):
+        run.run()
+
+
+def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(tmp_path):
+    run = Run(config(tmp_path / "run", checkpoint_every=0))
+    original = run._record_episodes
+
+    def signal_once(batch):
+        out = original(batch)
+        if run.episodes == 30:
+            run._stop = signal.SIGTERM  # what the handler does
+        return out
+
+    run._record_episodes = signal_once
+    with pytest.raises(
+        Interrupted,
+        match=r"SIGTERM at episode 30: checkpoint written to .*ckpt-000000030; resume with: ace-torchrl resume",
+    ):
+        run.run()
+    resumed = Run.resume(tmp_path / "run")
+    assert resumed.episodes == 30
+    assert resumed.run().summary["episodes"] == 60
+
+
+def test_a_real_sigterm_is_caught(tmp_path):
+    run_dir = tmp_path / "run"
+    code = textwrap.dedent(
+        f"""
+        from ace_torchrl.experiments.cli import main
+        raise SystemExit(main(["train", "--run-dir", {str(run_dir)!r}, "--no-progress", "--episodes", "6000",
+                               "--num-envs", "10", "checkpoint_every=0", "batch_size=64", "buffer_size=5000",
+                               "learning_starts=300", "num_cells=16,16", "eval_episodes=8"]))
+        """
+    )
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.time() + 120
+    while (
+        not (run_dir / "metrics.csv").exists()
+        or len((run_dir / "metrics.csv").read_text().splitlines()) < 3
+    ):
+        assert time.time() < deadline and child.poll() is None
+        time.sleep(0.05)
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=60)
+    assert child.returncode == 143, err[-2000:]
+    assert "resume with: ace-torchrl resume" in err and "Traceback" not in err
+    assert latest_checkpoint(run_dir) is not None
+
+
+def test_a_failing_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch):
+    import ace_torchrl.experiments.checkpoint as ck
+
+    run = Run(config(tmp_path / "run"))
+    original = ck._fsync_tree
+
+    def full_disk(root):
+        if "000000040" in root.name:
+            raise OSError(28, "No space left on device")
+        original(root)
+
+    monkeypatch.setattr(ck, "_fsync_tree", full_disk)
+    with pytest.raises(
+        TrainingError,
+        match=r"could not write checkpoint .*ckpt-000000040 \(the disk is full\); the previous checkpoint is intact",
+    ):
+        run.run()
+    assert latest_checkpoint(tmp_path / "run").name == "ckpt-000000020"
+    assert not list((tmp_path / "run" / "checkpoints").glob(".tmp-*"))
+    with pytest.raises(CheckpointError):
+        ck.write_checkpoint(
+            tmp_path / "run", 99, lambda p: (_ for _ in ()).throw(OSError(13, "Permission denied"))
+        )
+
+
+def test_unwritable_run_dir_is_refused_before_anything(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(ConfigError, match="is not writable"):
+        Run(config(blocker / "run"))
