@@ -28,7 +28,7 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	rm -rf demo_out/ace-d
 	$(VENV)/bin/ace-torchrl train --preset ablation --method ace-d --backend vmas \
-		--episodes 12000 --run-dir demo_out/ace-d
+		--episodes 12000 --run-dir demo_out/ace-d keep_checkpoints=false
 
 # The dynamic environment alone: random actions through one scheduled change, phases drawn.
 env-demo: $(STAMP)

@@ -132,6 +132,12 @@ def test_the_hook_never_fires_twice_or_skips_across_a_resume(tmp_path):
     assert summary["changes"] == [{"phase": 1, "episode": 20}, {"phase": 2, "episode": 70}]
 
 
+def test_finished_runs_can_drop_their_checkpoints(tmp_path):
+    run_dir = tmp_path / "run"
+    Run(config(run_dir, keep_checkpoints=False)).run()
+    assert (run_dir / "summary.json").exists() and not (run_dir / "checkpoints").exists()
+
+
 def test_resuming_a_finished_run_changes_nothing(tmp_path):
     run_dir = tmp_path / "run"
     first = Run(config(run_dir)).run().summary

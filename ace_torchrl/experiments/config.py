@@ -79,6 +79,7 @@ class TrainConfig:
     eval_episodes: int = 100
     run_dir: str | None = None
     checkpoint_every: int = 5000  # episodes between checkpoints (0: only at the end)
+    keep_checkpoints: bool = True  # False: delete them once the run has finished
     progress: bool = True
     # scenario options handed to make_tag_env, over the preset's (e.g. {"mpe_faithful": false})
     env_options: dict[str, Any] = field(default_factory=dict)
@@ -345,6 +346,12 @@ def validate(cfg: TrainConfig) -> None:
         "'cpu', 'cuda' or 'cuda:N'",
     )
     _require(isinstance(cfg.progress, bool), "progress", cfg.progress, "true or false")
+    _require(
+        isinstance(cfg.keep_checkpoints, bool),
+        "keep_checkpoints",
+        cfg.keep_checkpoints,
+        "true or false",
+    )
     _require(isinstance(cfg.share_params, bool), "share_params", cfg.share_params, "true or false")
     _require(
         isinstance(cfg.env_options, dict),

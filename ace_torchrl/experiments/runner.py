@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections import defaultdict
@@ -411,7 +412,10 @@ class Run(Persistence):
             tmp = summary_path.with_suffix(".json.tmp")
             tmp.write_text(json.dumps(summary, indent=2))
             os.replace(tmp, summary_path)
-            self.checkpoint()
+            if cfg.keep_checkpoints:
+                self.checkpoint()
+            else:  # a finished run needs none (e.g. a sweep's, or the demo's)
+                shutil.rmtree(self.run_dir / "checkpoints", ignore_errors=True)
         except NonFiniteError as err:
             raise TrainingError(
                 f"{err} at episode {self.episodes} (update {self.updates}); {self._last_good()}"
