@@ -1,5 +1,5 @@
 # Two commands are the whole set-up on a fresh machine: `make test` and `make demo`.
-# Both create .venv when it is missing and install the package with its dev extra.
+# Both create .venv when it is missing and install the package with its dev and ray extras.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,ray]"
 	$(PY) -c "import torchrl.data as d; d.PrioritizedSampler(8, 0.6, 0.4)"
 	touch $(STAMP)
 

@@ -8,7 +8,14 @@ import json
 import pytest
 import torch
 
-from ace_torchrl.experiments import METHODS, Run, TrainConfig, get_method, register
+from ace_torchrl.experiments import (
+    METHODS,
+    ConfigError,
+    Run,
+    TrainConfig,
+    get_method,
+    register,
+)
 from ace_torchrl.experiments.methods import Method
 from ace_torchrl.experiments.runner import METRIC_COLUMNS
 
@@ -191,3 +198,75 @@ def test_tensorboard_logger_or_a_clear_error(tmp_path):
     else:
         result = Run(tiny(tmp_path, logger="tensorboard")).run()
         assert any((result.run_dir / "tensorboard").rglob("events.out.tfevents*"))
+
+
+class _AlarmAt:
+    """A stand-in change detector that raises one alarm at a given episode."""
+
+    def __init__(self, run, episode):
+        self.run, self.episode = run, episode
+
+    def update(self, value):
+        return self.run.episodes == self.episode
+
+    def reset(self):
+        pass
+
+    def state_dict(self):
+        return {}
+
+
+def test_ace_d_auto_acts_on_its_detector_not_on_the_schedule(tmp_path):
+    run = Run(tiny(tmp_path, method="ace-d-auto"))
+    run._change_detectors = {"hunters": _AlarmAt(run, 40), "prey": _AlarmAt(run, -1)}
+    summary = run.run().summary
+    table = rows(run.run_dir)
+    assert summary["changes"] == [{"phase": 1, "episode": 20}]  # the env still changed at 20
+    assert summary["detections"] == [40]
+    # nothing happened at the real change; screening and AW start at the alarm
+    assert [r["es_screening"] for r in table] == ["0", "0", "0", "1", "1", "1"]
+    assert [r["aw_active"] for r in table] == ["0", "0", "0", "1", "1", "1"]
+    # the batch that raised the alarm is post-change evidence: it opens the window
+    assert [int(r["es_window"]) for r in table[3:5]] == [10 * 25, 20 * 25]
+
+
+def test_ace_d_auto_with_its_real_detector_on_a_quiet_stream(tmp_path):
+    summary = Run(tiny(tmp_path, method="ace-d-auto")).run().summary
+    # 6 batches cannot fill the detector's 8-batch window: no alarm, so no change actions
+    assert summary["detections"] == []
+    assert {r["es_screening"] for r in rows(tmp_path / "run")} == {"0"}
+
+
+class _Converged:
+    def __init__(self, run, after):
+        self.run, self.after = run, after
+
+    @property
+    def converged(self):
+        return self.run.episodes >= self.after
+
+    def update(self, episode, value):
+        pass
+
+    def reset(self, episode):
+        pass
+
+    def state_dict(self):
+        return {}
+
+
+@pytest.mark.parametrize("aw_stop", [None, "never"])  # None: "steady"
+def test_aw_switches_off_once_both_teams_settle(tmp_path, aw_stop):
+    run = Run(tiny(tmp_path, method="aw", episodes=120, aw_stop=aw_stop))
+    # the change is at 40; the hunters settle at 50, the prey at 80: AW stops at the later
+    run._aw_detectors = {"hunters": _Converged(run, 50), "prey": _Converged(run, 80)}
+    run.run()
+    got = "".join(r["aw_active"] for r in rows(run.run_dir))  # a row every 10 episodes
+    assert got == ("000111111111" if aw_stop == "never" else "000111100000")
+
+
+def test_aw_stop_is_refused_without_aw(tmp_path):
+    with pytest.raises(ConfigError, match="aw_stop"):
+        Run(tiny(tmp_path, method="ma-d", aw_stop="steady"))
+    with pytest.raises(ConfigError, match="aw_stop"):
+        Run(tiny(tmp_path, method="aw", aw_stop="sometimes"))

@@ -4,6 +4,9 @@
         [--episodes N] [--num-envs N] [--logger csv|wandb|tensorboard] [--device cpu|cuda] \\
         [--run-dir DIR] [--checkpoint-every N] [key=value ...]
     ace-torchrl resume RUN_DIR
+    ace-torchrl sweep --preset P --methods ma-s,ma-d,es,aw,ace-d --seeds 0-4 \\
+        [--executor local|ray] [--workers N] [--runs-dir DIR] [key=value ...]
+    ace-torchrl report RUNS_DIR/<preset> [--out DIR] [--beside OTHER_RUNS_DIR]
 
 Exit status: 0 done; 2 bad input (one line naming the option, before anything is built or
 written); 1 a fault stopped the run (a NaN, an unwritable checkpoint: one line, the last
@@ -17,6 +20,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides
 
@@ -47,6 +51,29 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("overrides", nargs="*", metavar="key=value", help="any TrainConfig field")
     resume = sub.add_parser("resume", help="continue a run from its newest complete checkpoint")
     resume.add_argument("run_dir")
+    sweep = sub.add_parser(
+        "sweep", help="many methods x seeds of one preset, skipping finished runs"
+    )
+    sweep.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    sweep.add_argument(
+        "--methods", required=True, help="e.g. ma-s,ma-d,es,aw,ace-d or ace-d:aw_mode=paper"
+    )
+    sweep.add_argument("--seeds", required=True, help="e.g. 0-4 or 0,2,5")
+    sweep.add_argument("--executor", default="local", choices=["local", "ray"])
+    sweep.add_argument("--workers", type=int, default=None)
+    sweep.add_argument("--ray-address", default=None)
+    sweep.add_argument("--runs-dir", default="runs")
+    sweep.add_argument("--backend", default="vmas", choices=list(BACKENDS))
+    sweep.add_argument("--episodes", type=int, default=None)
+    sweep.add_argument("--logger", default="csv", choices=list(LOGGERS))
+    sweep.add_argument("overrides", nargs="*", metavar="key=value", help="for every run")
+    report = sub.add_parser("report", help="tables and figures from a tree of runs")
+    report.add_argument("runs_dir", help="RUNS_DIR/<preset> (holding <method>/seed<k>/)")
+    report.add_argument("--out", default=None, help="default: RUNS_DIR/report")
+    report.add_argument(
+        "--beside", default=None, help="another tree reported beside (e.g. MPE runs)"
+    )
+    report.add_argument("--beside-label", default="beside")
     return parser
 
 
@@ -96,12 +123,64 @@ def _print_summary(summary: dict) -> None:
             print(f"    {label}: hunters {teams['hunters']:7.2f}, prey {teams['prey']:7.2f}")
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.sweep import plan, run_sweep
+
+    options = parse_overrides(args.overrides)
+    options.update(backend=args.backend, logger=args.logger)
+    if args.episodes is not None:
+        options["episodes"] = args.episodes
+    jobs = plan(args.preset, args.methods, args.seeds, args.runs_dir, **options)
+    todo = sum(j.action != "skip" for j in jobs)
+    print(f"sweep: {len(jobs)} runs, {len(jobs) - todo} already finished, {todo} to run")
+    jobs = run_sweep(
+        jobs, executor=args.executor, workers=args.workers, ray_address=args.ray_address
+    )
+    failed = [j for j in jobs if not j.result.get("ok")]
+    for j in jobs:
+        state = (
+            "skipped"
+            if j.result.get("skipped")
+            else "ok"
+            if j.result.get("ok")
+            else "FAILED: " + j.result["error"]
+        )
+        print(f"  {j.label}/seed{j.config.seed}: {state}")
+    print(f"runs directory: {Path(args.runs_dir) / args.preset}")
+    return 1 if failed else 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.report import build_report, write_report
+
+    report = build_report(args.runs_dir)
+    beside = None
+    if args.beside:
+        beside = build_report(args.beside)
+        beside["label"] = args.beside_label
+    out = write_report(report, args.out or Path(args.runs_dir) / "report", beside=beside)
+    for claim in report["claims"]:
+        print(
+            f"change {claim['change']}: {claim['claim']}: {claim['verdict']} ({claim['evidence']})"
+        )
+    if report["excluded"]:
+        print(
+            f"excluded: {', '.join(e['run'] + ' (' + e['problem'] + ')' for e in report['excluded'])}"
+        )
+    print(f"report written to {out}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
     try:
+        if args.command == "sweep":
+            return _sweep(args)
+        if args.command == "report":
+            return _report(args)
         run = Run(_config(args)) if args.command == "train" else Run.resume(args.run_dir)
     except ConfigError as err:
         print(f"ace-torchrl: error: {err}", file=sys.stderr)

@@ -67,7 +67,8 @@ class TrainConfig:
     # (None: the default below; setting one for a method without its mechanism is refused)
     aw_mode: str | None = None  # "one_plus", provisional: see AdaptiveWeightingLoss's `mode`
     aw_m: int | None = None  # 100 episodes per benchmark
-    aw_max_episodes: int | None = None  # None: AW stays on until the next change or the end
+    aw_max_episodes: int | None = None  # None: no cap (AW may still stop at steady state)
+    aw_stop: str | None = None  # "steady": off once both teams' curves settle; "never"
     es_min_window: int | None = None  # None: the batch size
     per_alpha: float | None = None  # 0.6
     per_beta: float | None = None  # 0.4
@@ -301,6 +302,12 @@ def validate(cfg: TrainConfig) -> None:
         f"one of {list(AW_MODES)} or None",
     )
     _require(
+        cfg.aw_stop in (None, "steady", "never"),
+        "aw_stop",
+        cfg.aw_stop,
+        "'steady', 'never' or None",
+    )
+    _require(
         cfg.per_alpha is None or (_is_num(cfg.per_alpha) and cfg.per_alpha >= 0),
         "per_alpha",
         cfg.per_alpha,
@@ -316,7 +323,7 @@ def validate(cfg: TrainConfig) -> None:
     mechanisms = (
         (
             "Adaptive Weighting",
-            ("aw_mode", "aw_m", "aw_max_episodes"),
+            ("aw_mode", "aw_m", "aw_max_episodes", "aw_stop"),
             lambda m: m.adaptive_weighting,
         ),
         ("Experience Screening", ("es_min_window",), lambda m: m.sampler == "screened"),

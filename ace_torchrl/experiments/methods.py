@@ -14,6 +14,10 @@ Change actions (the runner implements each):
 * ``reset_networks``: actors, critics and their targets are re-initialised.
 * ``reset_optimizers``: fresh Adam states.
 * ``reset_noise``: the exploration noise anneals again from its initial scale.
+
+``trigger="detector"`` runs the actions when a change detector (Page-Hinkley on the teams'
+per-batch returns, :class:`~ace_torchrl.metrics.PageHinkley`) raises an alarm instead of
+when the schedule changes the environment (``ace-d-auto``).
 """
 
 from __future__ import annotations
@@ -49,6 +53,9 @@ class Method:
     sampler: Literal["uniform", "screened", "per"] = "uniform"
     adaptive_weighting: bool = False
     on_change: tuple[str, ...] = ()
+    #: what runs ``on_change``: the environment's schedule, or a change detector on the
+    #: teams' returns (the learner is not told the schedule)
+    trigger: Literal["schedule", "detector"] = "schedule"
 
     def __post_init__(self) -> None:
         if self.sampler not in ("uniform", "screened", "per"):
@@ -64,6 +71,8 @@ class Method:
             raise ValueError("mark_change needs sampler='screened'")
         if "aw_on_change" in self.on_change and not self.adaptive_weighting:
             raise ValueError("aw_on_change needs adaptive_weighting=True")
+        if self.trigger not in ("schedule", "detector"):
+            raise ValueError(f"trigger must be 'schedule' or 'detector', got {self.trigger!r}")
 
 
 METHODS: dict[str, Method] = {}
@@ -105,6 +114,14 @@ for _m in (
         sampler="screened",
         adaptive_weighting=True,
         on_change=("mark_change", "aw_on_change"),
+    ),
+    Method(
+        "ace-d-auto",
+        "ACE-D triggered by a Page-Hinkley change detector on the teams' returns",
+        sampler="screened",
+        adaptive_weighting=True,
+        on_change=("mark_change", "aw_on_change"),
+        trigger="detector",
     ),
     Method("per", "MADDPG with TorchRL's PrioritizedSampler, continuing", sampler="per"),
     Method(

@@ -66,6 +66,9 @@ class Persistence:
             "agent": self.agent.state_dict(),
             "noise": [m.state_dict() for m in self.noise],
             "hook": self.hook.state_dict(),
+            "aw_detectors": {t: d.state_dict() for t, d in self._aw_detectors.items()},
+            "change_detectors": {t: d.state_dict() for t, d in self._change_detectors.items()},
+            "detections": list(self.detections),
             "counters": {
                 "episodes": self.episodes,
                 "env_steps": self.env_steps,
@@ -148,6 +151,11 @@ class Persistence:
         for module, module_state in zip(self.noise, state["noise"], strict=True):
             module.load_state_dict(module_state)
         self.hook.load_state_dict(state["hook"])  # puts the env in the phase it had reached
+        for team, detector in self._aw_detectors.items():
+            detector.load_state_dict(state["aw_detectors"][team])
+        for team, detector in self._change_detectors.items():
+            detector.load_state_dict(state["change_detectors"][team])
+        self.detections = list(state["detections"])
         self.buffer.loads(ckpt / "buffer")
         c = state["counters"]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]

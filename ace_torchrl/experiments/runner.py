@@ -56,6 +56,7 @@ from ace_torchrl.experiments.persistence import (
     restore_signal_handlers,
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger
+from ace_torchrl.metrics import OnlineSteadyState, PageHinkley
 from ace_torchrl.trainers import EnvChangeHook
 
 __all__ = [
@@ -171,6 +172,9 @@ class Run(Persistence):
                 "mode": cfg.aw_mode or "one_plus",
                 "m": cfg.aw_m or 100,
                 "max_duration": cfg.aw_max_episodes,
+                "stop_criterion": self._aw_converged
+                if (cfg.aw_stop or "steady") == "steady"
+                else None,
                 "seed": cfg.seed,
             }
         self.agent = MADDPG(
@@ -221,7 +225,7 @@ class Run(Persistence):
         self.hook = EnvChangeHook(
             self.schedule,
             self.env,
-            on_change=self._on_change,
+            on_change=self._on_change if self.method.trigger == "schedule" else (),
             collector=self.collector,
             logger=self.logger,
         )
@@ -229,6 +233,11 @@ class Run(Persistence):
         self._eval_env = None
         self._stop: int | None = None  # a signal asked the run to stop
         self._metrics_keep_rows: int | None = None  # set by a resume
+        # AW switches off once both teams' curves settle after a change (DESIGN.md 2.3)
+        self._aw_detectors = {team: OnlineSteadyState() for team in TEAMS.values()}
+        # trigger="detector" methods: a change detector per team, and the alarms' episodes
+        self._change_detectors = {team: PageHinkley() for team in TEAMS.values()}
+        self.detections: list[int] = []
         # counters
         self.episodes = 0
         self.env_steps = 0
@@ -307,11 +316,25 @@ class Run(Persistence):
         for action in self.method.on_change:
             getattr(self, f"_action_{action}")()
 
+    def _detect_change(self, finished: dict[str, Any]) -> None:
+        """Feed the change detectors; on an alarm, the method's change actions run now."""
+        alarms = [d.update(finished[team]) for team, d in self._change_detectors.items()]
+        if any(alarms):
+            self.detections.append(self.episodes)
+            for detector in self._change_detectors.values():
+                detector.reset()
+            self._on_change(self.hook.phase, self.episodes)
+
     def _action_mark_change(self) -> None:
         self.buffer.mark_change()
 
     def _action_aw_on_change(self) -> None:
         self.agent.aw.on_change()
+        for detector in self._aw_detectors.values():
+            detector.reset(self.episodes)
+
+    def _aw_converged(self) -> bool:
+        return all(d.converged for d in self._aw_detectors.values())
 
     def _action_reset_buffer(self) -> None:
         self.buffer.empty()
@@ -371,6 +394,11 @@ class Run(Persistence):
                 self._check_rewards(batch)
                 finished = self._record_episodes(batch)
                 self.env_steps += batch.numel()
+                if finished["count"]:
+                    for team, detector in self._aw_detectors.items():
+                        detector.update(self.episodes, finished[team])
+                    if self.method.trigger == "detector":
+                        self._detect_change(finished)
 
                 self.buffer.extend(self.layout.joint_transitions(batch).reshape(-1))
                 if self.agent.aw is not None:
@@ -551,6 +579,7 @@ class Run(Persistence):
             "updates": self.updates,
             "wall_s": round(wall, 3),
             "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
+            "detections": list(self.detections),
             "scheduled_changes": list(self.schedule.change_episodes),
             "phases": phases,
             "final_eval": final_eval,

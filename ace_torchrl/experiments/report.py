@@ -1,0 +1,453 @@
+"""``ace-torchrl report``: the paper's tables and figures from a tree of runs.
+
+Reads ``RUNS_DIR/<label>/seed<k>/`` (one preset), computes per run and per change the
+steady state of the hunters' and the prey's curves (:mod:`ace_torchrl.metrics`), and per
+method the mean and a 95% confidence interval over seeds of the stable reward ``R``, the
+local-optimum degree ``sigma`` (against MA-S), the number of training ``k``, and the reward
+and efficiency growth rates (against MA-D), in the layout of the paper's Table 3 with the
+paper's own numbers beside. Intervals are SciPy's bootstrap (``scipy.stats.bootstrap``,
+percentile method, 10,000 resamples, seeded); with one seed there is no interval. A run that
+is partial (no ``summary.json``) or corrupt is listed as such and never averaged in.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ace_torchrl.experiments.config import ConfigError
+from ace_torchrl.metrics import (
+    efficiency_growth_rate,
+    local_optimum_degree,
+    match_detections,
+    reward_growth_rate,
+    steady_state,
+    trapped,
+)
+
+__all__ = ["PAPER", "RunRecord", "build_report", "load_runs", "write_report"]
+
+#: The paper's Table 3 (ablation): R, sigma, trapped, k, reward / efficiency growth rate (%).
+PAPER: dict[str, dict[str, dict[str, Any]]] = {
+    "ablation": {
+        "ma-s": {"R": 31.28, "sigma": 0.0, "trapped": False, "k": 13, "rgr": 32.32, "egr": -85.71},
+        "ma-d": {"R": 23.64, "sigma": -0.244, "trapped": True, "k": 7, "rgr": 0.0, "egr": 0.0},
+        "es": {"R": 26.46, "sigma": -0.154, "trapped": False, "k": 9, "rgr": 8.5, "egr": -28.6},
+        "aw": {"R": 29.48, "sigma": -0.058, "trapped": False, "k": 16, "rgr": 24.7, "egr": -128.6},
+        "ace-d": {"R": 29.56, "sigma": -0.055, "trapped": False, "k": 6, "rgr": 25.0, "egr": 14.3},
+    }
+}
+TEAMS = ("hunters", "prey")
+
+
+@dataclass
+class RunRecord:
+    """One run directory: its config, curve and summary, or why it cannot be used."""
+
+    path: Path
+    label: str
+    seed: int | None
+    config: dict[str, Any] = field(default_factory=dict)
+    curve: dict[str, np.ndarray] = field(default_factory=dict)
+    summary: dict[str, Any] | None = None
+    problem: str = ""
+
+    @property
+    def usable(self) -> bool:
+        return not self.problem
+
+
+def _read_run(path: Path, label: str) -> RunRecord:
+    seed = int(path.name[4:]) if path.name.startswith("seed") and path.name[4:].isdigit() else None
+    rec = RunRecord(path, label, seed)
+    try:
+        rec.config = json.loads((path / "config.json").read_text())
+    except FileNotFoundError:
+        rec.problem = "corrupt: no config.json"
+        return rec
+    except json.JSONDecodeError as err:
+        rec.problem = f"corrupt: config.json is not JSON ({err.msg})"
+        return rec
+    try:
+        with open(path / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        need = ("episodes", "hunters_return", "prey_return")
+        if not rows or any(k not in rows[0] for k in need):
+            rec.problem = "corrupt: metrics.csv lacks episodes/returns"
+            return rec
+        rec.curve = {
+            "episodes": np.array([float(r["episodes"]) for r in rows]),
+            "hunters": np.array([float(r["hunters_return"] or "nan") for r in rows]),
+            "prey": np.array([float(r["prey_return"] or "nan") for r in rows]),
+        }
+    except (FileNotFoundError, ValueError) as err:
+        rec.problem = f"corrupt: metrics.csv unreadable ({err})"
+        return rec
+    try:
+        rec.summary = json.loads((path / "summary.json").read_text())
+    except FileNotFoundError:
+        rec.problem = f"partial: no summary.json ({int(rec.curve['episodes'][-1])} episodes so far)"
+    except json.JSONDecodeError:
+        rec.problem = "corrupt: summary.json is not JSON"
+    return rec
+
+
+def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
+    """The preset and every run under ``runs_dir`` (``<label>/seed<k>``).
+
+    Raises ``ConfigError`` when there is no run, or runs of several presets (or backends)
+    are mixed.
+    """
+    root = Path(runs_dir)
+    if not root.is_dir():
+        raise ConfigError(f"runs directory {str(root)!r} does not exist")
+    records = [
+        _read_run(seed_dir, label_dir.name)
+        for label_dir in sorted(p for p in root.iterdir() if p.is_dir())
+        for seed_dir in sorted(
+            p for p in label_dir.iterdir() if p.is_dir() and p.name.startswith("seed")
+        )
+    ]
+    if not records:
+        raise ConfigError(
+            f"runs directory {str(root)!r} holds no runs (expected <method>/seed<k>/)"
+        )
+    for key in ("preset", "backend"):
+        values = {r.config.get(key) for r in records if r.config}
+        if len(values) > 1:
+            mixed = sorted(
+                f"{r.label}/{r.path.name}: {r.config.get(key)}" for r in records if r.config
+            )
+            raise ConfigError(
+                f"runs of several {key}s are mixed in {str(root)!r} (report them apart; "
+                f"use --beside for another backend): {mixed}"
+            )
+    presets = {r.config.get("preset") for r in records if r.config}
+    if not presets:
+        raise ConfigError(f"no readable run in {str(root)!r}")
+    return presets.pop(), records
+
+
+def _ci(values: list[float]) -> dict[str, Any]:
+    """Mean and 95% bootstrap CI (SciPy) of ``values``; ``n`` counts them."""
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    out: dict[str, Any] = {"mean": None, "low": None, "high": None, "n": len(vals)}
+    if not vals:
+        return out
+    out["mean"] = float(np.mean(vals))
+    if len(vals) >= 2 and np.ptp(vals) > 0:
+        from scipy.stats import bootstrap
+
+        res = bootstrap(
+            (np.asarray(vals),),
+            np.mean,
+            confidence_level=0.95,
+            n_resamples=10_000,
+            method="percentile",
+            random_state=np.random.default_rng(0),
+        )
+        out["low"], out["high"] = (
+            float(res.confidence_interval.low),
+            float(res.confidence_interval.high),
+        )
+    elif len(vals) >= 2:
+        out["low"] = out["high"] = out["mean"]
+    return out
+
+
+def _segments(record: RunRecord) -> list[tuple[int, int]]:
+    changes = [c["episode"] for c in record.summary.get("changes", [])]
+    end = int(record.summary["episodes"])
+    bounds = [*changes, end]
+    return [(bounds[i], bounds[i + 1]) for i in range(len(changes))]
+
+
+def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
+    """The whole report as a JSON-friendly dict (see the module docstring)."""
+    preset, records = load_runs(runs_dir)
+    usable = [r for r in records if r.usable]
+    by_label: dict[str, list[RunRecord]] = defaultdict(list)
+    for r in usable:
+        by_label[r.label].append(r)
+    per_run: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for label, runs in by_label.items():
+        for r in runs:
+            entry = {"seed": r.seed, "changes": []}
+            for change, end in _segments(r):
+                seg = {"change": change, "end": end}
+                for team in TEAMS:
+                    st = steady_state(
+                        r.curve["episodes"], r.curve[team], change=change, end=end, **steady_kwargs
+                    )
+                    seg[team] = st.to_dict()
+                entry["changes"].append(seg)
+            if r.summary.get("detections") or r.config.get("method") == "ace-d-auto":
+                changes = [c["episode"] for c in r.summary.get("changes", [])]
+                entry["detection"] = match_detections(
+                    r.summary.get("detections", []), changes, max_delay=5000
+                )
+            per_run[label].append(entry)
+
+    n_changes = max((len(e["changes"]) for runs in per_run.values() for e in runs), default=0)
+    tables = []
+    for ci in range(n_changes):
+        table = {"change": ci + 1, "teams": {}}
+        for team in TEAMS:
+
+            def values(label: str, key: str, ci: int = ci, team: str = team) -> list[Any]:
+                return [
+                    e["changes"][ci][team][key]
+                    for e in per_run.get(label, [])
+                    if len(e["changes"]) > ci
+                ]
+
+            r_mas = _ci(values("ma-s", "stable_reward"))["mean"]
+            r_mad = _ci(values("ma-d", "stable_reward"))["mean"]
+            k_mad = _ci(values("ma-d", "k"))["mean"]
+            rows = {}
+            for label in sorted(per_run):
+                rs, ks = values(label, "stable_reward"), values(label, "k")
+                sigmas = [local_optimum_degree(v, r_mas) for v in rs]
+                rows[label] = {
+                    "R": _ci(rs),
+                    "sigma": _ci(sigmas),
+                    "trapped": trapped(_ci(sigmas)["mean"]),
+                    "trapped_seeds": sum(bool(trapped(s)) for s in sigmas if s is not None),
+                    "k": _ci(ks),
+                    "k_reached": f"{sum(k is not None for k in ks)}/{len(ks)}",
+                    "reward_growth_rate": _ci([reward_growth_rate(v, r_mad) for v in rs]),
+                    "efficiency_growth_rate": _ci([efficiency_growth_rate(k, k_mad) for k in ks]),
+                    "n": len(rs),
+                }
+            table["teams"][team] = rows
+        tables.append(table)
+    return {
+        "preset": preset,
+        "runs_dir": str(runs_dir),
+        "runs": {label: len(v) for label, v in by_label.items()},
+        "excluded": [
+            {"run": f"{r.label}/{r.path.name}", "problem": r.problem}
+            for r in records
+            if not r.usable
+        ],
+        "steady_state_parameters": steady_kwargs
+        or "defaults (ace_torchrl.metrics.steady_state.DEFAULTS)",
+        "ci": "95% bootstrap interval of the mean over seeds (scipy.stats.bootstrap, percentile, 10,000 resamples)",
+        "per_run": per_run,
+        "tables": tables,
+        "claims": _claims(tables),
+        "paper": PAPER.get(preset, {}),
+    }
+
+
+def _claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The paper's three claims, judged on the hunters' curves after each change."""
+    out = []
+    for table in tables:
+        rows = table["teams"]["hunters"]
+        c = table["change"]
+
+        def mean(label: str, key: str, rows: dict = rows) -> float | None:
+            return rows.get(label, {}).get(key, {}).get("mean")
+
+        sigma = mean("ma-d", "sigma")
+        out.append(
+            _claim(
+                c,
+                "MA-D falls into a local optimum (sigma <= -0.2)",
+                None if sigma is None else sigma <= -0.2,
+                f"MA-D sigma = {_fmt(sigma)}",
+            )
+        )
+        rgr = mean("ace-d", "reward_growth_rate")
+        out.append(
+            _claim(
+                c,
+                "ACE-D's stable reward is at least 25% above MA-D's",
+                None if rgr is None else rgr >= 0.25,
+                f"ACE-D reward growth rate over MA-D = {_fmt(rgr, pct=True)}",
+            )
+        )
+        k_s, k_a = mean("ma-s", "k"), mean("ace-d", "k")
+        faster = None if k_s is None or k_a is None or k_s == 0 else (k_s - k_a) / k_s
+        out.append(
+            _claim(
+                c,
+                "ACE-D reaches steady state at least 23% sooner than MA-S",
+                None if faster is None else faster >= 0.23,
+                f"(k_MA-S - k_ACE-D) / k_MA-S = {_fmt(faster, pct=True)} (k: MA-S {_fmt(k_s, 0)}, ACE-D {_fmt(k_a, 0)} episodes)",
+            )
+        )
+    return out
+
+
+def _claim(change: int, text: str, holds: bool | None, evidence: str) -> dict[str, Any]:
+    verdict = "cannot be judged" if holds is None else "supported" if holds else "not supported"
+    return {"change": change, "claim": text, "verdict": verdict, "evidence": evidence}
+
+
+def _fmt(v: float | None, digits: int = 3, *, pct: bool = False) -> str:
+    if v is None:
+        return "n/a"
+    return f"{100 * v:.1f}%" if pct else f"{v:.{digits}f}"
+
+
+def _cell(stat: dict[str, Any], digits: int = 2, *, pct: bool = False, missing: str = "n/a") -> str:
+    if stat["mean"] is None:
+        return missing
+    scale = 100 if pct else 1
+    unit = "%" if pct else ""
+    text = f"{scale * stat['mean']:.{digits}f}{unit}"
+    if stat["low"] is not None:
+        text += f" [{scale * stat['low']:.{digits}f}, {scale * stat['high']:.{digits}f}]"
+    return text
+
+
+def write_report(
+    report: dict[str, Any], out_dir: str | Path, *, beside: dict[str, Any] | None = None
+) -> Path:
+    """``summary.json``, ``summary.md`` and the figures into ``out_dir``; returns it."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if beside is not None:
+        report = dict(report, beside=beside)
+    (out / "summary.json").write_text(json.dumps(report, indent=2, default=str))
+    figures = plot_curves(report["runs_dir"], out, report)
+    (out / "summary.md").write_text(_markdown(report, figures))
+    return out
+
+
+def _table_md(rows: dict[str, Any], paper: dict[str, Any]) -> list[str]:
+    lines = [
+        "| method | n | R | sigma | trapped | k (episodes) | reward growth | efficiency growth | paper: R, sigma, trapped, k, growths |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for label, row in rows.items():
+        p = paper.get(label)
+        paper_text = (
+            f"{p['R']}, {p['sigma']}, {'yes' if p['trapped'] else 'no'}, {p['k']}, {p['rgr']}%, {p['egr']}%"
+            if p
+            else ""
+        )
+        trapped_text = "n/a" if row["trapped"] is None else ("yes" if row["trapped"] else "no")
+        lines.append(
+            f"| {label} | {row['n']} | {_cell(row['R'], missing='not reached')} | {_cell(row['sigma'], 3)} | "
+            f"{trapped_text} ({row['trapped_seeds']}/{row['n']} seeds) | "
+            f"{_cell(row['k'], 0, missing='not reached')} ({row['k_reached']} reached) | "
+            f"{_cell(row['reward_growth_rate'], 1, pct=True)} | {_cell(row['efficiency_growth_rate'], 1, pct=True)} | {paper_text} |"
+        )
+    return lines
+
+
+def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
+    lines = [
+        f"# Report: preset `{report['preset']}`",
+        "",
+        f"Runs: {', '.join(f'{k} x{v}' for k, v in sorted(report['runs'].items()))}. "
+        f"Values are means over seeds with {report['ci']}; `n` is the number of seeds. "
+        "R and the growth rates are per-hunter episode returns (sum over the 25 steps, mean over "
+        "the hunters; the hunters share one reward, so the team sum is 3x). sigma is against "
+        "MA-S's mean stable reward, the growth rates against MA-D's; k counts episodes from the "
+        "change to the steady-state start (the paper does not state its unit for k).",
+        "",
+    ]
+    if report["excluded"]:
+        lines += ["Excluded runs (never averaged in):", ""]
+        lines += [f"- `{e['run']}`: {e['problem']}" for e in report["excluded"]]
+        lines.append("")
+    for table in report["tables"]:
+        for team in TEAMS:
+            lines += [f"## Change {table['change']}, {team}", ""]
+            lines += _table_md(table["teams"][team], report["paper"] if team == "hunters" else {})
+            lines.append("")
+            if team == "hunters":
+                for claim in report["claims"]:
+                    if claim["change"] == table["change"]:
+                        lines.append(
+                            f"- **{claim['claim']}**: {claim['verdict']} ({claim['evidence']})."
+                        )
+                lines.append("")
+    detections = {
+        label: [e["detection"] for e in runs if "detection" in e]
+        for label, runs in report["per_run"].items()
+    }
+    detections = {k: v for k, v in detections.items() if v}
+    if detections:
+        lines += ["## Change detection", ""]
+        for label, items in detections.items():
+            for i, d in enumerate(items):
+                lines.append(
+                    f"- `{label}` run {i}: delays {d['delays']} episodes, {d['missed']} missed, "
+                    f"{d['false_alarms']} false alarm(s)"
+                )
+        lines.append("")
+    if "beside" in report:
+        b = report["beside"]
+        lines += [f"## Beside: {b['label']} (`{b['runs_dir']}`)", ""]
+        for table in b["tables"]:
+            lines += [f"### Change {table['change']}, hunters", ""]
+            lines += _table_md(table["teams"]["hunters"], {})
+            lines.append("")
+    lines += ["## Figures", ""]
+    lines += [f"![{f.stem}]({f.name})" for f in figures]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list[Path]:
+    """Mean reward curve per method with a 95% band over seeds, changes and steady starts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    _, records = load_runs(runs_dir)
+    usable = [r for r in records if r.usable]
+    paths = []
+    for team in TEAMS:
+        fig, ax = plt.subplots(figsize=(9, 4.8))
+        by_label: dict[str, list[RunRecord]] = defaultdict(list)
+        for r in usable:
+            by_label[r.label].append(r)
+        for i, (label, runs) in enumerate(sorted(by_label.items())):
+            color = f"C{i % 10}"
+            n = min(len(r.curve["episodes"]) for r in runs)
+            x = runs[0].curve["episodes"][:n]
+            ys = np.stack([r.curve[team][:n] for r in runs])
+            mean = np.nanmean(ys, 0)
+            ax.plot(x, mean, color=color, label=f"{label} (n={len(runs)})", lw=1.4)
+            if len(runs) > 1:
+                half = 1.96 * np.nanstd(ys, 0, ddof=1) / math.sqrt(len(runs))
+                ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.15, lw=0)
+            starts = [
+                c[team]["start"]
+                for e in report["per_run"].get(label, [])
+                for c in e["changes"]
+                if c[team]["start"]
+            ]
+            if starts:
+                s = float(np.mean(starts))
+                ax.plot(
+                    [s], [np.interp(s, x, mean)], marker="*", ms=13, color=color, mec="k", ls="none"
+                )
+        for change in sorted({c["episode"] for r in usable for c in r.summary.get("changes", [])}):
+            ax.axvline(change, color="0.3", ls="--", lw=1)
+        ax.set_xlabel("episodes")
+        ax.set_ylabel(f"{team} return per episode (mean over the team)")
+        ax.set_title(
+            f"{report['preset']}: {team} (stars: mean steady-state start; dashed: changes)"
+        )
+        ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        path = out / f"curves_{team}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -1,0 +1,206 @@
+"""Sweeps: many (method, seed) runs of one preset, locally in processes or on Ray.
+
+A sweep lands in one run-directory tree, ``RUNS_DIR/<preset>/<label>/seed<k>``, where the
+label is the method's name plus the values of any per-method overrides
+(``ace-d:aw_mode=paper`` -> ``ace-d-paper``). Finished runs (``summary.json``) are skipped,
+interrupted ones resumed from their newest checkpoint, ones that died before their first
+checkpoint started again. With ``logger=wandb`` every run of a sweep shares one wandb group
+(the preset), its job type is the method, its seed is in the config.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import traceback
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides, validate
+
+__all__ = ["EXECUTORS", "Job", "parse_methods", "parse_seeds", "plan", "run_sweep"]
+
+EXECUTORS = ("local", "ray")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` -> ``[0, 1, 2, 3, 4]``; ``"0,3,7"`` and mixes like ``"0-2,5"`` work too.
+
+    Examples:
+        >>> parse_seeds("0-2,5")
+        [0, 1, 2, 5]
+    """
+    seeds: list[int] = []
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"seeds must look like '0-4' or '0,2,5', got {text!r}")
+    for part in text.split(","):
+        m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if not m:
+            raise ConfigError(f"seeds: {part!r} is not a seed or a range (use '0-4' or '0,2,5')")
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi < lo:
+            raise ConfigError(
+                f"seeds: the range {part.strip()!r} is empty (its end is below its start)"
+            )
+        seeds.extend(range(lo, hi + 1))
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds: {text!r} lists a seed twice")
+    return seeds
+
+
+def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
+    """``"ma-d,ace-d:aw_mode=paper"`` -> ``[(label, method, overrides), ...]``.
+
+    Examples:
+        >>> parse_methods("ma-d,ace-d:aw_mode=paper")
+        [('ma-d', 'ma-d', {}), ('ace-d-paper', 'ace-d', {'aw_mode': 'paper'})]
+    """
+    from ace_torchrl.experiments.methods import METHODS
+
+    out = []
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError("methods must be a comma-separated list, e.g. 'ma-s,ma-d,ace-d'")
+    for spec in text.split(","):
+        name, _, rest = spec.strip().partition(":")
+        if name not in METHODS:
+            raise ConfigError(f"methods: {name!r} is not a method; known: {sorted(METHODS)}")
+        overrides = parse_overrides(rest.split(";")) if rest else {}
+        label = "-".join([name, *(str(v) for v in overrides.values())])
+        out.append((label, name, overrides))
+    labels = [label for label, _, _ in out]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"methods: {text!r} names the same run twice")
+    return out
+
+
+@dataclass
+class Job:
+    """One run of a sweep: its directory, its config and what to do with it."""
+
+    run_dir: Path
+    config: TrainConfig
+    action: str  # "train", "resume", "skip"
+    label: str = ""
+    result: dict[str, Any] = field(default_factory=dict)
+
+
+def plan(
+    preset: str,
+    methods: str,
+    seeds: str,
+    runs_dir: str | Path = "runs",
+    **options: Any,
+) -> list[Job]:
+    """The jobs of a sweep, every config validated before anything runs.
+
+    ``options`` are :class:`~ace_torchrl.experiments.TrainConfig` fields for every run.
+    """
+    from ace_torchrl.experiments.checkpoint import latest_checkpoint
+
+    jobs = []
+    group = options.pop("wandb_group", None) or preset
+    for label, method, overrides in parse_methods(methods):
+        for seed in parse_seeds(seeds):
+            run_dir = Path(runs_dir) / preset / label / f"seed{seed}"
+            config = TrainConfig(
+                preset=preset,
+                method=method,
+                seed=seed,
+                run_dir=str(run_dir),
+                progress=False,
+                wandb_group=group,
+                **{**options, **overrides},
+            )
+            validate(config)
+            if (run_dir / "summary.json").exists():
+                action = "skip"
+            elif (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
+                action = "resume"
+            else:
+                action = "train"
+            jobs.append(Job(run_dir, config, action, label))
+    return jobs
+
+
+def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any]:
+    """Run one job (in a worker process); returns its summary or its error."""
+    import torch
+
+    from ace_torchrl.experiments.runner import Run
+
+    torch.set_num_threads(threads)
+    run_dir = Path(config["run_dir"])
+    try:
+        if action == "resume":
+            run = Run.resume(run_dir)
+        else:
+            if run_dir.exists():  # died before its first checkpoint: start again
+                shutil.rmtree(run_dir)
+            run = Run(TrainConfig.from_dict(config))
+        return {"ok": True, "summary": run.run().summary}
+    except Exception as err:  # one failed run never stops a sweep
+        return {
+            "ok": False,
+            "error": f"{type(err).__name__}: {err}",
+            "traceback": traceback.format_exc(),
+        }
+
+
+def run_sweep(
+    jobs: Sequence[Job],
+    *,
+    executor: str = "local",
+    workers: int | None = None,
+    ray_address: str | None = None,
+) -> list[Job]:
+    """Run the jobs that are not finished; returns them with ``result`` filled in.
+
+    ``local``: a process pool of ``workers`` (default: one per two cores, at least one),
+    each run with ``cores // workers`` torch threads. ``ray``: one Ray task per run
+    (``ray.init()`` locally, or ``ray_address`` for a cluster; ``pip install
+    ace-torchrl[ray]``).
+    """
+    if executor not in EXECUTORS:
+        raise ConfigError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    cores = os.cpu_count() or 1
+    if workers is None:
+        workers = max(1, cores // 2)
+    if not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    threads = max(1, cores // workers)
+    todo = [j for j in jobs if j.action != "skip"]
+    for job in jobs:
+        if job.action == "skip":
+            job.result = {"ok": True, "skipped": True}
+    if not todo:
+        return list(jobs)
+    if executor == "local":
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {
+                pool.submit(_execute, j.action, j.config.to_dict(), threads): j for j in todo
+            }
+            for future in as_completed(futures):
+                futures[future].result = future.result()
+    else:
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("executor='ray' needs Ray: pip install 'ace-torchrl[ray]'") from None
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+        try:
+            remote = ray.remote(num_cpus=threads)(_execute)
+            refs = [remote.remote(j.action, j.config.to_dict(), threads) for j in todo]
+            for job, result in zip(todo, ray.get(refs), strict=True):
+                job.result = result
+        finally:
+            if started:
+                ray.shutdown()
+    return list(jobs)

@@ -1,0 +1,128 @@
+"""The paper's metrics on synthetic curves with known answers, and the change detector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ace_torchrl.metrics import (
+    OnlineSteadyState,
+    PageHinkley,
+    efficiency_growth_rate,
+    local_optimum_degree,
+    match_detections,
+    reward_growth_rate,
+    smooth,
+    steady_state,
+    trapped,
+)
+
+EP = np.arange(500, 30_001, 500)  # a 30,000-episode run logged every 500 episodes
+
+
+def settling(level_before=20.0, level_after=30.0, tau=2000.0, change=10_000, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    y = np.where(
+        change >= EP,
+        level_before,
+        level_after - (level_after - level_before) * np.exp(-(EP - change) / tau),
+    )
+    return y + noise * rng.standard_normal(len(EP))
+
+
+class TestSteadyState:
+    def test_known_start_and_stable_reward(self):
+        s = steady_state(EP, settling(), change=10_000, window=500)
+        # band = 10% of 30 = 3: 10 exp(-t/2000) < 3 from t = 2408, i.e. the point at 12,500
+        assert s.reached and s.start == 12_500 and s.k == 2_500
+        assert s.stable_reward == pytest.approx(settling()[EP >= 12_500].mean())
+
+    def test_a_slower_method_settles_later(self):
+        fast = steady_state(EP, settling(tau=1000), change=10_000, window=500)
+        slow = steady_state(EP, settling(tau=4000), change=10_000, window=500)
+        assert fast.k < slow.k
+
+    def test_noise_widens_the_band_but_keeps_a_start(self):
+        s = steady_state(EP, settling(noise=0.5), change=10_000)
+        assert s.reached and 10_000 < s.start <= 20_000
+
+    def test_flat_noisy_trending_and_short_are_not_reached(self):
+        assert steady_state(EP, np.full(len(EP), 5.0), change=10_000).reason == "flat"
+        noisy = 5.0 + 15.0 * np.random.default_rng(1).standard_normal(len(EP))
+        assert steady_state(EP, noisy, change=10_000).reason == "noisy"
+        ramp = np.linspace(0, 60, len(EP))
+        assert steady_state(EP, ramp, change=10_000).reason == "trend"
+        assert steady_state(EP[:5], settling()[:5], change=0).reason == "short"
+        s = steady_state(EP, ramp, change=10_000)
+        assert s.start is None and s.k is None and s.stable_reward is None
+
+    def test_segment_ends_at_the_next_change(self):
+        y = settling()
+        y[EP > 20_000] = 100.0  # a later phase must not leak into this segment
+        s = steady_state(EP, y, change=10_000, end=20_000, window=500)
+        assert s.reached and s.end == 20_000 and s.stable_reward < 31
+
+    def test_bad_parameters(self):
+        with pytest.raises(ValueError, match="tail must be in"):
+            steady_state(EP, settling(), change=0, tail=1.5)
+        with pytest.raises(ValueError, match="same length"):
+            steady_state(EP, settling()[:-1], change=0)
+
+    def test_smooth_is_trailing(self):
+        assert smooth([1, 3, 5, 7], 3).tolist() == [1.0, 2.0, 3.0, 5.0]
+
+
+class TestDerived:
+    def test_sigma_trapped_and_growth_rates(self):
+        assert local_optimum_degree(23.64, 31.28) == pytest.approx(-0.244, abs=1e-3)
+        assert trapped(-0.244) is True and trapped(-0.055) is False and trapped(None) is None
+        assert reward_growth_rate(29.56, 23.64) == pytest.approx(0.25, abs=1e-3)
+        assert efficiency_growth_rate(6, 7) == pytest.approx(0.143, abs=1e-3)
+        assert local_optimum_degree(None, 3.0) is None and efficiency_growth_rate(5, None) is None
+
+
+class TestOnline:
+    def test_agrees_with_the_offline_detector(self):
+        y = settling(noise=0.3)
+        online = OnlineSteadyState(window=1500)
+        online.reset(10_000)
+        converged_at = next(
+            e for e, v in zip(EP, y, strict=True) if e > 10_000 and online.update(e, v)
+        )
+        offline = steady_state(EP, y, change=10_000)
+        assert offline.reached and converged_at >= offline.start
+
+    def test_never_converges_on_a_ramp(self):
+        online = OnlineSteadyState()
+        online.reset(0)
+        assert not any(
+            online.update(e, v) for e, v in zip(EP, np.linspace(0, 60, len(EP)), strict=True)
+        )
+
+    def test_state_round_trip(self):
+        a = OnlineSteadyState()
+        for e, v in zip(EP[:10], settling()[:10], strict=True):
+            a.update(e, v)
+        b = OnlineSteadyState()
+        b.load_state_dict(a.state_dict())
+        assert b.state_dict() == a.state_dict()
+
+
+class TestPageHinkley:
+    def test_detects_a_jump_quickly_and_not_slow_drift(self):
+        rng = np.random.default_rng(0)
+        drift = np.linspace(10, 20, 40) + rng.standard_normal(40)
+        jump = np.concatenate([drift, drift[-1] - 8 + rng.standard_normal(20)])
+        ph = PageHinkley()
+        alarms = [i for i, x in enumerate(jump) if ph.update(x)]
+        assert alarms and 40 <= alarms[0] <= 43  # within a few batches of the jump
+        ph = PageHinkley()
+        assert not [i for i, x in enumerate(drift) if ph.update(x)]
+
+    def test_matching(self):
+        m = match_detections([3_000, 10_500, 12_000, 41_000], [10_000, 35_000], max_delay=5_000)
+        assert m == {"delays": [500], "missed": 1, "false_alarms": 3}
+
+    def test_bad_parameters(self):
+        with pytest.raises(ValueError, match="window must be >= 3"):
+            PageHinkley(window=2)

@@ -1,0 +1,218 @@
+"""Sweeps: seed and method parsing, skip/resume planning, the local and the Ray executors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+
+import pytest
+
+from ace_torchrl.experiments import ConfigError, Run
+from ace_torchrl.experiments.cli import main
+from ace_torchrl.experiments.sweep import parse_methods, parse_seeds, plan, run_sweep
+
+# Every run of these sweeps: 60 ablation episodes (change at 20) with 10 worlds, ~2 s each.
+TINY = dict(
+    episodes=60,
+    num_envs=10,
+    batch_size=64,
+    buffer_size=5000,
+    learning_starts=300,
+    num_cells=(16, 16),
+    eval_episodes=8,
+    checkpoint_every=20,
+)
+
+
+class TestParsing:
+    @pytest.mark.parametrize(
+        ("text", "seeds"),
+        [("0-4", [0, 1, 2, 3, 4]), ("3", [3]), ("0,2,5", [0, 2, 5]), (" 0-1 , 7 ", [0, 1, 7])],
+    )
+    def test_seeds(self, text, seeds):
+        assert parse_seeds(text) == seeds
+
+    @pytest.mark.parametrize(
+        ("text", "message"),
+        [
+            ("", "seeds must look like"),
+            ("  ", "seeds must look like"),
+            ("4-0", "the range '4-0' is empty"),
+            ("0-x", "'0-x' is not a seed or a range"),
+            ("1,,2", "'' is not a seed or a range"),
+            ("-1", "'-1' is not a seed or a range"),
+            ("0-2,2", "lists a seed twice"),
+        ],
+    )
+    def test_bad_seeds(self, text, message):
+        with pytest.raises(ConfigError, match=message):
+            parse_seeds(text)
+
+    def test_methods_with_overrides_get_their_own_label(self):
+        assert parse_methods("ma-s, ace-d, ace-d:aw_mode=paper") == [
+            ("ma-s", "ma-s", {}),
+            ("ace-d", "ace-d", {}),
+            ("ace-d-paper", "ace-d", {"aw_mode": "paper"}),
+        ]
+
+    @pytest.mark.parametrize(
+        ("text", "message"),
+        [
+            ("", "comma-separated list"),
+            ("ma-d,maddpg", "'maddpg' is not a method"),
+            ("ma-d,ma-d", "names the same run twice"),
+            ("ace-d:aw_mode", "key=value"),
+        ],
+    )
+    def test_bad_methods(self, text, message):
+        with pytest.raises(ConfigError, match=message):
+            parse_methods(text)
+
+
+class TestPlan:
+    def test_layout_group_and_validation_before_anything(self, tmp_path):
+        jobs = plan("ablation", "ma-d,es", "0-1", tmp_path, **TINY)
+        assert [(j.label, j.config.seed, j.action) for j in jobs] == [
+            ("ma-d", 0, "train"),
+            ("ma-d", 1, "train"),
+            ("es", 0, "train"),
+            ("es", 1, "train"),
+        ]
+        assert jobs[3].run_dir == tmp_path / "ablation" / "es" / "seed1"
+        assert {j.config.wandb_group for j in jobs} == {"ablation"}
+        assert not (tmp_path / "ablation").exists()  # planning writes nothing
+
+    def test_bad_input_is_refused_before_any_run(self, tmp_path):
+        with pytest.raises(ConfigError, match="preset"):
+            plan("nope", "ma-d", "0", tmp_path)
+        with pytest.raises(ConfigError, match="batch_size"):
+            plan("ablation", "ma-d", "0", tmp_path, batch_size=0)
+        # a per-method override that the method cannot use names the field
+        with pytest.raises(ConfigError, match="aw_mode"):
+            plan("ablation", "ma-d:aw_mode=paper", "0", tmp_path)
+        assert not (tmp_path / "ablation").exists()
+
+    def test_finished_skipped_interrupted_resumed_dead_restarted(self, tmp_path):
+        root = tmp_path / "ablation"
+        (root / "ma-d" / "seed0").mkdir(parents=True)
+        (root / "ma-d" / "seed0" / "summary.json").write_text("{}")
+        (root / "ma-d" / "seed1" / "checkpoints" / "ckpt-000000020").mkdir(parents=True)
+        (root / "ma-d" / "seed1" / "checkpoints" / "ckpt-000000020" / "COMPLETE").write_text("")
+        (root / "ma-d" / "seed1" / "config.json").write_text("{}")
+        (root / "ma-d" / "seed2").mkdir()  # died before its first checkpoint
+        (root / "ma-d" / "seed2" / "config.json").write_text("{}")
+        actions = [j.action for j in plan("ablation", "ma-d", "0-3", tmp_path, **TINY)]
+        assert actions == ["skip", "resume", "train", "train"]
+
+
+def _interrupt_at(job, episode: int) -> None:
+    """Run a sweep job in-process and stop it like SIGTERM would at ``episode``."""
+    run = Run(job.config)
+    original = run._record_episodes
+
+    def stop_once(batch):
+        out = original(batch)
+        if run.episodes == episode:
+            run._stop = signal.SIGTERM
+        return out
+
+    run._record_episodes = stop_once
+    with pytest.raises(Exception, match="SIGTERM at episode"):
+        run.run()
+
+
+def _episodes(run_dir) -> list[int]:
+    with open(run_dir / "metrics.csv") as f:
+        return [int(r["episodes"]) for r in csv.DictReader(f)]
+
+
+def test_local_sweep_runs_skips_and_resumes(tmp_path):
+    jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
+    _interrupt_at(jobs[1], 40)  # es/seed0 stopped at episode 40
+    jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
+    assert [j.action for j in jobs] == ["train", "resume"]
+    done = run_sweep(jobs, executor="local", workers=1)
+    assert all(j.result["ok"] for j in done), [j.result.get("error") for j in done]
+    for j in done:
+        summary = json.loads((j.run_dir / "summary.json").read_text())
+        assert summary["episodes"] == 60 and summary["changes"] == [{"phase": 1, "episode": 20}]
+        assert _episodes(j.run_dir) == [10, 20, 30, 40, 50, 60]  # the resume continued the rows
+    again = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
+    assert [j.action for j in again] == ["skip", "skip"]
+    assert all(j.result == {"ok": True, "skipped": True} for j in run_sweep(again))
+
+
+def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
+    jobs = plan("ablation", "ma-d", "0-1", tmp_path, **TINY)
+    jobs[0].run_dir.mkdir(parents=True)
+    (jobs[0].run_dir / "config.json").write_text("{}")  # a resume of it will fail
+    (jobs[0].run_dir / "checkpoints" / "ckpt-000000020").mkdir(parents=True)
+    (jobs[0].run_dir / "checkpoints" / "ckpt-000000020" / "COMPLETE").write_text("")
+    jobs = plan("ablation", "ma-d", "0-1", tmp_path, **TINY)
+    done = run_sweep(jobs, executor="local", workers=1)
+    assert not done[0].result["ok"] and done[0].result["error"]
+    assert done[1].result["ok"] and (done[1].run_dir / "summary.json").exists()
+
+
+def test_ray_executor_on_tiny_runs(tmp_path):
+    pytest.importorskip("ray", reason="the ray extra is not installed")
+    jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
+    done = run_sweep(jobs, executor="ray", workers=1)
+    assert all(j.result["ok"] for j in done), [j.result.get("error") for j in done]
+    assert all((j.run_dir / "summary.json").exists() for j in done)
+    assert [j.action for j in plan("ablation", "ma-d,es", "0", tmp_path, **TINY)] == [
+        "skip",
+        "skip",
+    ]
+
+
+def test_bad_executor_and_workers(tmp_path):
+    jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    with pytest.raises(ConfigError, match="executor must be one of"):
+        run_sweep(jobs, executor="dask")
+    with pytest.raises(ConfigError, match="workers must be >= 1"):
+        run_sweep(jobs, workers=0)
+
+
+def test_cli_sweep_then_report(tmp_path, capsys):
+    args = ["--episodes", "60", "--runs-dir", str(tmp_path), "num_envs=10", "batch_size=64"]
+    args += ["buffer_size=5000", "learning_starts=300", "num_cells=16,16", "eval_episodes=8"]
+    code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args])
+    out = capsys.readouterr().out
+    assert code == 0 and "1 runs, 0 already finished, 1 to run" in out and "ma-d/seed0: ok" in out
+    assert main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args]) == 0
+    assert "ma-d/seed0: skipped" in capsys.readouterr().out
+    assert main(["report", str(tmp_path / "ablation"), "--out", str(tmp_path / "rep")]) == 0
+    assert (tmp_path / "rep" / "summary.md").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--methods", "ma-d", "--seeds", "2-1"], "the range '2-1' is empty"),
+        (["--methods", "ma-q", "--seeds", "0"], "'ma-q' is not a method"),
+        (["--methods", "ma-d", "--seeds", "0", "batch_size=-1"], "batch_size"),
+    ],
+)
+def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):
+    code = main(["sweep", "--preset", "ablation", "--runs-dir", str(tmp_path), *argv])
+    assert code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "ablation").exists()
+
+
+def test_wandb_runs_of_a_sweep_share_a_group(tmp_path, monkeypatch):
+    import ace_torchrl.experiments.runner as runner_module
+
+    seen = []
+
+    def record(kind, run_dir, exp_name, **kwargs):
+        seen.append({"kind": kind, "name": exp_name, **kwargs})
+
+    monkeypatch.setattr(runner_module, "make_logger", record)
+    for job in plan("ablation", "ma-d,ace-d-auto", "3", tmp_path, logger="wandb", **TINY):
+        Run(job.config)
+    assert [(s["kind"], s["group"], s["job_type"], s["config"]["seed"]) for s in seen] == [
+        ("wandb", "ablation", "ma-d", 3),
+        ("wandb", "ablation", "ace-d-auto", 3),
+    ]
