@@ -137,6 +137,7 @@ def test_files_written_pngs_and_markdown(tree, tmp_path):
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     md = (out / "summary.md").read_text()
     assert "## Change 1, hunters" in md and "| ma-d | 3 |" in md
+    assert "With fewer than 5 seeds the percentile bootstrap" in md  # n = 3 here
     assert "29.56, -0.055, no, 6, 25.0%, 14.3%" in md  # the paper's ACE-D row beside ours
     assert "- **MA-D falls into a local optimum (sigma <= -0.2)**: supported" in md
     assert "`ace-d-auto` run 0: delays [500] episodes, 0 missed, 1 false alarm(s)" in md
@@ -192,3 +193,29 @@ def test_cli_report_exit_codes(tree, tmp_path, capsys):
     assert "change 1: MA-D falls into a local optimum (sigma <= -0.2): supported" in out
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_papers_numbers_are_transcribed_consistently():
+    from ace_torchrl.experiments.report import PAPER
+
+    # the paper's own (see PAPER)
+    printed_inconsistency = {("ablation", 1, "es", "rgr"), ("continuous_2", 2, "ace-d", "sigma")}
+    checked = 0
+    for preset, changes in PAPER.items():
+        for change, rows in changes.items():
+            r_mas, r_mad, k_mad = rows["ma-s"]["R"], rows["ma-d"]["R"], rows["ma-d"]["k"]
+            for label, row in rows.items():
+                derived = {
+                    "sigma": (row["R"] - r_mas) / r_mas,
+                    "rgr": 100 * (row["R"] - r_mad) / r_mad,
+                    "egr": 100 * (k_mad - row["k"]) / k_mad,
+                }
+                for key, value in derived.items():
+                    if (preset, change, label, key) in printed_inconsistency:
+                        assert row[key] != pytest.approx(value, abs=0.0015 if key == "sigma" else 1)
+                        continue
+                    tol = 0.0015 if key == "sigma" else 0.06
+                    assert row[key] == pytest.approx(value, abs=tol), (preset, change, label, key)
+                    checked += 1
+                assert row["trapped"] == (row["sigma"] <= -0.2)
+    assert checked == 3 * 23 - 2  # 23 rows in Tables 3-6 (Table 6 "Original" aside)
