@@ -140,7 +140,8 @@ def test_files_written_pngs_and_markdown(tree, tmp_path):
     assert "With fewer than 5 seeds the percentile bootstrap" in md  # n = 3 here
     assert "29.56, -0.055, no, 6, 25.0%, 14.3%" in md  # the paper's ACE-D row beside ours
     assert "- **MA-D falls into a local optimum (sigma <= -0.2)**: supported" in md
-    assert "`ace-d-auto` run 0: delays [500] episodes, 0 missed, 1 false alarm(s)" in md
+    assert "`ace-d-auto` seed 0: delays [500] episodes, 0 missed, 1 false alarm(s)" in md
+    assert "| ace-d-auto | 1 | 1/1 | 500 | 1 |" in md and "| ace-d | 3 | all (told) | 0 | 0 |" in md
     assert "![curves_hunters](curves_hunters.png)" in md
 
 

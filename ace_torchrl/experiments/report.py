@@ -434,17 +434,46 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
                         )
                 lines.append("")
     detections = {
-        label: [e["detection"] for e in runs if "detection" in e]
+        label: [(e["seed"], e["detection"]) for e in runs if "detection" in e]
         for label, runs in report["per_run"].items()
     }
     detections = {k: v for k, v in detections.items() if v}
     if detections:
-        lines += ["## Change detection", ""]
+        first = report["tables"][0]["teams"]["hunters"] if report["tables"] else {}
+        lines += [
+            "## Change detection",
+            "",
+            "Alarms scored against the real changes: a change is detected by the first alarm "
+            "within 5,000 episodes after it; every other alarm is a false one. R and k: the "
+            "hunters after change 1, as in the tables above.",
+            "",
+            "| method | runs | changes detected | mean delay (episodes) | false alarms | R | k |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for label in [*detections, *(["ace-d"] if "ace-d" in first else [])]:
+            row = first.get(label)
+            r_k = (
+                f"{_cell(row['R'], missing='not reached')} | {_cell(row['k'], 0, missing='not reached')}"
+                if row
+                else "n/a | n/a"
+            )
+            if label not in detections:  # told the schedule
+                lines.append(f"| {label} | {row['n']} | all (told) | 0 | 0 | {r_k} |")
+                continue
+            items = [d for _, d in detections[label]]
+            delays = [x for d in items for x in d["delays"]]
+            total = sum(len(d["delays"]) + d["missed"] for d in items)
+            mean_delay = f"{np.mean(delays):.0f}" if delays else "n/a"
+            lines.append(
+                f"| {label} | {len(items)} | {len(delays)}/{total} | {mean_delay} | "
+                f"{sum(d['false_alarms'] for d in items)} | {r_k} |"
+            )
+        lines.append("")
         for label, items in detections.items():
-            for i, d in enumerate(items):
+            for seed, d in items:
                 lines.append(
-                    f"- `{label}` run {i}: delays {d['delays']} episodes, {d['missed']} missed, "
-                    f"{d['false_alarms']} false alarm(s)"
+                    f"- `{label}` seed {seed}: delays {d['delays']} episodes, {d['missed']} "
+                    f"missed, {d['false_alarms']} false alarm(s)"
                 )
         lines.append("")
     if "beside" in report:
