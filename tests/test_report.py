@@ -27,7 +27,16 @@ def curve(level: float, tau: float, seed: int) -> np.ndarray:
 
 
 def write_run(
-    root, label, seed, hunters, *, preset="ablation", backend="vmas", summary=True, detections=()
+    root,
+    label,
+    seed,
+    hunters,
+    *,
+    preset="ablation",
+    backend="vmas",
+    summary=True,
+    detections=(),
+    final_eval=None,
 ):
     d = root / label / f"seed{seed}"
     d.mkdir(parents=True)
@@ -47,6 +56,7 @@ def write_run(
                     "episodes": 30_000,
                     "changes": [{"phase": 1, "episode": CHANGE}],
                     "detections": list(detections),
+                    **({"final_eval": final_eval} if final_eval else {}),
                 }
             )
         )
@@ -220,3 +230,22 @@ def test_the_papers_numbers_are_transcribed_consistently():
                     checked += 1
                 assert row["trapped"] == (row["sigma"] <= -0.2)
     assert checked == 3 * 23 - 2  # 23 rows in Tables 3-6 (Table 6 "Original" aside)
+
+
+def test_final_cross_play_table(tmp_path):
+    root = tmp_path / "ablation"
+    for seed, tr in enumerate((30.0, 34.0, 32.0)):
+        ev = {
+            p: {"hunters": v, "prey": -v}
+            for p, v in zip(("TT", "TR", "RT", "RR"), (20.0, tr, 2.0, 5.0), strict=True)
+        }
+        write_run(root, "ace-d", seed, curve(29.0, 1000.0, seed), final_eval=ev)
+    write_run(root, "ma-d", 0, curve(22.0, 3000.0, 0))  # no final_eval: left out of the table
+    report = build_report(root)
+    ev = report["final_eval"]
+    assert set(ev) == {"ace-d"} and ev["ace-d"]["n"] == 3
+    assert ev["ace-d"]["TR"]["mean"] == pytest.approx(32.0)
+    assert ev["ace-d"]["TR"]["low"] < 32.0 < ev["ace-d"]["TR"]["high"]
+    md = (write_report(report, tmp_path / "out") / "summary.md").read_text()
+    assert "## Final cross-play evaluation, hunters" in md
+    assert "| ace-d | 3 | 20.00 [20.00, 20.00] | 32.00 [" in md

@@ -5,7 +5,8 @@ steady state of the hunters' and the prey's curves (:mod:`ace_torchrl.metrics`),
 method the mean and a 95% confidence interval over seeds of the stable reward ``R``, the
 local-optimum degree ``sigma`` (against MA-S), the number of training ``k``, and the reward
 and efficiency growth rates (against MA-D), in the layout of the paper's Table 3 with the
-paper's own numbers beside. Intervals are SciPy's bootstrap (``scipy.stats.bootstrap``,
+paper's own numbers beside, and a table of the final cross-play evaluation (``TT``, ``TR``,
+``RT``, ``RR`` from each run's ``summary.json``). Intervals are SciPy's bootstrap (``scipy.stats.bootstrap``,
 percentile method, 10,000 resamples, seeded); with one seed there is no interval. A run that
 is partial (no ``summary.json``) or corrupt is listed as such and never averaged in.
 """
@@ -295,8 +296,26 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "per_run": per_run,
         "tables": tables,
         "claims": _claims(tables),
+        "final_eval": _final_eval(by_label),
         "paper": PAPER.get(preset, {}),
     }
+
+
+def _final_eval(by_label: dict[str, list[RunRecord]]) -> dict[str, Any]:
+    """Per label and pairing (TT, TR, RT, RR), the hunters' final cross-play return over seeds.
+
+    Runs without a ``final_eval`` in their summary are left out of that label's ``n``.
+    """
+    out: dict[str, Any] = {}
+    for label, runs in sorted(by_label.items()):
+        evals = [r.summary["final_eval"] for r in runs if r.summary.get("final_eval")]
+        if evals:
+            out[label] = {
+                pair: _ci([e[pair]["hunters"] for e in evals if pair in e])
+                for pair in ("TT", "TR", "RT", "RR")
+            }
+            out[label]["n"] = len(evals)
+    return out
 
 
 def _claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -475,6 +494,23 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
                     f"- `{label}` seed {seed}: delays {d['delays']} episodes, {d['missed']} "
                     f"missed, {d['false_alarms']} false alarm(s)"
                 )
+        lines.append("")
+    if report.get("final_eval"):
+        lines += [
+            "## Final cross-play evaluation, hunters",
+            "",
+            "The hunters' return per episode after training, each team either the trained "
+            "policy (T) or uniform random actions (R), hunters first: TR is the trained hunters "
+            "against random prey, RT random hunters against the trained prey. In co-evolution R "
+            "above measures the hunters against prey that learn too; TR and RT measure each "
+            "team against a fixed opponent.",
+            "",
+            "| method | n | TT | TR | RT | RR |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for label, ev in report["final_eval"].items():
+            cells = " | ".join(_cell(ev[p]) for p in ("TT", "TR", "RT", "RR"))
+            lines.append(f"| {label} | {ev['n']} | {cells} |")
         lines.append("")
     if "beside" in report:
         b = report["beside"]
