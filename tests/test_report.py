@@ -94,6 +94,8 @@ def test_tables_match_the_metrics_and_carry_cis(tree):
         assert rows[label]["R"]["mean"] == pytest.approx(np.mean(r))
         assert rows[label]["R"]["low"] <= rows[label]["R"]["mean"] <= rows[label]["R"]["high"]
         assert rows[label]["k"]["mean"] == pytest.approx(np.mean([s.k for s in states]))
+        assert rows[label]["level"]["mean"] == pytest.approx(np.mean([s.level for s in states]))
+        assert rows[label]["level"]["mean"] == pytest.approx(TREE[label][0], abs=0.2)  # the curve's limit
     r_mas = np.mean([s.stable_reward for s in expected["ma-s"]])
     r_mad = rows["ma-d"]["R"]["mean"]
     assert rows["ma-s"]["sigma"]["mean"] == pytest.approx(0.0, abs=1e-12)
@@ -134,6 +136,7 @@ def test_not_reached_and_missing_baselines_are_not_invented(tmp_path):
     row = report["tables"][0]["teams"]["hunters"]["ace-d"]
     assert row["R"]["mean"] is None and row["k"]["mean"] is None and row["k_reached"] == "0/1"
     assert row["sigma"]["mean"] is None and row["trapped"] is None  # no MA-S to compare with
+    assert row["level"]["mean"] == pytest.approx(20.0, abs=1.5)  # defined without a steady state
     assert {c["verdict"] for c in report["claims"]} == {"cannot be judged"}
     out = write_report(report, tmp_path / "out")
     assert "not reached (0/1 reached)" in (out / "summary.md").read_text()
@@ -150,6 +153,7 @@ def test_files_written_pngs_and_markdown(tree, tmp_path):
     assert "With fewer than 5 seeds the percentile bootstrap" in md  # n = 3 here
     assert "29.56, -0.055, no, 6, 25.0%, 14.3%" in md  # the paper's ACE-D row beside ours
     assert "- **MA-D falls into a local optimum (sigma <= -0.2)**: supported" in md
+    assert "; on the final levels: -0.26" in md  # 22 vs 30, beside the verdict
     assert "`ace-d-auto` seed 0: delays [500] episodes, 0 missed, 1 false alarm(s)" in md
     assert "| ace-d-auto | 1 | 1/1 | 500 | 1 |" in md and "| ace-d | 3 | all (told) | 0 | 0 |" in md
     assert "![curves_hunters](curves_hunters.png)" in md

@@ -270,6 +270,7 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
                 sigmas = [local_optimum_degree(v, r_mas) for v in rs]
                 rows[label] = {
                     "R": _ci(rs),
+                    "level": _ci(values(label, "level")),
                     "sigma": _ci(sigmas),
                     "trapped": trapped(_ci(sigmas)["mean"]),
                     "trapped_seeds": sum(bool(trapped(s)) for s in sigmas if s is not None),
@@ -328,13 +329,14 @@ def _claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
         def mean(label: str, key: str, rows: dict = rows) -> float | None:
             return rows.get(label, {}).get(key, {}).get("mean")
 
+        lv_s, lv_d, lv_a = mean("ma-s", "level"), mean("ma-d", "level"), mean("ace-d", "level")
         sigma = mean("ma-d", "sigma")
         out.append(
             _claim(
                 c,
                 "MA-D falls into a local optimum (sigma <= -0.2)",
                 None if sigma is None else sigma <= -0.2,
-                f"MA-D sigma = {_fmt(sigma)}",
+                f"MA-D sigma = {_fmt(sigma)}; on the final levels: {_fmt(local_optimum_degree(lv_d, lv_s))}",
             )
         )
         rgr = mean("ace-d", "reward_growth_rate")
@@ -343,7 +345,8 @@ def _claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 c,
                 "ACE-D's stable reward is at least 25% above MA-D's",
                 None if rgr is None else rgr >= 0.25,
-                f"ACE-D reward growth rate over MA-D = {_fmt(rgr, pct=True)}",
+                f"ACE-D reward growth rate over MA-D = {_fmt(rgr, pct=True)}; on the final "
+                f"levels: {_fmt(reward_growth_rate(lv_a, lv_d), pct=True)}",
             )
         )
         k_s, k_a = mean("ma-s", "k"), mean("ace-d", "k")
@@ -397,8 +400,8 @@ def write_report(
 
 def _table_md(rows: dict[str, Any], paper: dict[str, Any]) -> list[str]:
     lines = [
-        "| method | n | R | sigma | trapped | k (episodes) | reward growth | efficiency growth | paper: R, sigma, trapped, k, growths |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| method | n | R | final level | sigma | trapped | k (episodes) | reward growth | efficiency growth | paper: R, sigma, trapped, k, growths |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, row in rows.items():
         p = paper.get(label)
@@ -409,7 +412,8 @@ def _table_md(rows: dict[str, Any], paper: dict[str, Any]) -> list[str]:
         )
         trapped_text = "n/a" if row["trapped"] is None else ("yes" if row["trapped"] else "no")
         lines.append(
-            f"| {label} | {row['n']} | {_cell(row['R'], missing='not reached')} | {_cell(row['sigma'], 3)} | "
+            f"| {label} | {row['n']} | {_cell(row['R'], missing='not reached')} | "
+            f"{_cell(row.get('level', {'mean': None}))} | {_cell(row['sigma'], 3)} | "
             f"{trapped_text} ({row['trapped_seeds']}/{row['n']} seeds) | "
             f"{_cell(row['k'], 0, missing='not reached')} ({row['k_reached']} reached) | "
             f"{_cell(row['reward_growth_rate'], 1, pct=True)} | {_cell(row['efficiency_growth_rate'], 1, pct=True)} | {paper_text} |"
@@ -426,7 +430,11 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "R and the growth rates are per-hunter episode returns (sum over the 25 steps, mean over "
         "the hunters; the hunters share one reward, so the team sum is 3x). sigma is against "
         "MA-S's mean stable reward, the growth rates against MA-D's; k counts episodes from the "
-        "change to the steady-state start (the paper does not state its unit for k).",
+        "change to the steady-state start (the paper does not state its unit for k). R, sigma, "
+        "k and the growth rates average the seeds whose curve reached a steady state (the k "
+        "column says how many); the final level (mean of the segment's last quarter, the "
+        "level the steady-state band is drawn around) is defined for every seed, settled or "
+        "not. The claims are judged on the paper's metrics; the final levels are given beside.",
         "",
     ]
     if any(1 < n < 5 for n in report["runs"].values()):
