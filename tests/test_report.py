@@ -37,12 +37,15 @@ def write_run(
     summary=True,
     detections=(),
     final_eval=None,
+    config=None,
 ):
     d = root / label / f"seed{seed}"
     d.mkdir(parents=True)
     method = label.split("+")[0]
     (d / "config.json").write_text(
-        json.dumps({"preset": preset, "method": method, "backend": backend, "seed": seed})
+        json.dumps(
+            {"preset": preset, "method": method, "backend": backend, "seed": seed, **(config or {})}
+        )
     )
     with open(d / "metrics.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -95,7 +98,9 @@ def test_tables_match_the_metrics_and_carry_cis(tree):
         assert rows[label]["R"]["low"] <= rows[label]["R"]["mean"] <= rows[label]["R"]["high"]
         assert rows[label]["k"]["mean"] == pytest.approx(np.mean([s.k for s in states]))
         assert rows[label]["level"]["mean"] == pytest.approx(np.mean([s.level for s in states]))
-        assert rows[label]["level"]["mean"] == pytest.approx(TREE[label][0], abs=0.2)  # the curve's limit
+        assert rows[label]["level"]["mean"] == pytest.approx(
+            TREE[label][0], abs=0.2
+        )  # the curve's limit
     r_mas = np.mean([s.stable_reward for s in expected["ma-s"]])
     r_mad = rows["ma-d"]["R"]["mean"]
     assert rows["ma-s"]["sigma"]["mean"] == pytest.approx(0.0, abs=1e-12)
@@ -253,3 +258,43 @@ def test_final_cross_play_table(tmp_path):
     md = (write_report(report, tmp_path / "out") / "summary.md").read_text()
     assert "## Final cross-play evaluation, hunters" in md
     assert "| ace-d | 3 | 20.00 [20.00, 20.00] | 32.00 [" in md
+
+
+def test_aw_modes_compared_and_the_best_named(tmp_path):
+    root = tmp_path / "ablation"
+    # (label, aw_mode in config, hunters' level, TR, RT): "paper" wins the hunters' return,
+    # "one_plus" (the default, unset in config) the cross-play skill of both teams
+    modes = [("ace-d", None, 25.0, 33.0, 3.0), ("ace-d-paper", "paper", 28.0, 30.0, 8.0)]
+    for label, mode, level, tr, rt in modes:
+        for seed in range(2):
+            ev = {
+                p: {"hunters": v}
+                for p, v in zip(("TT", "TR", "RT", "RR"), (0, tr, rt, 0), strict=True)
+            }
+            write_run(
+                root,
+                label,
+                seed,
+                curve(level, 1000.0, seed),
+                final_eval=ev,
+                config={"method": "ace-d", "aw_mode": mode},
+            )
+    write_run(root, "ma-d", 0, curve(22.0, 3000.0, 0))  # not ACE-D: not in the comparison
+    aw = build_report(root)["aw_modes"]
+    assert aw["default"] == "one_plus" and set(aw["rows"]) == {"one_plus", "paper"}
+    assert aw["rows"]["paper"]["label"] == "ace-d-paper" and aw["rows"]["paper"]["n"] == 2
+    assert aw["rows"]["paper"]["hunters_level"]["mean"] == pytest.approx(28.0, abs=0.2)
+    assert aw["best"] == {
+        "hunters_R": "paper",
+        "hunters_level": "paper",
+        "prey_level": "one_plus",
+        "TR": "one_plus",
+        "RT": "one_plus",
+    }
+    md = (write_report(build_report(root), tmp_path / "out") / "summary.md").read_text()
+    assert "## Adaptive Weighting modes (ACE-D)" in md and "| paper | ace-d-paper | 2 |" in md
+    assert "the prey's skill (RT): `one_plus`" in md
+
+
+def test_one_aw_mode_gives_no_comparison(tree):
+    assert build_report(tree)["aw_modes"] is None

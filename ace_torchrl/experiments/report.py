@@ -298,7 +298,62 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "tables": tables,
         "claims": _claims(tables),
         "final_eval": _final_eval(by_label),
+        "aw_modes": _aw_modes(by_label, tables),
         "paper": PAPER.get(preset, {}),
+    }
+
+
+def _aw_modes(
+    by_label: dict[str, list[RunRecord]], tables: list[dict[str, Any]]
+) -> dict[str, Any] | None:
+    """ACE-D's Adaptive Weighting modes side by side, when the tree holds more than one.
+
+    Per mode (``aw_mode`` of the runs' config, unset meaning ``DEFAULT_AW_MODE``): the
+    hunters' R and both teams' final levels after change 1, and the final cross-play returns
+    TR (trained hunters against random prey: the hunters' skill, higher is better) and RT
+    (random hunters against the trained prey: the prey's skill, lower is better). ``best``
+    names the mode that wins each measure.
+    """
+    from ace_torchrl.objectives import DEFAULT_AW_MODE
+
+    modes: dict[str, str] = {}
+    for label, runs in by_label.items():
+        cfg_modes = {r.config.get("aw_mode") or DEFAULT_AW_MODE for r in runs}
+        if all(r.config.get("method") == "ace-d" for r in runs) and len(cfg_modes) == 1:
+            modes[label] = cfg_modes.pop()
+    if len(set(modes.values())) < 2 or not tables:
+        return None
+    first = tables[0]["teams"]
+    final = _final_eval({label: by_label[label] for label in modes})
+    rows = {}
+    for label, mode in sorted(modes.items(), key=lambda kv: kv[1]):
+        ev = final.get(label, {})
+        rows[mode] = {
+            "label": label,
+            "n": len(by_label[label]),
+            "hunters_R": first["hunters"][label]["R"],
+            "hunters_level": first["hunters"][label]["level"],
+            "prey_level": first["prey"][label]["level"],
+            "TR": ev.get("TR", _ci([])),
+            "RT": ev.get("RT", _ci([])),
+        }
+
+    def best(key: str, higher: bool) -> str | None:
+        scored = [(m, r[key]["mean"]) for m, r in rows.items() if r[key]["mean"] is not None]
+        if not scored:
+            return None
+        return (max if higher else min)(scored, key=lambda mv: mv[1])[0]
+
+    return {
+        "default": DEFAULT_AW_MODE,
+        "rows": rows,
+        "best": {
+            "hunters_R": best("hunters_R", True),
+            "hunters_level": best("hunters_level", True),
+            "prey_level": best("prey_level", True),
+            "TR": best("TR", True),
+            "RT": best("RT", False),
+        },
     }
 
 
@@ -520,6 +575,35 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
             cells = " | ".join(_cell(ev[p]) for p in ("TT", "TR", "RT", "RR"))
             lines.append(f"| {label} | {ev['n']} | {cells} |")
         lines.append("")
+    aw = report.get("aw_modes")
+    if aw:
+        lines += [
+            "## Adaptive Weighting modes (ACE-D)",
+            "",
+            "After change 1: the hunters' R and both teams' final levels (in co-evolution one "
+            "team's return also rises when the other learns worse), and the final cross-play "
+            "returns TR (trained hunters against random prey: the hunters' skill, higher is "
+            "better) and RT (random hunters against the trained prey: the prey's skill, lower "
+            f"is better). The package default is `{aw['default']}`.",
+            "",
+            "| mode | label | n | hunters R | hunters final level | prey final level | TR | RT |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for mode, row in aw["rows"].items():
+            lines.append(
+                f"| {mode} | {row['label']} | {row['n']} | "
+                f"{_cell(row['hunters_R'], missing='not reached')} | {_cell(row['hunters_level'])} | "
+                f"{_cell(row['prey_level'])} | {_cell(row['TR'])} | {_cell(row['RT'])} |"
+            )
+        names = {
+            "hunters_R": "the hunters' R",
+            "hunters_level": "the hunters' final level",
+            "prey_level": "the prey's final level",
+            "TR": "the hunters' skill (TR)",
+            "RT": "the prey's skill (RT)",
+        }
+        best = "; ".join(f"{names[k]}: `{v}`" for k, v in aw["best"].items() if v)
+        lines += ["", f"Best mode by {best}.", ""]
     if "beside" in report:
         b = report["beside"]
         lines += [f"## Beside: {b['label']} (`{b['runs_dir']}`)", ""]

@@ -57,6 +57,7 @@ from ace_torchrl.experiments.persistence import (
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger
 from ace_torchrl.metrics import OnlineSteadyState, PageHinkley
+from ace_torchrl.objectives import DEFAULT_AW_MODE
 from ace_torchrl.trainers import EnvChangeHook
 
 __all__ = [
@@ -169,7 +170,7 @@ class Run(Persistence):
         aw_options = None
         if self.method.adaptive_weighting:
             aw_options = {
-                "mode": cfg.aw_mode or "one_plus",
+                "mode": cfg.aw_mode or DEFAULT_AW_MODE,
                 "m": cfg.aw_m or 100,
                 "max_duration": cfg.aw_max_episodes,
                 "stop_criterion": self._aw_converged

@@ -2,6 +2,7 @@
 
 from ace_torchrl.objectives.adaptive_weighting import (
     AW_MODES,
+    DEFAULT_AW_MODE,
     AdaptiveWeightingLoss,
     RewardBenchmark,
     TeamRewardBenchmarks,
@@ -10,6 +11,7 @@ from ace_torchrl.objectives.adaptive_weighting import (
 
 __all__ = [
     "AW_MODES",
+    "DEFAULT_AW_MODE",
     "AdaptiveWeightingLoss",
     "RewardBenchmark",
     "TeamRewardBenchmarks",

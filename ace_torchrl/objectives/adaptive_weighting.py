@@ -36,6 +36,7 @@ from torchrl.objectives import DDPGLoss, LossModule
 
 __all__ = [
     "AW_MODES",
+    "DEFAULT_AW_MODE",
     "AdaptiveWeightingLoss",
     "RewardBenchmark",
     "TeamRewardBenchmarks",
@@ -45,6 +46,8 @@ __all__ = [
 AWMode = Literal["paper", "one_plus", "normalized"]
 #: The weight formulas, DESIGN.md 2.1.
 AW_MODES: tuple[str, ...] = ("paper", "one_plus", "normalized")
+#: The mode the runner uses when `aw_mode` is not set (chosen by the ablation; README).
+DEFAULT_AW_MODE: AWMode = "one_plus"
 
 
 def _check_mode(mode: str) -> str:
@@ -386,7 +389,7 @@ class AdaptiveWeightingLoss(LossModule):
         self,
         loss: DDPGLoss,
         *,
-        mode: AWMode = "one_plus",
+        mode: AWMode = DEFAULT_AW_MODE,
         benchmark: RewardBenchmark | TeamRewardBenchmarks | None = None,
         m: int = 100,
         stop_criterion: Callable[[], bool] | None = None,
