@@ -173,6 +173,11 @@ def test_beside_tree_is_reported_beside(tree, tmp_path):
         write_report(build_report(tree), tmp_path / "out", beside=beside) / "summary.md"
     ).read_text()
     assert "## Beside: MPE" in md and md.count("| ma-d | 1 |") == 1
+    assert "### Side by side: hunters after change 1, VMAS vs MPE" in md
+    assert "| ma-d | VMAS | 3 |" in md and "| ma-d | MPE | 1 |" in md
+    assert "| ace-d | MPE |" not in md  # only the methods both trees hold
+    png = (tmp_path / "out" / "curves_hunters_beside.png").read_bytes()
+    assert png[:4] == b"\x89PNG" and "![curves_hunters_beside](curves_hunters_beside.png)" in md
 
 
 def test_partial_and_corrupt_runs_are_listed_never_averaged(tree):

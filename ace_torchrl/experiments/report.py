@@ -284,6 +284,7 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         tables.append(table)
     return {
         "preset": preset,
+        "backend": next((r.config.get("backend") for r in records if r.config), None),
         "runs_dir": str(runs_dir),
         "runs": {label: len(v) for label, v in by_label.items()},
         "excluded": [
@@ -449,6 +450,8 @@ def write_report(
         report = dict(report, beside=beside)
     (out / "summary.json").write_text(json.dumps(report, indent=2, default=str))
     figures = plot_curves(report["runs_dir"], out, report)
+    if beside is not None:
+        figures += plot_beside(report, beside, out)
     (out / "summary.md").write_text(_markdown(report, figures))
     return out
 
@@ -474,6 +477,11 @@ def _table_md(rows: dict[str, Any], paper: dict[str, Any]) -> list[str]:
             f"{_cell(row['reward_growth_rate'], 1, pct=True)} | {_cell(row['efficiency_growth_rate'], 1, pct=True)} | {paper_text} |"
         )
     return lines
+
+
+def _tree_name(report: dict[str, Any]) -> str:
+    backend = report.get("backend")
+    return backend.upper() if backend else "this tree"
 
 
 def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
@@ -611,6 +619,30 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
             lines += [f"### Change {table['change']}, hunters", ""]
             lines += _table_md(table["teams"]["hunters"], {})
             lines.append("")
+        common = sorted(set(report["runs"]) & set(b["runs"]))
+        if common and report["tables"] and b["tables"]:
+            main_rows = report["tables"][0]["teams"]["hunters"]
+            other_rows = b["tables"][0]["teams"]["hunters"]
+            lines += [
+                f"### Side by side: hunters after change 1, {_tree_name(report)} vs {b['label']}",
+                "",
+                "| method | tree | n | R | final level | TR | RT |",
+                "| --- | --- | --- | --- | --- | --- | --- |",
+            ]
+            for label in common:
+                for name, rows, rep in (
+                    (_tree_name(report), main_rows, report),
+                    (b["label"], other_rows, b),
+                ):
+                    row = rows[label]
+                    ev = rep.get("final_eval", {}).get(label, {})
+                    tr, rt = ev.get("TR", {"mean": None}), ev.get("RT", {"mean": None})
+                    lines.append(
+                        f"| {label} | {name} | {row['n']} | "
+                        f"{_cell(row['R'], missing='not reached')} | {_cell(row['level'])} | "
+                        f"{_cell(tr)} | {_cell(rt)} |"
+                    )
+            lines.append("")
     lines += ["## Figures", ""]
     lines += [f"![{f.stem}]({f.name})" for f in figures]
     lines.append("")
@@ -667,3 +699,48 @@ def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def plot_beside(report: dict[str, Any], beside: dict[str, Any], out: Path) -> list[Path]:
+    """Hunters' mean curves of the methods both trees hold: this tree solid, the other dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    common = sorted(set(report["runs"]) & set(beside["runs"]))
+    if not common:
+        return []
+    trees = {}
+    for name, rep in ((_tree_name(report), report), (beside["label"], beside)):
+        _, records = load_runs(rep["runs_dir"])
+        trees[name] = [r for r in records if r.usable and r.label in common]
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    for i, label in enumerate(common):
+        for (name, records), ls in zip(trees.items(), ("-", "--"), strict=True):
+            runs = [r for r in records if r.label == label]
+            n = min(len(r.curve["episodes"]) for r in runs)
+            mean = np.nanmean(np.stack([r.curve["hunters"][:n] for r in runs]), 0)
+            ax.plot(
+                runs[0].curve["episodes"][:n],
+                mean,
+                color=f"C{i % 10}",
+                ls=ls,
+                lw=1.4,
+                label=f"{label}, {name} (n={len(runs)})",
+            )
+    for change in sorted(
+        {c["episode"] for rs in trees.values() for r in rs for c in r.summary.get("changes", [])}
+    ):
+        ax.axvline(change, color="0.3", lw=1, ls=":")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("hunters return per episode (mean over the team)")
+    ax.set_title(
+        f"{report['preset']}: hunters, {_tree_name(report)} (solid) vs {beside['label']} (dashed)"
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "curves_hunters_beside.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
