@@ -65,7 +65,7 @@ class TrainConfig:
     noise_anneal_fraction: float = 0.5  # of the run's environment steps
     # --- the methods' own knobs
     # (None: the default below; setting one for a method without its mechanism is refused)
-    aw_mode: str | None = None  # "one_plus", provisional: see AdaptiveWeightingLoss's `mode`
+    aw_mode: str | None = None  # None: DEFAULT_AW_MODE ("one_plus"), see AdaptiveWeightingLoss
     aw_m: int | None = None  # 100 episodes per benchmark
     aw_max_episodes: int | None = None  # None: no cap (AW may still stop at steady state)
     aw_stop: str | None = None  # "steady": off once both teams' curves settle; "never"

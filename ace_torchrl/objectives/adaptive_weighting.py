@@ -46,7 +46,8 @@ __all__ = [
 AWMode = Literal["paper", "one_plus", "normalized"]
 #: The weight formulas, DESIGN.md 2.1.
 AW_MODES: tuple[str, ...] = ("paper", "one_plus", "normalized")
-#: The mode the runner uses when `aw_mode` is not set (chosen by the ablation; README).
+#: The default mode of `AdaptiveWeightingLoss`, `adaptive_weights` and the runner
+#: (the one the paper-scale ablation measured best; README).
 DEFAULT_AW_MODE: AWMode = "one_plus"
 
 
@@ -59,7 +60,7 @@ def _check_mode(mode: str) -> str:
 def adaptive_weights(
     reward: torch.Tensor,
     mean: float | torch.Tensor,
-    mode: AWMode = "normalized",
+    mode: AWMode = DEFAULT_AW_MODE,
     *,
     eps: float = 1e-8,
     generator: torch.Generator | None = None,
@@ -320,10 +321,11 @@ class AdaptiveWeightingLoss(LossModule):
 
     Keyword Args:
         mode: ``"paper"``, ``"one_plus"`` or ``"normalized"`` (module docstring). The default,
-            ``"one_plus"``, is provisional until the paper-scale ablation: in short runs the
-            two signed modes turned most of the hunters' (sparse, mostly-zero) rewards into
-            negative weights, i.e. gradient *descent* on Q for most samples, and learning
-            collapsed (README, "Adaptive Weighting").
+            ``"one_plus"`` (:data:`DEFAULT_AW_MODE`), is the mode the paper-scale ablation
+            measured best: the two signed modes turn most below-benchmark samples into
+            negative weights, i.e. gradient *descent* on Q, and in five-seed runs they left
+            the prey far less skilled with no significant gain for the hunters (README,
+            "Results: the ablation at paper scale").
         benchmark: a :class:`RewardBenchmark`, or :class:`TeamRewardBenchmarks` for a loss
             over several teams; default ``RewardBenchmark(m)``.
         m: episodes per benchmark when ``benchmark`` is not given (100).
