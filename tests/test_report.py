@@ -155,7 +155,7 @@ def test_files_written_pngs_and_markdown(tree, tmp_path):
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     md = (out / "summary.md").read_text()
     assert "## Change 1, hunters" in md and "| ma-d | 3 |" in md
-    assert "With fewer than 5 seeds the percentile bootstrap" in md  # n = 3 here
+    assert "rests on fewer than 5 values (seeds, or the seeds that" in md  # n = 3 here
     assert "29.56, -0.055, no, 6, 25.0%, 14.3%" in md  # the paper's ACE-D row beside ours
     assert "- **MA-D falls into a local optimum (sigma <= -0.2)**: supported" in md
     assert "; on the final levels: -0.26" in md  # 22 vs 30, beside the verdict
@@ -303,3 +303,18 @@ def test_aw_modes_compared_and_the_best_named(tmp_path):
 
 def test_one_aw_mode_gives_no_comparison(tree):
     assert build_report(tree)["aw_modes"] is None
+
+
+def test_small_n_warning_counts_the_seeds_that_reached(tmp_path):
+    root = tmp_path / "ablation"
+    for seed in range(5):
+        write_run(root, "ma-d", seed, curve(22.0, 3000.0, seed))
+    md = (write_report(build_report(root), tmp_path / "a") / "summary.md").read_text()
+    assert "rests on fewer than 5 values" not in md  # 5 seeds, all reached
+    ramp = 10.0 + 0.001 * np.maximum(EP - CHANGE, 0)  # still climbing at the end: "trend"
+    for seed in range(5):  # 5 seeds, only 2 of which settle: R's interval rests on 2 values
+        write_run(root, "ace-d", seed, curve(29.0, 1000.0, seed) if seed < 2 else ramp)
+    report = build_report(root)
+    assert report["tables"][0]["teams"]["hunters"]["ace-d"]["R"]["n"] == 2
+    md = (write_report(report, tmp_path / "b") / "summary.md").read_text()
+    assert "rests on fewer than 5 values" in md

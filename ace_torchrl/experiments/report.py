@@ -500,10 +500,19 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "not. The claims are judged on the paper's metrics; the final levels are given beside.",
         "",
     ]
-    if any(1 < n < 5 for n in report["runs"].values()):
+    counts = [
+        stat["n"]
+        for table in report["tables"]
+        for rows in table["teams"].values()
+        for row in rows.values()
+        for stat in row.values()
+        if isinstance(stat, dict) and "n" in stat
+    ]
+    if any(1 < n < 5 for n in [*report["runs"].values(), *counts]):
         lines += [
-            "With fewer than 5 seeds the percentile bootstrap only resamples those few values: "
-            "its interval is narrower than the true uncertainty; read it as the seeds' spread.",
+            "Where an interval rests on fewer than 5 values (seeds, or the seeds that reached a "
+            "steady state) the percentile bootstrap only resamples those few: its interval is "
+            "narrower than the true uncertainty; read it as their spread.",
             "",
         ]
     if report["excluded"]:
