@@ -56,6 +56,28 @@ class TestSteadyState:
         s = steady_state(EP, ramp, change=10_000)
         assert s.start is None and s.k is None and s.stable_reward is None
 
+    def test_noise_around_a_constant_has_no_transient(self):
+        # white noise at SNR 20/15 sometimes leaves and re-enters the band by chance; without
+        # the transient check 16 of these 40 curves "reached" a steady state
+        reached, reasons = 0, set()
+        for seed in range(40):
+            y = 20.0 + 15.0 * np.random.default_rng(seed).standard_normal(len(EP))
+            s = steady_state(EP, y, change=10_000)
+            reached += s.reached
+            reasons.add(s.reason)
+        assert reached <= 2 and "no transient" in reasons
+        off = sum(
+            steady_state(
+                EP,
+                20.0 + 15.0 * np.random.default_rng(seed).standard_normal(len(EP)),
+                change=10_000,
+                min_transient=0.0,
+            ).reached
+            for seed in range(40)
+        )
+        assert off == 16  # the check is what rejects them
+        assert steady_state(EP, settling(noise=0.5), change=10_000).reached  # a real transient
+
     def test_segment_ends_at_the_next_change(self):
         y = settling()
         y[EP > 20_000] = 100.0  # a later phase must not leak into this segment
@@ -65,6 +87,8 @@ class TestSteadyState:
     def test_bad_parameters(self):
         with pytest.raises(ValueError, match="tail must be in"):
             steady_state(EP, settling(), change=0, tail=1.5)
+        with pytest.raises(ValueError, match="min_transient must be in"):
+            steady_state(EP, settling(), change=0, min_transient=1.5)
         with pytest.raises(ValueError, match="same length"):
             steady_state(EP, settling()[:-1], change=0)
 

@@ -11,7 +11,9 @@ the mean of the segment's last ``tail`` fraction; the band's half-width is
 *not reached* (``None``, with a reason) when the segment is too short, when it never leaves
 the band at all (flat: no transient to measure), when the tail's own noise exceeds
 ``max_noise * |level|`` (noisy), when the tail still trends by more than the band (never
-settling), or when the curve only enters the band inside the tail itself.
+settling), when the curve only enters the band inside the tail itself, or when fewer than
+``min_transient`` of the points before the start lie outside the band (no transient: the
+excursions are scattered noise, as on a noisy flat curve, not a curve settling).
 
 Stable reward ``R``: mean raw return from the steady-state start to the segment end.
 Number of training ``k``: episodes from the change to the steady-state start.
@@ -44,6 +46,7 @@ DEFAULTS = {
     "noise": 2.0,
     "max_noise": 0.5,
     "min_points": 8,
+    "min_transient": 0.5,
 }
 
 
@@ -106,6 +109,7 @@ def steady_state(
     noise: float = DEFAULTS["noise"],
     max_noise: float = DEFAULTS["max_noise"],
     min_points: int = DEFAULTS["min_points"],
+    min_transient: float = DEFAULTS["min_transient"],
 ) -> SteadyState:
     """The steady state of the segment ``(change, end]`` of a curve; see the module docstring.
 
@@ -119,6 +123,8 @@ def steady_state(
         noise: band half-width in standard deviations of the smoothed tail (the larger wins).
         max_noise: the tail's noise above ``max_noise * |level|`` makes the segment "noisy".
         min_points: fewer points in the segment make it "short".
+        min_transient: the fraction of the points before the start that must lie outside
+            the band; below it the segment has "no transient" (0 turns the check off).
 
     Examples:
         >>> import numpy as np
@@ -132,6 +138,8 @@ def steady_state(
     """
     if not 0 < tail < 1:
         raise ValueError(f"tail must be in (0, 1), got {tail}")
+    if not 0 <= min_transient <= 1:
+        raise ValueError(f"min_transient must be in [0, 1], got {min_transient}")
     if tolerance < 0 or noise < 0:
         raise ValueError("tolerance and noise must be >= 0")
     ep = np.asarray(episodes, dtype=float)
@@ -161,6 +169,8 @@ def steady_state(
     first = int(np.nonzero(outside)[0][-1]) + 1  # the point after the last excursion
     if first >= len(s) - n_tail + 1:
         return none("settles only in the tail", level, band)
+    if outside[:first].mean() < min_transient:
+        return none("no transient", level, band)
     start = int(ep[first])
     return SteadyState(change, end, start, float(y[first:].mean()), start - change, level, band)
 
