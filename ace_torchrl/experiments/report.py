@@ -3,12 +3,14 @@
 Reads ``RUNS_DIR/<label>/seed<k>/`` (one preset), computes per run and per change the
 steady state of the hunters' and the prey's curves (:mod:`ace_torchrl.metrics`), and per
 method the mean and a 95% confidence interval over seeds of the stable reward ``R``, the
-local-optimum degree ``sigma`` (against MA-S), the number of training ``k``, and the reward
-and efficiency growth rates (against MA-D), in the layout of the paper's Table 3 with the
-paper's own numbers beside, and a table of the final cross-play evaluation (``TT``, ``TR``,
-``RT``, ``RR`` from each run's ``summary.json``). Intervals are SciPy's bootstrap (``scipy.stats.bootstrap``,
-percentile method, 10,000 resamples, seeded); with one seed there is no interval. A run that
-is partial (no ``summary.json``) or corrupt is listed as such and never averaged in.
+final level, the local-optimum degree ``sigma`` (against MA-S), the number of training
+``k``, and the reward and efficiency growth rates (against MA-D), in the layout of the
+paper's Table 3 with the paper's own numbers beside. Then the change-detection scores, the
+final cross-play evaluation (``TT``, ``TR``, ``RT``, ``RR`` from each run's
+``summary.json``), ACE-D's AW modes side by side, and optionally another tree (``beside``,
+e.g. the other backend). Intervals are SciPy's bootstrap (``scipy.stats.bootstrap``,
+percentile method, 10,000 resamples, seeded); with one value there is no interval. A run
+that is partial (no ``summary.json``) or corrupt is listed as such and never averaged in.
 """
 
 from __future__ import annotations
