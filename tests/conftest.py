@@ -9,6 +9,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhDelta, ValueOperator
 from torchrl.objectives import DDPGLoss
 
+from ace_torchrl.experiments import TrainConfig, get_method
+
 torch.set_num_threads(2)
 
 
@@ -100,3 +102,31 @@ def group_ddpg_loss(env, group: str, *, cells: int = 16) -> DDPGLoss:
         terminated=(group, "terminated"),
     )
     return loss
+
+
+#: A whole training run in ~2 s: 60 ablation episodes (change at 20) with 10 worlds.
+TINY_RUN = dict(
+    episodes=60,
+    num_envs=10,
+    batch_size=64,
+    buffer_size=5000,
+    learning_starts=300,
+    num_cells=(16, 16),
+    eval_episodes=8,
+)
+
+
+def tiny_config(run_dir, **overrides) -> TrainConfig:
+    """A ``TINY_RUN`` of ACE-D on the ablation preset (VMAS) into ``run_dir``."""
+    base = dict(
+        preset="ablation",
+        method="ace-d",
+        backend="vmas",
+        **TINY_RUN,
+        run_dir=str(run_dir),
+        progress=False,
+    )
+    base.update(overrides)
+    if get_method(base["method"]).adaptive_weighting:
+        base.setdefault("aw_m", 10)
+    return TrainConfig(**base)

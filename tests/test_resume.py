@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import tiny_config
 
-from ace_torchrl.experiments import ConfigError, Run, TrainConfig, get_method
+from ace_torchrl.experiments import ConfigError, Run, TrainConfig
 from ace_torchrl.experiments.checkpoint import CheckpointError, latest_checkpoint
 from ace_torchrl.experiments.runner import Interrupted, TrainingError
 
@@ -22,26 +23,7 @@ TIMING = {"wall_s", "env_steps_per_s"}  # the only columns that may differ betwe
 
 
 def config(run_dir: Path, **overrides) -> TrainConfig:
-    base = dict(
-        preset="ablation",
-        method="ace-d",
-        backend="vmas",
-        episodes=60,
-        num_envs=10,
-        batch_size=64,
-        buffer_size=5000,
-        learning_starts=300,
-        num_cells=(16, 16),
-        eval_episodes=8,
-        eval_every=30,
-        checkpoint_every=20,
-        run_dir=str(run_dir),
-        progress=False,
-    )
-    base.update(overrides)
-    if get_method(base["method"]).adaptive_weighting:
-        base.setdefault("aw_m", 10)
-    return TrainConfig(**base)
+    return tiny_config(run_dir, **{"eval_every": 30, "checkpoint_every": 20, **overrides})
 
 
 def rows(run_dir: Path) -> list[dict[str, str]]:

@@ -7,6 +7,7 @@ import json
 
 import pytest
 import torch
+from conftest import tiny_config
 
 from ace_torchrl.experiments import (
     METHODS,
@@ -22,24 +23,7 @@ from ace_torchrl.experiments.runner import METRIC_COLUMNS
 
 def tiny(tmp_path, **overrides) -> TrainConfig:
     """60 ablation episodes (change at 20) with 10 worlds: a whole run in ~2 s."""
-    base = dict(
-        preset="ablation",
-        method="ace-d",
-        backend="vmas",
-        episodes=60,
-        num_envs=10,
-        batch_size=64,
-        buffer_size=5000,
-        learning_starts=300,
-        num_cells=(16, 16),
-        eval_episodes=8,
-        run_dir=str(tmp_path / "run"),
-        progress=False,
-    )
-    base.update(overrides)
-    if get_method(base["method"]).adaptive_weighting:
-        base.setdefault("aw_m", 10)
-    return TrainConfig(**base)
+    return tiny_config(tmp_path / "run", **overrides)
 
 
 def rows(run_dir) -> list[dict[str, str]]:

@@ -7,22 +7,14 @@ import json
 import signal
 
 import pytest
+from conftest import TINY_RUN
 
 from ace_torchrl.experiments import ConfigError, Run
 from ace_torchrl.experiments.cli import main
 from ace_torchrl.experiments.sweep import parse_methods, parse_seeds, plan, run_sweep
 
 # Every run of these sweeps: 60 ablation episodes (change at 20) with 10 worlds, ~2 s each.
-TINY = dict(
-    episodes=60,
-    num_envs=10,
-    batch_size=64,
-    buffer_size=5000,
-    learning_starts=300,
-    num_cells=(16, 16),
-    eval_episodes=8,
-    checkpoint_every=20,
-)
+TINY = {**TINY_RUN, "checkpoint_every": 20}
 
 
 class TestParsing:
