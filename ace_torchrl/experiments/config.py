@@ -352,14 +352,9 @@ def validate(cfg: TrainConfig) -> None:
         cfg.device,
         "'cpu', 'cuda' or 'cuda:N'",
     )
-    _require(isinstance(cfg.progress, bool), "progress", cfg.progress, "true or false")
-    _require(
-        isinstance(cfg.keep_checkpoints, bool),
-        "keep_checkpoints",
-        cfg.keep_checkpoints,
-        "true or false",
-    )
-    _require(isinstance(cfg.share_params, bool), "share_params", cfg.share_params, "true or false")
+    for name in ("progress", "keep_checkpoints", "share_params"):
+        value = getattr(cfg, name)
+        _require(isinstance(value, bool), name, value, "true or false")
     _require(
         isinstance(cfg.env_options, dict),
         "env_options",

@@ -43,16 +43,9 @@ class NonFiniteError(FloatingPointError):
         super().__init__(f"{what} became {kind}")
 
 
-#: The scalar entries of a loss output worth logging (the rest are per-sample tensors).
-LOG_KEYS = (
-    "loss_actor",
-    "loss_value",
-    "aw_active",
-    "aw_benchmark",
-    "weight_mean",
-    "weight_abs_mean",
-    "weight_redrawn_frac",
-)
+#: The scalar entries of a loss output worth logging: the AW loss's outputs, a superset of
+#: plain DDPG's two losses (DDPGLoss's other outputs are per-sample tensors).
+LOG_KEYS = tuple(AdaptiveWeightingLoss.out_keys)
 
 
 class MADDPG:
