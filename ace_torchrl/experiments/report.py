@@ -284,6 +284,7 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
                 }
             table["teams"][team] = rows
         tables.append(table)
+    final_eval = _final_eval(by_label)
     return {
         "preset": preset,
         "backend": next((r.config.get("backend") for r in records if r.config), None),
@@ -300,14 +301,16 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "per_run": per_run,
         "tables": tables,
         "claims": _claims(tables),
-        "final_eval": _final_eval(by_label),
-        "aw_modes": _aw_modes(by_label, tables),
+        "final_eval": final_eval,
+        "aw_modes": _aw_modes(by_label, tables, final_eval),
         "paper": PAPER.get(preset, {}),
     }
 
 
 def _aw_modes(
-    by_label: dict[str, list[RunRecord]], tables: list[dict[str, Any]]
+    by_label: dict[str, list[RunRecord]],
+    tables: list[dict[str, Any]],
+    final_eval: dict[str, Any],
 ) -> dict[str, Any] | None:
     """ACE-D's Adaptive Weighting modes side by side, when the tree holds more than one.
 
@@ -327,10 +330,9 @@ def _aw_modes(
     if len(set(modes.values())) < 2 or not tables:
         return None
     first = tables[0]["teams"]
-    final = _final_eval({label: by_label[label] for label in modes})
     rows = {}
     for label, mode in sorted(modes.items(), key=lambda kv: kv[1]):
-        ev = final.get(label, {})
+        ev = final_eval.get(label, {})
         rows[mode] = {
             "label": label,
             "n": len(by_label[label]),
@@ -660,6 +662,12 @@ def _markdown(report: dict[str, Any], figures: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def _curves(runs: list[RunRecord], team: str) -> tuple[np.ndarray, np.ndarray]:
+    """The episodes and the seeds' ``team`` curves ``[seeds, points]``, cut to the shortest."""
+    n = min(len(r.curve["episodes"]) for r in runs)
+    return runs[0].curve["episodes"][:n], np.stack([r.curve[team][:n] for r in runs])
+
+
 def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list[Path]:
     """Mean reward curve per method with a 95% band over seeds, changes and steady starts."""
     import matplotlib
@@ -677,9 +685,7 @@ def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list
             by_label[r.label].append(r)
         for i, (label, runs) in enumerate(sorted(by_label.items())):
             color = f"C{i % 10}"
-            n = min(len(r.curve["episodes"]) for r in runs)
-            x = runs[0].curve["episodes"][:n]
-            ys = np.stack([r.curve[team][:n] for r in runs])
+            x, ys = _curves(runs, team)
             mean = np.nanmean(ys, 0)
             ax.plot(x, mean, color=color, label=f"{label} (n={len(runs)})", lw=1.4)
             if len(runs) > 1:
@@ -730,11 +736,10 @@ def plot_beside(report: dict[str, Any], beside: dict[str, Any], out: Path) -> li
     for i, label in enumerate(common):
         for (name, records), ls in zip(trees.items(), ("-", "--"), strict=True):
             runs = [r for r in records if r.label == label]
-            n = min(len(r.curve["episodes"]) for r in runs)
-            mean = np.nanmean(np.stack([r.curve["hunters"][:n] for r in runs]), 0)
+            x, ys = _curves(runs, "hunters")
             ax.plot(
-                runs[0].curve["episodes"][:n],
-                mean,
+                x,
+                np.nanmean(ys, 0),
                 color=f"C{i % 10}",
                 ls=ls,
                 lw=1.4,
