@@ -60,13 +60,13 @@ class TestBeforeAnyChange:
         for _ in range(5):
             a, b = ours.sample(), ref.sample()
             torch.testing.assert_close(a["index"], b["index"])
-            assert not a["screened"].any()
+            assert set(a.keys(True)) == set(b.keys(True))  # no extra key in the batch
         assert not ours.screening and ours.window_size == 0
 
 
 class TestScreening:
     def test_only_post_change_slots_uniformly(self, storage):
-        rb = make_rb(storage, capacity=200, batch=64, min_window=8)
+        rb = make_rb(storage, capacity=200, batch=64, min_window=8, screened_key="screened")
         rb.extend(data(150, 0))
         rb.mark_change()
         rb.extend(data(20, 1, start=150))
@@ -101,7 +101,7 @@ class TestScreening:
         assert set(idx.tolist()) == set(range(20, 30))
 
     def test_ends_once_the_storage_is_overwritten(self, storage):
-        rb = make_rb(storage, capacity=100, batch=8)
+        rb = make_rb(storage, capacity=100, batch=8, screened_key="screened")
         rb.extend(data(100, 0))
         rb.mark_change()
         rb.extend(data(99, 1, start=100))

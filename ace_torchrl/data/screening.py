@@ -1,36 +1,50 @@
-"""Experience Screening (ES, the paper's section 3.1) as a TorchRL sampler and replay buffer.
+"""Experience Screening (ES, the paper's section 3.1) as a TorchRL sampler.
 
 After an environment change, minibatches come only from experience collected since the change
 (the paper's temporary buffer D'), until the main buffer D has been overwritten by it; then
 sampling is uniform over D again. :class:`ChangePointSampler` does this inside any TorchRL
-replay buffer; :class:`ScreenedReplayBuffer` is a ``TensorDictReplayBuffer`` that uses it.
+replay buffer; :class:`~ace_torchrl.data.ScreenedReplayBuffer` is a ``TensorDictReplayBuffer``
+that uses it and also follows what a bare sampler cannot see (prefetched batches, ``rb[i] =``
+writes, sharing between processes).
 
 Design note: the sampler learns which slots are "new" from :meth:`Sampler.extend`, which the
-buffer calls with exactly the storage indices it just wrote. It keeps those indices, in
-write order, in a flat index array (the *window*), so it is correct for any writer order (a
-storage that is not full yet, a writer that picks its own slots). With TorchRL's circular
-writer the window is one contiguous run of slots, possibly wrapping around the end: the
-sampler notices and draws a minibatch with a single ``randint`` over that run (plus one
-``remainder`` once it wraps), otherwise with one ``randint`` and one gather. Either way there
-is no scan over the storage. Screening ends once ``capacity`` transitions have been written
-since the change: the circular writer has then overwritten every slot.
+buffer calls with exactly the storage indices its writer just wrote (``-1`` or ``None`` for
+items the writer rejected). The *window* is the set of distinct slots written since the change,
+kept twice: as a membership mask (so a slot rewritten inside the window counts once) and, in
+first-write order, as a flat index array to draw from. With TorchRL's circular writer the window
+is one contiguous run of slots, possibly wrapping around the storage's end: the sampler notices
+and draws with a single ``randint`` over that run (plus one ``remainder`` once it wraps),
+otherwise with one ``randint`` and one gather. There is never a scan over the storage. Screening
+ends once every slot of the storage has been written since the change (for the circular writer:
+``capacity`` transitions later).
+
+The whole state is a handful of tensors, so it can be moved into shared memory
+(:meth:`ChangePointSampler.share_memory_`): then writers in other processes extend the same
+window. A window that is not shared refuses writes from another process rather than miss them.
 """
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
+from multiprocessing.context import get_spawning_popen
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-__all__ = ["ChangePointSampler", "ScreenedReplayBuffer", "WindowTooSmallError"]
+__all__ = ["ChangePointSampler", "WindowTooSmallError"]
 
 _EMPTY_STORAGE_ERROR = "Cannot sample from an empty storage."
+# the state vector: screening flag, window size, changes so far, first slot of a run (-1: none)
+_SCREENING, _SIZE, _CHANGES, _RUN = range(4)
+# window arrays of an unbounded storage (ListStorage() has max_size 2**63 - 1) grow from here
+_EAGER_ALLOC_LIMIT = 2**22
 
 
 class WindowTooSmallError(RuntimeError):
@@ -40,35 +54,52 @@ class WindowTooSmallError(RuntimeError):
 def _check_positive(value: int | None, name: str) -> int | None:
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an int >= 1 or None, got {value!r}")
-    return value
+    return int(value)
+
+
+def _storage_name(storage: Storage) -> str:
+    return f"{type(storage).__name__}(max_size={storage.max_size}, ndim={storage.ndim})"
 
 
 class ChangePointSampler(Sampler):
     """Uniform sampling that, after :meth:`mark_change`, draws only post-change transitions.
 
     * Before any change, and after screening ends: uniform with replacement over the storage
-      (exactly :class:`~torchrl.data.RandomSampler`).
-    * After :meth:`mark_change` (*screening*): uniform with replacement over the slots
-      written since the call (the paper's D'). A new :meth:`mark_change` restarts the
+      (exactly :class:`~torchrl.data.RandomSampler`, same draws for the same generator).
+    * After :meth:`mark_change` (*screening*): uniform with replacement over the distinct slots
+      written since the call (the paper's D'). Items the writer rejects (index ``-1`` or
+      ``None``, e.g. :class:`~torchrl.data.TensorDictMaxValueWriter`) are not in the window; a
+      slot rewritten inside the window counts once. A new :meth:`mark_change` restarts the
       window, also during screening.
-    * Screening ends by itself once ``capacity`` transitions have been written since the
-      change, i.e. the storage has been fully overwritten.
+    * Screening ends by itself once every slot of the storage has been written since the change.
     * While the window holds fewer than ``min_window`` transitions, :meth:`can_sample` is
       ``False`` and :meth:`sample` raises :class:`WindowTooSmallError`, so a training loop
       can skip its updates until enough new experience has arrived.
 
-    The info returned with every sample holds ``"screened"`` (bool): whether the batch came
-    from the window. A :class:`~torchrl.data.TensorDictReplayBuffer` writes it into the batch.
+    Like TorchRL's :class:`~torchrl.data.RandomSampler`, ``sample()`` adds no info by default,
+    so batches carry exactly the keys a ``RandomSampler`` batch carries. With ``screened_key``
+    set, the info holds a fresh per-item boolean tensor under that key, ``True`` where the item
+    came from the window; a :class:`~torchrl.data.TensorDictReplayBuffer` writes it into the
+    batch, a :class:`~torchrl.data.ReplayBuffer` returns it with ``sample(return_info=True)``.
+
+    Only storages with ``ndim=1`` can be screened (one transition per slot): a storage with more
+    dimensions samples uniformly, and :meth:`mark_change` refuses it (before anything is
+    written). In a plain TorchRL buffer the sampler sees the storage at the first
+    ``sample``/``can_sample``; pass ``storage=`` to :meth:`mark_change` to check it there.
+    :class:`~ace_torchrl.data.ScreenedReplayBuffer` does all of this, and also drops prefetched
+    batches at a change, follows ``rb[i] = ...`` writes and shares the window with the buffer.
 
     Args:
-        capacity: the storage's capacity; default: read from the storage at the first
-            ``sample``/``can_sample`` (until then screening cannot end by itself).
+        capacity: the storage's capacity; default: read from the storage when the sampler first
+            sees it. A value that differs from the storage's ``max_size`` is refused then.
 
     Keyword Args:
         min_window: smallest window that may be sampled from; default the requested batch
             size (DESIGN.md 2.4).
+        screened_key: if set, ``sample()`` reports under this key, per item, whether it came
+            from the post-change window (default ``None``: no extra info, as ``RandomSampler``).
 
     Raises:
         ValueError: ``capacity`` or ``min_window`` is not an int >= 1.
@@ -81,41 +112,64 @@ class ChangePointSampler(Sampler):
         ...     storage=LazyTensorStorage(100), sampler=ChangePointSampler(), batch_size=8
         ... )
         >>> _ = rb.extend(TensorDict({"phase": torch.zeros(60)}, [60]))
-        >>> rb.sampler.mark_change()
+        >>> rb.sampler.mark_change(storage=rb.storage)
         >>> rb.can_sample()  # the window is still empty
         False
         >>> _ = rb.extend(TensorDict({"phase": torch.ones(10)}, [10]))
         >>> batch = rb.sample()
-        >>> bool((batch["phase"] == 1).all()), bool(batch["screened"].all())
-        (True, True)
+        >>> bool((batch["phase"] == 1).all()), sorted(batch.keys())
+        (True, ['index', 'phase'])
         >>> rb.sampler.window_size
         10
+
+        Opting in to the per-item flag:
+
+        >>> from torchrl.data import ReplayBuffer
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(10), batch_size=4,
+        ...                   sampler=ChangePointSampler(screened_key="screened", min_window=1))
+        >>> _ = rb.extend(torch.zeros(10))
+        >>> rb.sampler.mark_change()
+        >>> _ = rb.extend(torch.ones(2))
+        >>> data, info = rb.sample(return_info=True)
+        >>> data.tolist(), info["screened"].tolist()
+        ([1.0, 1.0, 1.0, 1.0], [True, True, True, True])
     """
 
     requires_shared_state = True
 
-    def __init__(self, capacity: int | None = None, *, min_window: int | None = None) -> None:
+    def __init__(
+        self,
+        capacity: int | None = None,
+        *,
+        min_window: int | None = None,
+        screened_key: NestedKey | None = None,
+    ) -> None:
         self._capacity = _check_positive(capacity, "capacity")
         self._min_window = _check_positive(min_window, "min_window")
-        self._screening = False
-        self._since_change = 0
-        self._window = torch.empty(0, dtype=torch.long)
-        self._run_start: int | None = None  # first slot of a contiguous window, else None
-        self._num_changes = 0
-        self._device: torch.device | None = None
-        self._true = torch.tensor(True)
-        self._false = torch.tensor(False)
+        self._screened_key = screened_key
+        self._meta = torch.tensor([0, 0, 0, -1], dtype=torch.long)
+        self._window = torch.empty(0, dtype=torch.long)  # distinct slots, first-write order
+        self._member = torch.zeros(0, dtype=torch.bool)  # slot -> in the window
+        self._shared = False
+        self._owner_pid = os.getpid()
+        self._seen_storage = 0  # id() of the last storage checked by _see
+        self._ndim = 1
+        self._device = torch.device("cpu")
+        self._views()
+
+    def _views(self) -> None:
+        self._m = self._meta.numpy()  # a view: reads without going through torch
 
     # ------------------------------------------------------------------ public state
     @property
     def screening(self) -> bool:
         """Whether minibatches currently come from the post-change window only."""
-        return self._screening
+        return bool(self._m[_SCREENING])
 
     @property
     def window_size(self) -> int:
-        """Transitions in the post-change window (0 when not screening)."""
-        return self._since_change if self._screening else 0
+        """Distinct slots in the post-change window (0 when not screening)."""
+        return int(self._m[_SIZE])
 
     @property
     def min_window(self) -> int | None:
@@ -125,22 +179,105 @@ class ChangePointSampler(Sampler):
     @property
     def num_changes(self) -> int:
         """How many times :meth:`mark_change` has been called."""
-        return self._num_changes
+        return int(self._m[_CHANGES])
 
-    def mark_change(self) -> None:
-        """Start (or restart) screening: from now on sample only what is written after this."""
-        self._screening = True
-        self._since_change = 0
-        self._num_changes += 1
-        if self._capacity is not None and self._window.numel() < self._capacity:
-            self._window = torch.empty(self._capacity, dtype=torch.long)
+    @property
+    def capacity(self) -> int | None:
+        """The storage's capacity (``None`` until given or read from the storage)."""
+        return self._capacity
+
+    @property
+    def screened_key(self) -> NestedKey | None:
+        """Where ``sample()`` reports whether items came from the window (``None``: nowhere)."""
+        return self._screened_key
+
+    @property
+    def is_shared(self) -> bool:
+        """Whether the window lives in shared memory (see :meth:`share_memory_`)."""
+        return self._shared
+
+    def mark_change(self, *, storage: Storage | None = None) -> None:
+        """Start (or restart) screening: from now on sample only what is written after this.
+
+        Args:
+            storage: the buffer's storage, checked now (``ndim``, ``max_size``); default: the
+                last storage this sampler has seen, if any.
+
+        Raises:
+            ValueError: the storage has more than one dimension, or its ``max_size`` differs
+                from the ``capacity`` given to the sampler. Nothing changes then.
+        """
+        if storage is not None:
+            self._see(storage)
+        if self._ndim != 1:
+            raise ValueError(
+                f"ChangePointSampler cannot screen a storage with ndim={self._ndim}: the window "
+                "tracks one transition per slot. Build the storage with ndim=1 and extend it "
+                "with flattened data (e.g. batch.reshape(-1))."
+            )
+        if not self._shared and self._capacity is not None:
+            size = min(self._capacity, _EAGER_ALLOC_LIMIT)
+            if self._window.numel() < size:
+                self._window = torch.empty(size, dtype=torch.long)
+            if self._member.numel() < size:
+                self._member = torch.zeros(size, dtype=torch.bool)
+        self._member.zero_()
+        m = self._m
+        m[_SCREENING], m[_SIZE], m[_RUN] = 1, 0, -1
+        m[_CHANGES] += 1
+
+    def share_memory_(self) -> ChangePointSampler:
+        """Move the window into shared memory, so that other processes' writes extend it.
+
+        Call it before the processes start (``ScreenedReplayBuffer.share()`` does). The window
+        is allocated at its full size, so the capacity must be known.
+
+        Raises:
+            ValueError: the capacity is not known yet, or the storage is unbounded.
+        """
+        if self._shared:
+            return self
+        if os.getpid() != self._owner_pid:
+            raise RuntimeError(
+                "ChangePointSampler.share_memory_() must be called in the process that owns the "
+                "window, before the other processes start"
+            )
+        if self._capacity is None or self._capacity >= 2**31:
+            raise ValueError(
+                f"ChangePointSampler.share_memory_() needs a bounded capacity to allocate the "
+                f"shared window, got capacity={self._capacity}: pass capacity= to the sampler or "
+                "give the storage a max_size"
+            )
+        window = torch.empty(self._capacity, dtype=torch.long)
+        member = torch.zeros(self._capacity, dtype=torch.bool)
+        n = self.window_size
+        window[:n] = self._window[:n]
+        member[: self._member.numel()] = self._member[: self._capacity]
+        self._window, self._member = window.share_memory_(), member.share_memory_()
+        self._meta = self._meta.clone().share_memory_()
+        self._views()
+        self._shared = True
+        return self
 
     # ------------------------------------------------------------------- write path
-    def add(self, index: int | torch.Tensor) -> None:
+    def _check_writer_process(self) -> None:
+        if not self._shared and os.getpid() != self._owner_pid:
+            raise RuntimeError(
+                f"ChangePointSampler: a write from process {os.getpid()}, but the window lives "
+                "in another process's private memory, so this write would never be screened "
+                "in. Share the buffer before starting the writers (ScreenedReplayBuffer("
+                "shared=True) or rb.share(), or sampler.share_memory_() for a plain buffer)."
+            )
+
+    def add(self, index: int | torch.Tensor | None) -> None:
+        self._check_writer_process()
+        if index is None or not self._m[_SCREENING]:
+            return  # None: the writer rejected the item
         self.extend(torch.as_tensor(index).reshape(1))
 
-    def extend(self, index: torch.Tensor | tuple) -> None:
-        if not self._screening:
+    def extend(self, index: torch.Tensor | tuple | None) -> None:
+        self._check_writer_process()
+        if index is None or not self._m[_SCREENING]:
             return
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
             raise ValueError(
@@ -148,81 +285,151 @@ class ChangePointSampler(Sampler):
                 "flatten the data (e.g. batch.reshape(-1)) before extending the buffer"
             )
         index = torch.as_tensor(index).reshape(-1).to("cpu", torch.long)
-        k = index.numel()
-        if self._capacity is not None and self._since_change + k >= self._capacity:
-            self._end_screening()  # every slot has now been written since the change
-            return
-        end = self._since_change + k
-        if end > self._window.numel():  # capacity unknown yet: grow geometrically
-            grown = torch.empty(max(end, 2 * self._window.numel(), 1024), dtype=torch.long)
-            grown[: self._since_change] = self._window[: self._since_change]
-            self._window = grown
-        self._window[self._since_change : end] = index
-        self._track_run(index)
-        self._since_change = end
+        if index.numel() and bool((index < 0).any()):
+            index = index[index >= 0]  # items the writer rejected
+        if index.numel():
+            self._add_slots(index)
 
-    def _track_run(self, index: torch.Tensor) -> None:
-        """Keep ``_run_start`` while the window stays one run of consecutive slots."""
-        if self._since_change == 0:
-            self._run_start = int(index[0])
-        elif self._run_start is None:
+    def _add_slots(self, index: torch.Tensor) -> None:
+        m, cap = self._m, self._capacity
+        n, run, k = int(m[_SIZE]), int(m[_RUN]), index.numel()
+        top = int(index.max())
+        if top >= self._member.numel():
+            self._grow(top + 1)
+        if n == 0 or run >= 0:  # still one run of consecutive slots?
+            start = int(index[0]) if n == 0 else run
+            expected = torch.arange(start + n, start + n + k)
+            if cap is not None:
+                expected = expected.remainder_(cap)
+            if torch.equal(index, expected):
+                if cap is not None and n + k >= cap:
+                    self._end_screening()  # the run has covered every slot
+                    return
+                self._append(index, n, run=start)
+                return
+        fresh = index[~self._member[index]]
+        if fresh.numel() == 0:
+            return  # only slots already in the window were rewritten
+        if fresh.numel() > 1:
+            fresh = torch.unique(fresh)  # a slot written twice in one call counts once
+        if cap is not None and n + fresh.numel() >= cap:
+            self._end_screening()
             return
-        expected = self._run_start + self._since_change + torch.arange(index.numel())
+        self._append(fresh, n, run=-1)
+
+    def _append(self, slots: torch.Tensor, n: int, *, run: int) -> None:
+        end = n + slots.numel()
+        if end > self._window.numel():
+            self._grow_window(end)
+        self._window[n:end] = slots
+        self._member[slots] = True
+        self._m[_SIZE], self._m[_RUN] = end, run
+
+    def _grow(self, slots: int) -> None:
+        if self._capacity is not None and slots > self._capacity:
+            raise ValueError(
+                f"ChangePointSampler(capacity={self._capacity}) got a write at slot {slots - 1}: "
+                "the capacity does not match the storage. Leave capacity=None to read it from "
+                "the storage."
+            )
+        if self._shared:  # cannot happen: a shared window is allocated at full capacity
+            raise RuntimeError("a shared ChangePointSampler window cannot grow")
+        size = max(slots, 2 * self._member.numel(), 1024)
         if self._capacity is not None:
-            expected = expected.remainder_(self._capacity)
-        if not torch.equal(index, expected):
-            self._run_start = None
+            size = min(size, self._capacity)
+        member = torch.zeros(size, dtype=torch.bool)
+        member[: self._member.numel()] = self._member
+        self._member = member
+
+    def _grow_window(self, size: int) -> None:
+        size = max(size, 2 * self._window.numel(), 1024)
+        if self._capacity is not None:
+            size = min(size, self._capacity)
+        window = torch.empty(size, dtype=torch.long)
+        n = self.window_size
+        window[:n] = self._window[:n]
+        self._window = window
 
     def _end_screening(self) -> None:
-        self._screening = False
-        self._since_change = 0
-        self._run_start = None
-        self._window = torch.empty(0, dtype=torch.long)
+        m = self._m
+        m[_SCREENING], m[_SIZE], m[_RUN] = 0, 0, -1
+        if not self._shared:  # free the memory; a shared window keeps its allocation
+            self._window = torch.empty(0, dtype=torch.long)
+            self._member = torch.zeros(0, dtype=torch.bool)
 
-    def _learn_capacity(self, storage: Storage) -> None:
-        if self._capacity is None:
-            self._capacity = int(storage.max_size)
-            if self._screening and self._since_change >= self._capacity:
-                self._end_screening()
-            elif self._screening and self._run_start is not None:
-                self._recheck_run()
-        if self._device is None:
-            device = getattr(storage, "device", None)
-            self._device = torch.device("cpu") if device is None else torch.device(device)
-
-    def _recheck_run(self) -> None:
-        window = self._window[: self._since_change]
-        if window.numel() == 0:
-            self._run_start = None
+    # -------------------------------------------------------------- storage checks
+    def _see(self, storage: Storage) -> None:
+        """Check a storage the first time it is seen: dimensions, capacity, device."""
+        if id(storage) == self._seen_storage:
             return
-        self._run_start, n = int(window[0]), window.numel()
-        expected = self._run_start + torch.arange(n)
+        self._ndim = int(storage.ndim)
+        device = getattr(storage, "device", None)
+        self._device = torch.device("cpu" if device in (None, "auto") else device)
+        if self._ndim == 1:
+            max_size = int(storage.max_size)
+            if self._capacity is None:
+                self._learn_capacity(max_size)
+            elif self._capacity != max_size:
+                raise ValueError(
+                    f"ChangePointSampler(capacity={self._capacity}) does not match the storage "
+                    f"{_storage_name(storage)}: pass capacity={max_size}, or leave it None to "
+                    "read it from the storage"
+                )
+            shared = getattr(storage, "shared_init", False)
+            if shared and not self._shared and os.getpid() == self._owner_pid:
+                self.share_memory_()  # the storage is shared: so must the window be
+        self._seen_storage = id(storage)
+
+    def _learn_capacity(self, capacity: int) -> None:
+        self._capacity = capacity
+        n = self.window_size
+        top = int(self._window[:n].max()) if n else -1
+        if top >= capacity:
+            raise ValueError(
+                f"ChangePointSampler: the window holds slot {top}, beyond the storage's "
+                f"max_size={capacity}"
+            )
+        self._member = self._member[:capacity].clone()
+        self._window = self._window[:capacity].clone()
+        if self.screening and n >= capacity:
+            self._end_screening()
+        elif self.screening:
+            self._m[_RUN] = self._run_start(self._window[:n])
+
+    def _run_start(self, window: torch.Tensor) -> int:
+        """The window's first slot if it is one run of consecutive slots, else -1."""
+        if window.numel() == 0:
+            return -1
+        start = int(window[0])
+        expected = torch.arange(start, start + window.numel())
         if self._capacity is not None:
             expected = expected.remainder_(self._capacity)
-        if not torch.equal(window, expected):
-            self._run_start = None
+        return start if torch.equal(window, expected) else -1
 
     # -------------------------------------------------------------------- read path
     def _required(self, batch_size: int) -> int:
         return self._min_window if self._min_window is not None else batch_size
 
     def can_sample(self, storage: Storage, batch_size: int) -> bool:
-        self._learn_capacity(storage)
-        if self._screening:
-            return self._since_change >= self._required(batch_size)
+        self._see(storage)
+        if self._m[_SCREENING]:
+            return int(self._m[_SIZE]) >= self._required(batch_size)
         return len(storage) > 0
 
     def _sampleable_count(self, storage: Storage, batch_size: int) -> int:
-        self._learn_capacity(storage)
-        return self._since_change if self._screening else len(storage)
+        self._see(storage)
+        if not self._m[_SCREENING]:
+            return len(storage)
+        n = int(self._m[_SIZE])
+        return n if n >= self._required(batch_size) else 0
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
-        self._learn_capacity(storage)
-        if not self._screening:
+        self._see(storage)
+        screening, n, _, start = self._meta.tolist()
+        if not screening:
             if len(storage) == 0:
                 raise RuntimeError(_EMPTY_STORAGE_ERROR)
-            return storage._rand_given_ndim(batch_size), {"screened": self._false}
-        n = self._since_change
+            return storage._rand_given_ndim(batch_size), self._info(False, batch_size)
         if n < self._required(batch_size):
             raise WindowTooSmallError(
                 f"Experience Screening: only {n} transition(s) were written since the last "
@@ -230,121 +437,106 @@ class ChangePointSampler(Sampler):
                 "more before sampling: the buffer's can_sample() is False until then, so a "
                 "training loop can skip its update steps (or lower min_window)."
             )
-        start = self._run_start
-        if start is not None:  # one run of slots: draw inside it directly
+        if start >= 0:  # one run of slots: draw inside it directly
             index = torch.randint(start, start + n, (batch_size,), generator=self._rng)
-            if start + n > self._capacity:
+            if self._capacity is not None and start + n > self._capacity:
                 index.remainder_(self._capacity)
         else:
             pick = torch.randint(0, n, (batch_size,), generator=self._rng)
             index = self._window.index_select(0, pick)
         if self._device.type != "cpu":
             index = index.to(self._device)
-        return index, {"screened": self._true}
+        return index, self._info(True, batch_size)
+
+    def _info(self, screened: bool, batch_size: int) -> dict[str, Any]:
+        if self._screened_key is None:
+            return {}
+        return {self._screened_key: torch.full((batch_size,), screened, device=self._device)}
 
     # ---------------------------------------------------------------------- state
     def _empty(self) -> None:
         self._end_screening()
 
     def state_dict(self) -> dict[str, Any]:
+        n = self.window_size
         return OrderedDict(
-            screening=self._screening,
-            since_change=self._since_change,
-            window=self._window[: self._since_change].clone(),
-            num_changes=self._num_changes,
+            screening=self.screening,
+            since_change=n,
+            window=self._window[:n].clone(),
+            num_changes=self.num_changes,
             capacity=-1 if self._capacity is None else self._capacity,
             min_window=-1 if self._min_window is None else self._min_window,
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        capacity = int(state_dict["capacity"])
-        min_window = int(state_dict["min_window"])
-        self._capacity = None if capacity < 0 else capacity
-        self._min_window = None if min_window < 0 else min_window
-        self._screening = bool(state_dict["screening"])
-        self._since_change = int(state_dict["since_change"])
-        self._num_changes = int(state_dict["num_changes"])
-        window = torch.as_tensor(state_dict["window"], dtype=torch.long).reshape(-1)
-        size = max(window.numel(), self._capacity or 0) if self._screening else window.numel()
-        self._window = torch.empty(size, dtype=torch.long)
-        self._window[: window.numel()] = window
-        self._recheck_run()
+        """Restore :meth:`state_dict`; an empty dict (a ``RandomSampler``'s) means no change yet.
+
+        Raises:
+            ValueError: the saved capacity differs from this sampler's.
+        """
+        capacity = int(state_dict.get("capacity", -1))
+        if capacity > 0 and self._capacity is not None and capacity != self._capacity:
+            raise ValueError(
+                f"ChangePointSampler.load_state_dict: the state was saved with capacity="
+                f"{capacity}, this sampler has capacity={self._capacity}"
+            )
+        min_window = int(state_dict.get("min_window", -1))
+        if min_window > 0:
+            self._min_window = min_window
+        window = torch.as_tensor(state_dict.get("window", ()), dtype=torch.long).reshape(-1)
+        window = _first_occurrences(window[window >= 0])
+        self._end_screening()
+        if capacity > 0 and self._capacity is None:
+            self._capacity = capacity
+        self._m[_CHANGES] = int(state_dict.get("num_changes", 0))
+        if bool(state_dict.get("screening", False)):
+            changes = self.num_changes
+            self.mark_change()
+            self._m[_CHANGES] = changes
+            if window.numel():
+                self._add_slots(window)
 
     def dumps(self, path: str | Path) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        state = dict(self.state_dict())
-        state = {k: torch.as_tensor(v) for k, v in state.items()}
+        state = {k: torch.as_tensor(v) for k, v in self.state_dict().items()}
         TensorDict(state, batch_size=[]).memmap(path)
 
     def loads(self, path: str | Path) -> None:
+        path = Path(path)
+        if not (path / "meta.json").exists():  # e.g. RandomSampler.dumps writes nothing
+            self.load_state_dict({})
+            return
         self.load_state_dict(TensorDict.load_memmap(path).to_dict())
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        del state["_m"]  # a numpy view: rebuilt from the (possibly shared) tensor
+        if get_spawning_popen() is not None and not self._shared:
+            state["_owner_pid"] = -1  # a copy for another process: it must not take writes
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if get_spawning_popen() is None and state["_owner_pid"] != -1 and not state["_shared"]:
+            state["_owner_pid"] = os.getpid()  # an unpickled copy (deepcopy, checkpoint)
+        state["_seen_storage"] = 0
+        self.__dict__.update(state)
+        self._views()
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(screening={self._screening}, window_size={self.window_size}, "
+            f"{type(self).__name__}(screening={self.screening}, window_size={self.window_size}, "
             f"capacity={self._capacity}, min_window={self._min_window})"
         )
 
 
-class ScreenedReplayBuffer(TensorDictReplayBuffer):
-    """A :class:`~torchrl.data.TensorDictReplayBuffer` that samples with a :class:`ChangePointSampler`.
-
-    Everything else is TorchRL's: ``extend``, ``sample``, ``can_sample``, ``state_dict``,
-    ``dumps``/``loads``, transforms, prefetching. The buffer adds :meth:`mark_change` and the
-    sampler's read-only ``screening`` and ``window_size``.
-
-    Keyword Args:
-        storage: default ``LazyTensorStorage(1_000_000)`` (MADDPG's buffer size).
-        sampler: a :class:`ChangePointSampler`; default one with this buffer's capacity.
-        min_window: forwarded to the default sampler (default: the batch size).
-        **kwargs: the rest of :class:`~torchrl.data.TensorDictReplayBuffer`'s arguments
-            (``batch_size``, ``writer``, ``transform``, ``generator``, ...).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl.data import LazyTensorStorage
-        >>> rb = ScreenedReplayBuffer(storage=LazyTensorStorage(1000), batch_size=4)
-        >>> _ = rb.extend(TensorDict({"x": torch.zeros(100)}, [100]))
-        >>> rb.mark_change()
-        >>> _ = rb.extend(TensorDict({"x": torch.ones(4)}, [4]))
-        >>> rb.screening, rb.window_size, float(rb.sample()["x"].min())
-        (True, 4, 1.0)
-    """
-
-    def __init__(
-        self,
-        *,
-        storage: Storage | None = None,
-        sampler: ChangePointSampler | None = None,
-        min_window: int | None = None,
-        **kwargs: Any,
-    ) -> None:
-        if storage is None:
-            storage = LazyTensorStorage(1_000_000)
-        if sampler is None:
-            sampler = ChangePointSampler(int(storage.max_size), min_window=min_window)
-        elif not isinstance(sampler, ChangePointSampler):
-            raise TypeError(
-                f"sampler must be a ChangePointSampler, got {type(sampler).__name__}; use a "
-                "plain TensorDictReplayBuffer for other samplers"
-            )
-        elif min_window is not None:
-            raise ValueError("min_window is a sampler option: pass it to ChangePointSampler")
-        super().__init__(storage=storage, sampler=sampler, **kwargs)
-
-    def mark_change(self) -> None:
-        """Start screening: sample only what is written from now on (see the sampler)."""
-        with self._replay_lock, self._write_lock:
-            self._sampler.mark_change()
-
-    @property
-    def screening(self) -> bool:
-        """Whether minibatches currently come from the post-change window only."""
-        return self._sampler.screening
-
-    @property
-    def window_size(self) -> int:
-        """Transitions written since the last change (0 when not screening)."""
-        return self._sampler.window_size
+def _first_occurrences(index: torch.Tensor) -> torch.Tensor:
+    """``index`` without repeats, each slot at its first position."""
+    if index.numel() < 2:
+        return index
+    uniq, inverse = torch.unique(index, return_inverse=True)
+    if uniq.numel() == index.numel():
+        return index
+    first = torch.full((uniq.numel(),), index.numel(), dtype=torch.long)
+    first.scatter_reduce_(0, inverse, torch.arange(index.numel()), reduce="amin")
+    return index[first.sort().values]
