@@ -167,11 +167,14 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
 
 
 def _is_factory(obj: Any) -> bool:
+    if isinstance(obj, type):
+        return issubclass(obj, ChangePointSampler)
     return callable(obj) and not hasattr(obj, "sample")
 
 
 def _wrong_sampler(sampler: Any) -> str:
+    name = sampler.__name__ if isinstance(sampler, type) else type(sampler).__name__
     return (
-        f"sampler must be a ChangePointSampler (or a factory of one), got "
-        f"{type(sampler).__name__}; use a plain TensorDictReplayBuffer for other samplers"
+        f"sampler must be a ChangePointSampler (or a factory of one), got {name}; use a "
+        "plain TensorDictReplayBuffer for other samplers"
     )
