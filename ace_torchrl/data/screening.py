@@ -285,15 +285,18 @@ class ChangePointSampler(Sampler):
                 "flatten the data (e.g. batch.reshape(-1)) before extending the buffer"
             )
         index = torch.as_tensor(index).reshape(-1).to("cpu", torch.long)
-        if index.numel() and bool((index < 0).any()):
-            index = index[index >= 0]  # items the writer rejected
-        if index.numel():
-            self._add_slots(index)
+        if index.numel() == 0:
+            return
+        low, top = (int(x) for x in torch.aminmax(index))
+        if low < 0:  # items the writer rejected
+            index = index[index >= 0]
+            if index.numel() == 0:
+                return
+        self._add_slots(index, top)
 
-    def _add_slots(self, index: torch.Tensor) -> None:
+    def _add_slots(self, index: torch.Tensor, top: int) -> None:
         m, cap = self._m, self._capacity
         n, run, k = int(m[_SIZE]), int(m[_RUN]), index.numel()
-        top = int(index.max())
         if top >= self._member.numel():
             self._grow(top + 1)
         if n == 0 or run >= 0:  # still one run of consecutive slots?
@@ -494,7 +497,7 @@ class ChangePointSampler(Sampler):
             self.mark_change()
             self._m[_CHANGES] = changes
             if window.numel():
-                self._add_slots(window)
+                self._add_slots(window, int(window.max()))
 
     def dumps(self, path: str | Path) -> None:
         path = Path(path)
