@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.data import LazyTensorStorage, ListStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, ListStorage
 from torchrl.data.replay_buffers.storages import Storage
 
+from ace_torchrl.compat import TensorDictReplayBuffer
 from ace_torchrl.data.screening import ChangePointSampler
 
 __all__ = ["ScreenedReplayBuffer"]

@@ -159,7 +159,8 @@ def make_logger(
         logger = SafeLogger(TensorboardLogger(exp_name, log_dir=str(run_dir / "tensorboard")))
     else:
         import wandb
-        from torchrl.record.loggers import WandbLogger
+
+        from ace_torchrl.compat import WandbLogger
 
         offline = not wandb_online()
         if offline:

@@ -29,14 +29,9 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
-from torchrl.data import (
-    LazyTensorStorage,
-    RandomSampler,
-    TensorDictPrioritizedReplayBuffer,
-    TensorDictReplayBuffer,
-)
+from torchrl.data import LazyTensorStorage, RandomSampler
 
+from ace_torchrl.compat import Collector, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
 from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import Preset
