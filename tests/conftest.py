@@ -113,6 +113,7 @@ TINY_RUN = dict(
     learning_starts=300,
     num_cells=(16, 16),
     eval_episodes=8,
+    eval_every=10,
 )
 
 

@@ -104,10 +104,26 @@ def test_the_critics_see_every_agent(tmp_path):
 
 
 def test_evaluation_every_n_episodes(tmp_path):
-    table = rows(Run(tiny(tmp_path, eval_every=30)).run().run_dir)
-    evaluated = [r["episodes"] for r in table if r["eval_TR_hunters"]]
-    assert evaluated == ["30", "60"]
+    table = rows(Run(tiny(tmp_path, eval_every=20)).run().run_dir)
+    evaluated = [(r["episodes"], r["phase"]) for r in table if r["eval_TT_hunters"]]
+    # the point at the change (episode 20) is evaluated in the phase just played (0)
+    assert evaluated == [("20", "0"), ("40", "1"), ("60", "1")]
     assert set(METRIC_COLUMNS) == set(table[0])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (dict(eval_every=15), "eval_every=15 is not a multiple of num_envs=10"),
+        (dict(eval_every=30), "eval_every=30 does not divide the segment of episodes 0-20"),
+        (dict(episodes=65), "episodes=65 is not a multiple of num_envs=10"),
+        (dict(episodes=70), "the change at episode 23 .* is not a multiple of num_envs=10"),
+    ],
+)
+def test_off_grid_episodes_are_refused_before_training(tmp_path, overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        Run(tiny(tmp_path / "run", **overrides))
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_new_method_is_one_entry(tmp_path):

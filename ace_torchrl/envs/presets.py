@@ -26,7 +26,7 @@ from typing import Any
 
 from ace_torchrl.envs.phases import ARENA_BOUND, ChangeSchedule, Phase, Region
 
-__all__ = ["PRESETS", "Preset", "get_preset", "plot_phases"]
+__all__ = ["PRESETS", "REWARDS", "Preset", "get_preset", "plot_phases"]
 
 # The boxes (see the module docstring).
 LOWER_LEFT = Region((-1.0, -1.0), (-0.5, -0.5), "lower-left box")
@@ -36,8 +36,20 @@ BOX_B = Region((0.3, 0.3), (0.9, 0.9), "box B")
 BOX_R = Region((-1.0, -1.0), (-0.5, -0.5), "box R")
 BUNKER = Region((-0.2, -0.6), (0.2, -0.2), "bunker")
 
-#: Scenario options every paper preset uses: mpe2's physics and rewards on VMAS.
-PAPER_ENV_OPTIONS: dict[str, Any] = {"mpe_faithful": True}
+#: The reward settings (``TrainConfig.reward``), as scenario options of both backends.
+#: ``"shaped"`` is the paper's (section 4.1: "the hunters are rewarded by shortening the
+#: distance between them and the prey as well as capturing the prey, while the prey will move
+#: away from the hunters to obtain the reward"): MPE ``simple_tag``'s own shaping for both
+#: teams, on top of the capture rewards and the prey's boundary penalty. ``"sparse"`` is the
+#: capture rewards (and boundary penalty) alone, what the first ablation
+#: (``reports/ablation-sparse/``) ran.
+REWARDS: dict[str, dict[str, bool]] = {
+    "shaped": {"shape_adversary_rew": True, "shape_agent_rew": True},
+    "sparse": {"shape_adversary_rew": False, "shape_agent_rew": False},
+}
+
+#: Scenario options every paper preset uses: mpe2's physics on VMAS, the paper's reward.
+PAPER_ENV_OPTIONS: dict[str, Any] = {"mpe_faithful": True, **REWARDS["shaped"]}
 
 
 @dataclass(frozen=True)

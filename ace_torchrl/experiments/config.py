@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import itertools
 import json
 import types
 import typing
@@ -46,6 +47,9 @@ class TrainConfig:
     num_envs: int = 500  # divides every preset's change episodes, so changes land exactly
     device: str = "cpu"
     max_steps: int = 25
+    # the reward: "shaped" (the paper's, MPE's own shaping for both teams) or "sparse"
+    # (captures and the prey's boundary penalty only); see ace_torchrl.envs.presets.REWARDS
+    reward: str = "shaped"
     # --- MADDPG
     num_cells: tuple[int, ...] = (64, 64)
     share_params: bool = False  # one actor and one critic per team instead of per agent
@@ -65,7 +69,8 @@ class TrainConfig:
     noise_anneal_fraction: float = 0.5  # of the run's environment steps
     # --- the methods' own knobs
     # (None: the default below; setting one for a method without its mechanism is refused)
-    aw_mode: str | None = None  # None: DEFAULT_AW_MODE ("one_plus"), see AdaptiveWeightingLoss
+    aw_mode: str | None = None  # None: DEFAULT_AW_MODE, see AdaptiveWeightingLoss
+    aw_reward: str | None = None  # rew_i: "step", "return_to_go" or "episode_return"
     aw_m: int | None = None  # 100 episodes per benchmark
     aw_max_episodes: int | None = None  # None: no cap (AW may still stop at steady state)
     aw_stop: str | None = None  # "steady": off once both teams' curves settle; "never"
@@ -76,8 +81,11 @@ class TrainConfig:
     logger: str = "csv"  # csv | wandb | tensorboard (metrics.csv is always written)
     wandb_project: str = "ace-torchrl"
     wandb_group: str | None = None
-    eval_every: int = 0  # episodes between evaluations; 0: none
-    eval_episodes: int = 100
+    # deterministic evaluation (both teams trained, no noise) every `eval_every` episodes,
+    # in the phase just played: the curve the metrics read. 0: none. It must be a multiple of
+    # num_envs and divide every phase's length, so that every point lands exactly.
+    eval_every: int = 500
+    eval_episodes: int = 500  # episodes (parallel worlds) per evaluation point
     run_dir: str | None = None
     checkpoint_every: int = 5000  # episodes between checkpoints (0: only at the end)
     keep_checkpoints: bool = True  # False: delete them once the run has finished
@@ -219,13 +227,15 @@ def _is_num(v: Any) -> bool:
 def validate(cfg: TrainConfig) -> None:
     """Check every field's type and range, and the names it refers to; ``ConfigError`` else."""
     from ace_torchrl.envs import BACKENDS, PRESETS
+    from ace_torchrl.envs.presets import REWARDS
     from ace_torchrl.experiments.methods import METHODS
     from ace_torchrl.experiments.recording import LOGGERS
-    from ace_torchrl.objectives import AW_MODES
+    from ace_torchrl.objectives import AW_MODES, AW_REWARDS
 
     _require(cfg.preset in PRESETS, "preset", cfg.preset, f"one of {sorted(PRESETS)}")
     _require(cfg.method in METHODS, "method", cfg.method, f"one of {sorted(METHODS)}")
     _require(cfg.backend in BACKENDS, "backend", cfg.backend, f"one of {list(BACKENDS)}")
+    _require(cfg.reward in REWARDS, "reward", cfg.reward, f"one of {list(REWARDS)}")
     _require(_is_int(cfg.seed) and cfg.seed >= 0, "seed", cfg.seed, "an int >= 0")
     if cfg.episodes is not None:
         _require(
@@ -302,6 +312,12 @@ def validate(cfg: TrainConfig) -> None:
         f"one of {list(AW_MODES)} or None",
     )
     _require(
+        cfg.aw_reward is None or cfg.aw_reward in AW_REWARDS,
+        "aw_reward",
+        cfg.aw_reward,
+        f"one of {list(AW_REWARDS)} or None",
+    )
+    _require(
         cfg.aw_stop in (None, "steady", "never"),
         "aw_stop",
         cfg.aw_stop,
@@ -323,7 +339,7 @@ def validate(cfg: TrainConfig) -> None:
     mechanisms = (
         (
             "Adaptive Weighting",
-            ("aw_mode", "aw_m", "aw_max_episodes", "aw_stop"),
+            ("aw_mode", "aw_reward", "aw_m", "aw_max_episodes", "aw_stop"),
             lambda m: m.adaptive_weighting,
         ),
         ("Experience Screening", ("es_min_window",), lambda m: m.sampler == "screened"),
@@ -352,6 +368,7 @@ def validate(cfg: TrainConfig) -> None:
         cfg.device,
         "'cpu', 'cuda' or 'cuda:N'",
     )
+    _check_episode_grid(cfg, PRESETS[cfg.preset])
     for name in ("progress", "keep_checkpoints", "share_params"):
         value = getattr(cfg, name)
         _require(isinstance(value, bool), name, value, "true or false")
@@ -361,3 +378,38 @@ def validate(cfg: TrainConfig) -> None:
         cfg.env_options,
         "a dict of scenario options",
     )
+
+
+def _check_episode_grid(cfg: TrainConfig, preset: Any) -> None:
+    """Episodes come ``num_envs`` at a time: the run's length, every change and every
+    evaluation point must land on that grid, or the run is refused before it starts."""
+    schedule = preset.schedule if cfg.episodes is None else preset.schedule.scaled(cfg.episodes)
+    n = cfg.num_envs
+    if schedule.num_episodes % n:
+        raise ConfigError(
+            f"episodes={schedule.num_episodes} is not a multiple of num_envs={n}: episodes "
+            f"come num_envs at a time; use a multiple of {n} (e.g. "
+            f"{max(n, schedule.num_episodes // n * n)}) or change num_envs"
+        )
+    for change in schedule.change_episodes:
+        if change % n:
+            raise ConfigError(
+                f"the change at episode {change} (preset {cfg.preset!r} over "
+                f"{schedule.num_episodes} episodes) is not a multiple of num_envs={n}, so it "
+                f"could not fire at its episode; choose episodes or num_envs so that every "
+                f"change is a multiple of num_envs"
+            )
+    if cfg.eval_every:
+        if cfg.eval_every % n:
+            raise ConfigError(
+                f"eval_every={cfg.eval_every} is not a multiple of num_envs={n}: evaluation "
+                f"points would not land on their episodes"
+            )
+        bounds = (0, *schedule.change_episodes, schedule.num_episodes)
+        for lo, hi in itertools.pairwise(bounds):
+            if (hi - lo) % cfg.eval_every:
+                raise ConfigError(
+                    f"eval_every={cfg.eval_every} does not divide the segment of episodes "
+                    f"{lo}-{hi} ({hi - lo} episodes); choose a divisor of every phase's length "
+                    f"or eval_every=0"
+                )

@@ -34,7 +34,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler
 from ace_torchrl.compat import Collector, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
 from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
-from ace_torchrl.envs.presets import Preset
+from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
@@ -52,7 +52,14 @@ from ace_torchrl.experiments.persistence import (
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger
 from ace_torchrl.metrics import OnlineSteadyState, PageHinkley
-from ace_torchrl.objectives import DEFAULT_AW_MODE
+from ace_torchrl.modules import JOINT
+from ace_torchrl.objectives import (
+    DEFAULT_AW_MODE,
+    DEFAULT_AW_REWARD,
+    REWARD_KEYS,
+    TeamRewardBenchmarks,
+    add_return_keys,
+)
 from ace_torchrl.trainers import EnvChangeHook
 
 __all__ = [
@@ -66,6 +73,8 @@ __all__ = [
     "train",
 ]
 
+
+AW_STAT_KEYS: tuple[str, ...] = ("q05", "q50", "q95", "low_frac", "high_frac")
 
 METRIC_COLUMNS: tuple[str, ...] = (
     "episodes",
@@ -82,6 +91,8 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "aw_weight_mean",
     "aw_weight_abs_mean",
     "aw_redrawn_frac",
+    # per team: the AW weights' 5/50/95% quantiles and the fractions at the mode's bounds
+    *(f"aw_weight_{k}_{team}" for team in ("hunters", "prey") for k in AW_STAT_KEYS),
     "aw_benchmark_hunters",
     "aw_benchmark_prey",
     "es_screening",
@@ -90,7 +101,10 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "noise_sigma",
     "env_steps_per_s",
     "wall_s",
-    *(f"eval_{p}_{team}" for p, _ in PAIRINGS for team in ("hunters", "prey")),
+    # the deterministic evaluation curve (both teams trained, no noise), every eval_every
+    # episodes in the phase just played: what the metrics read (DESIGN.md section 4)
+    "eval_TT_hunters",
+    "eval_TT_prey",
 )
 
 
@@ -187,6 +201,15 @@ class Run(Persistence):
             device=cfg.device,
         )
         self.layout = self.agent.layout
+        #: the kind of rew_i AW weighs by (None without AW), see ace_torchrl.objectives.benchmark
+        self.aw_reward: str | None = None
+        if self.agent.aw is not None:
+            self.aw_reward = cfg.aw_reward or DEFAULT_AW_REWARD
+            aw = self.agent.aw
+            aw.benchmark = TeamRewardBenchmarks(
+                self.layout.sizes, m=cfg.aw_m or 100, reward=self.aw_reward
+            )
+            aw.set_keys(reward=(JOINT, REWARD_KEYS[self.aw_reward]))
         self.buffer = self._make_buffer()
         self.frames_per_batch = cfg.num_envs * cfg.max_steps
         total_frames = self.schedule.num_episodes * cfg.max_steps
@@ -225,6 +248,8 @@ class Run(Persistence):
             collector=self.collector,
             logger=self.logger,
         )
+        aw_stats = self.agent.aw.stat_keys if self.agent.aw is not None else []
+        self._log_keys = (*LOG_KEYS, *(k for k in aw_stats if k not in LOG_KEYS))
         self.metrics: MetricsCSV | None = None  # opened by run(), after a resume's restore
         self._eval_env = None
         self._stop: int | None = None  # a signal asked the run to stop
@@ -255,7 +280,7 @@ class Run(Persistence):
                 seed=seed,
                 device=cfg.device,
                 max_steps=cfg.max_steps,
-                **cfg.env_options,
+                **{**REWARDS[cfg.reward], **cfg.env_options},
             )
         except ValueError as err:  # an env option make_tag_env refuses
             raise ConfigError(f"env_options: {err}") from None
@@ -396,16 +421,17 @@ class Run(Persistence):
                     if self.method.trigger == "detector":
                         self._detect_change(finished)
 
-                self.buffer.extend(self.layout.joint_transitions(batch).reshape(-1))
+                self.buffer.extend(self._transitions(batch).reshape(-1))
                 if self.agent.aw is not None:
                     self.agent.aw.benchmark.update(batch)
                 self._anneal_noise(batch.numel())
                 losses, skipped, n_updates = self._train_step(batch.numel())
 
+                evaluation = self._maybe_evaluate(phase)  # before a change fires: the phase played
                 self.hook.step(self.episodes)
                 row = self._row(phase, finished, losses, n_updates, skipped, start)
                 row["env_steps_per_s"] = batch.numel() / max(collect_s, 1e-9)
-                self._maybe_evaluate(row)
+                row.update(evaluation)
                 self.metrics.write(row)
                 if self.logger is not None:
                     self.logger.log_metrics(
@@ -461,6 +487,16 @@ class Run(Persistence):
                 bad = reward[~torch.isfinite(reward)][0].item()
                 raise NonFiniteError(f"the reward of group {group!r}", bad)
 
+    def _transitions(self, batch: TensorDictBase) -> TensorDictBase:
+        """The joint transitions to store; with AW on returns, each step's ``rew_i`` too."""
+        joint = self.layout.joint_transitions(batch)
+        if self.aw_reward in ("return_to_go", "episode_return"):
+            add_return_keys(batch, list(self.layout.groups), gamma=self.config.gamma)
+            key = REWARD_KEYS[self.aw_reward]
+            values = [batch.get(("next", g, key)) for g in self.layout.groups]
+            joint.set(("next", JOINT, key), torch.cat(values, dim=-2))
+        return joint
+
     def _record_episodes(self, batch: TensorDictBase) -> dict[str, Any]:
         """Team returns (sum over the episode, mean over the team) of the finished episodes."""
         done = batch.get(("next", "done")).squeeze(-1)
@@ -493,7 +529,7 @@ class Run(Persistence):
                 self.buffer.update_priority(
                     sample.get("index"), sample.get("td_error").detach().amax(-1)
                 )
-            for key in LOG_KEYS:
+            for key in self._log_keys:
                 if key in out.keys():
                     value = out.get(key).detach().float()
                     sums[key] = sums[key] + value if key in sums else value
@@ -527,6 +563,8 @@ class Run(Persistence):
             for group, team in TEAMS.items():
                 value = aw.benchmark.benchmarks[group].value
                 row[f"aw_benchmark_{team}"] = nan if value is None else value
+                for k in AW_STAT_KEYS:
+                    row[f"aw_weight_{k}_{team}"] = losses.get(f"weight_{k}_{group}", nan)
         if isinstance(self.buffer, ScreenedReplayBuffer):
             row["es_screening"] = int(self.buffer.screening)
             row["es_window"] = self.buffer.window_size
@@ -535,21 +573,22 @@ class Run(Persistence):
         return row
 
     # ---------------------------------------------------------------- evaluation
-    def _maybe_evaluate(self, row: dict[str, Any]) -> None:
+    def _maybe_evaluate(self, phase: int) -> dict[str, float]:
+        """The evaluation curve's point when one is due: both teams trained, no noise."""
         if self._next_eval is None or self.episodes < self._next_eval:
-            return
+            return {}
         while self._next_eval <= self.episodes:
             self._next_eval += self.config.eval_every
-        for label, trained in PAIRINGS:
-            for team, value in self.evaluate(trained).items():
-                row[f"eval_{label}_{team}"] = value
+        result = self.evaluate(PAIRINGS[0][1], phase=phase)
+        return {f"eval_TT_{team}": value for team, value in result.items()}
 
-    def evaluate(self, trained: tuple[str, ...]) -> dict[str, float]:
-        """Deterministic evaluation in the current phase (see :func:`evaluate`)."""
+    def evaluate(self, trained: tuple[str, ...], *, phase: int | None = None) -> dict[str, float]:
+        """Deterministic evaluation in ``phase`` (default: the current one); see :func:`evaluate`."""
         if self._eval_env is None:
             cfg = self.config
             self._eval_env = self._make_env(num_envs=cfg.eval_episodes, seed=cfg.seed + 10_000)
-        return evaluate(self._eval_env, self.agent, phase=self.hook.phase, trained=trained)
+        phase = self.hook.phase if phase is None else phase
+        return evaluate(self._eval_env, self.agent, phase=phase, trained=trained)
 
     # ------------------------------------------------------------------- summary
     def _summary(self, wall: float) -> dict[str, Any]:
