@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.metadata as md
 import json
+import logging
 
 import pytest
 
@@ -20,6 +21,7 @@ TINY = [
     "learning_starts=300",
     "num_cells=16,16",
     "eval_episodes=8",
+    "eval_every=20",
 ]
 
 
@@ -67,7 +69,9 @@ def test_train_writes_the_run_directory_and_prints_phases(tmp_path, capsys):
             ["batch_size=2000", "buffer_size=1000"],
             "batch_size=2000 is not allowed: at most buffer_size=1000",
         ),
-        (["seed=3"], "use the --option form"),
+        (["seed=3"], "use the --option form (--seed)"),
+        (["progress=false"], "use the --option form (--no-progress)"),
+        (["run_dir=/tmp/x"], "use the --option form (--run-dir)"),
         (["tau"], "must look like key=value"),
         (["--episodes", "1"], "episodes=1 is not allowed"),
         (["--num-envs", "0"], "num_envs=0 is not allowed: an int >= 1"),
@@ -93,3 +97,30 @@ def test_unknown_choices_exit_2(args, capsys):
         main(["train", *args])
     assert exc.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+@pytest.fixture
+def torchrl_level():
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    yield logger
+    logger.setLevel(level)
+
+
+def test_torchrl_info_lines_stay_off_the_console_and_warnings_stay_on(
+    tmp_path, capfd, torchrl_level, monkeypatch
+):
+    monkeypatch.delenv("RL_LOGGING_LEVEL", raising=False)
+    torchrl_level.setLevel(logging.INFO)
+    assert main(["train", "--run-dir", str(tmp_path / "run"), *TINY]) == 0
+    captured = capfd.readouterr()
+    assert "Initialized LazyTensorStorage" not in captured.out + captured.err
+    assert torchrl_level.isEnabledFor(logging.WARNING)
+    assert not torchrl_level.isEnabledFor(logging.INFO)
+
+
+def test_an_explicit_torchrl_logging_level_is_kept(tmp_path, torchrl_level, monkeypatch):
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "INFO")
+    torchrl_level.setLevel(logging.INFO)
+    assert main(["train", "--run-dir", str(tmp_path / "run"), *TINY]) == 0
+    assert torchrl_level.isEnabledFor(logging.INFO)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -94,10 +96,28 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     if args.checkpoint_every is not None:
         fields["checkpoint_every"] = args.checkpoint_every
     overrides = parse_overrides(args.overrides)
-    clash = set(overrides) & {k for k in fields if k not in ("progress",)}
+    clash = sorted(set(overrides) & set(fields))
     if clash:
-        raise ConfigError(f"{sorted(clash)} given as key=value; use the --option form")
+        flags = ", ".join(_OPTION_OF.get(k, "--" + k.replace("_", "-")) for k in clash)
+        raise ConfigError(f"{clash} given as key=value; use the --option form ({flags})")
     return TrainConfig(**fields, **overrides)
+
+
+#: The ``train`` option that sets a config field, where it is not ``--<field-with-dashes>``.
+_OPTION_OF = {"progress": "--no-progress"}
+
+
+def _quiet_torchrl_info() -> None:
+    """Keep TorchRL's INFO lines (e.g. "Initialized LazyTensorStorage") off the console.
+
+    They are printed to stdout in the middle of the progress bar. Warnings and errors still
+    show; an explicit ``RL_LOGGING_LEVEL`` in the environment is left as the user set it.
+    """
+    if "RL_LOGGING_LEVEL" in os.environ:
+        return
+    torchrl_logger = logging.getLogger("torchrl")
+    if torchrl_logger.getEffectiveLevel() < logging.WARNING:
+        torchrl_logger.setLevel(logging.WARNING)
 
 
 def _print_summary(summary: dict) -> None:
@@ -175,6 +195,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
+
+    _quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported
 
     try:
         if args.command == "sweep":
