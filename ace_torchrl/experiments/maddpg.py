@@ -23,11 +23,19 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import ValueEstimators
 
-from ace_torchrl.modules import JOINT, JointActor, JointCritic, JointLayout, JointPolicy
+from ace_torchrl.modules import (
+    JOINT,
+    JointActor,
+    JointCritic,
+    JointDDPGLoss,
+    JointLayout,
+    JointPolicy,
+    JointSoftUpdate,
+)
 from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
 
 __all__ = ["MADDPG", "NonFiniteError"]
@@ -110,11 +118,9 @@ class MADDPG:
         self.critic = JointCritic(self.layout, num_cells=num_cells, share_params=share_params).to(
             self.device
         )
-        actor_module = TensorDictModule(
-            self.actor, in_keys=[(JOINT, "observation")], out_keys=[(JOINT, "action")]
-        )
-        self.ddpg = DDPGLoss(
-            actor_module,
+        # TorchRL's DDPGLoss and SoftUpdate, computed directly on the joint tensors
+        self.ddpg = JointDDPGLoss(
+            self.actor,
             self.critic,
             delay_actor=True,
             delay_value=True,
@@ -127,7 +133,7 @@ class MADDPG:
             terminated=(JOINT, "terminated"),
         )
         self.ddpg.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.updater = SoftUpdate(self.ddpg, tau=tau)
+        self.updater = JointSoftUpdate(self.ddpg, tau=tau)
         self.aw: AdaptiveWeightingLoss | None = None
         self.loss = self.ddpg
         if adaptive_weighting is not None:

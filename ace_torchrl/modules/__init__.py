@@ -8,5 +8,15 @@ from ace_torchrl.modules.joint import (
     JointPolicy,
     StackedMLP,
 )
+from ace_torchrl.modules.joint_loss import JointDDPGLoss, JointSoftUpdate
 
-__all__ = ["JOINT", "JointActor", "JointCritic", "JointLayout", "JointPolicy", "StackedMLP"]
+__all__ = [
+    "JOINT",
+    "JointActor",
+    "JointCritic",
+    "JointDDPGLoss",
+    "JointLayout",
+    "JointPolicy",
+    "JointSoftUpdate",
+    "StackedMLP",
+]

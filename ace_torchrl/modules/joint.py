@@ -97,8 +97,17 @@ class StackedMLP(nn.Module):
                 b.uniform_(-bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        last = len(self.weights) - 1
-        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+        return self.functional(x, self.weights, self.biases)
+
+    def functional(
+        self, x: torch.Tensor, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor]
+    ) -> torch.Tensor:
+        """The forward pass with the given parameters (e.g. target or detached copies).
+
+        ``weights`` and ``biases`` are laid out as :attr:`weights` and :attr:`biases`.
+        """
+        last = len(weights) - 1
+        for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
             if self._shared:
                 w, b = w[self.slots], b[self.slots]
             x = torch.baddbmm(b, x, w)
@@ -240,9 +249,15 @@ class JointActor(nn.Module):
         self.mlp.reset_parameters()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.functional(obs, self.mlp.weights, self.mlp.biases)
+
+    def functional(
+        self, obs: torch.Tensor, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor]
+    ) -> torch.Tensor:
+        """The actions with the given parameters (laid out as ``mlp.weights``/``mlp.biases``)."""
         lead = obs.shape[:-2]
         x = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1).contiguous()  # [N, B, D]
-        pre = self.mlp(x)
+        pre = self.mlp.functional(x, weights, biases)
         #: the pre-``tanh`` outputs of the last call (MADDPG's actor regulariser reads them)
         self.last_preactivation = pre
         y = torch.tanh(pre).transpose(0, 1)  # [B, N, A]
@@ -347,24 +362,79 @@ class JointCritic(TensorDictModuleBase):
         obs = tensordict.get((JOINT, "observation"))
         act = tensordict.get((JOINT, "action"))
         behaviour = tensordict.get((JOINT, "behaviour_action"), None)
-        lead = obs.shape[:-2]
-        n = self.layout.n_agents
         w, b = self.first.weights[0], self.first.biases[0]
         if self.first._shared:
             w, b = w[self.first.slots], b[self.first.slots]
         flat_obs = obs.reshape(-1, obs.shape[-2] * obs.shape[-1])
-        act = act.reshape(-1, n * act.shape[-1])
-        stored = act if behaviour is None else behaviour.reshape(act.shape)
+        n = self.layout.n_agents
+        flat_act = act.reshape(-1, n * act.shape[-1])
+        stored = flat_act if behaviour is None else behaviour.reshape(flat_act.shape)
         # first layer, [N, B, width]: observations, then the stored actions, of all agents
         h = self._observation_part(flat_obs, w, b)
         h = torch.bmm(stored.unsqueeze(0).expand(n, -1, -1), w[:, self.n_obs :]).add_(h)
-        if behaviour is not None and stored.data_ptr() != act.data_ptr():
-            # critic i: agent i's own action from `action`, the others' as stored
-            own_delta = (act - stored).view(-1, n, self.layout.action_dim).transpose(0, 1)
-            h = h.baddbmm(own_delta, w[self.agents, self.own_rows])
-        q = self.rest(torch.relu_(h)).transpose(0, 1)  # [B, N, 1]
-        tensordict.set((JOINT, "state_action_value"), q.reshape(*lead, n, 1))
+        h = self.own_action_correction(h, flat_act, stored, self.first.weights[0])
+        q = self.head(h, self.rest.weights, self.rest.biases, inplace=True)
+        tensordict.set((JOINT, "state_action_value"), q.reshape(*obs.shape[:-2], n, 1))
         return tensordict
+
+    # ------------------------------------------------ the same computation on raw tensors
+    def first_layer(
+        self,
+        obs: torch.Tensor,
+        stored: torch.Tensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+    ) -> torch.Tensor:
+        """First-layer pre-activations ``[N, B, width]`` of every critic, stored actions.
+
+        ``obs`` is ``[B, N, D]``, ``stored`` ``[B, N, A]``, ``weight``/``bias`` laid out as
+        ``first.weights[0]``/``first.biases[0]``. Every critic reads the same inputs, so the
+        layer is one matrix product ``[B, in + 1] @ [in + 1, N * width]`` over the real
+        observations, the actions and a column of ones (the bias row), instead of
+        :meth:`forward`'s batched products; the same values up to float rounding. The
+        result is a ``[N, B, width]`` view of the product's ``[B, N * width]`` output.
+        """
+        if self.first._shared:
+            weight, bias = weight[self.first.slots], bias[self.first.slots]
+        n, width = weight.shape[0], weight.shape[-1]
+        flat_obs = obs.reshape(-1, obs.shape[-2] * obs.shape[-1])
+        rows = flat_obs.index_select(1, self.obs_index)
+        ones = rows.new_ones(rows.shape[0], 1)
+        x = torch.cat([rows, stored.reshape(rows.shape[0], -1), ones], dim=1)
+        w = torch.cat([weight, bias], dim=1).transpose(0, 1).reshape(-1, n * width)
+        return torch.mm(x, w).view(-1, n, width).transpose(0, 1)
+
+    def own_action_correction(
+        self, h: torch.Tensor, act: torch.Tensor, stored: torch.Tensor, weight: torch.Tensor
+    ) -> torch.Tensor:
+        """``h`` with critic ``i``'s input of agent ``i``'s action moved from ``stored`` to ``act``.
+
+        ``h`` is :meth:`first_layer`'s output; ``act`` and ``stored`` are ``[B, N * A]`` (or
+        ``[B, N, A]``). Returns ``h`` itself when both are the same tensor, else a new tensor.
+        """
+        n, a = self.layout.n_agents, self.layout.action_dim
+        act, stored = act.reshape(-1, n * a), stored.reshape(-1, n * a)
+        if stored.data_ptr() == act.data_ptr():
+            return h
+        if self.first._shared:
+            weight = weight[self.first.slots]
+        own_delta = (act - stored).view(-1, n, a).transpose(0, 1)
+        return h.baddbmm(own_delta, weight[self.agents, self.own_rows])
+
+    def head(
+        self,
+        h: torch.Tensor,
+        weights: Sequence[torch.Tensor],
+        biases: Sequence[torch.Tensor],
+        *,
+        inplace: bool,
+    ) -> torch.Tensor:
+        """``[B, N, 1]`` values from first-layer pre-activations ``h`` ``[N, B, width]``.
+
+        ``inplace`` applies the first ReLU in place (``h`` is then consumed).
+        """
+        h = torch.relu_(h) if inplace else torch.relu(h)
+        return self.rest.functional(h, weights, biases).transpose(0, 1)
 
 
 class JointPolicy(TensorDictModuleBase):

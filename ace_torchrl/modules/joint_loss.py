@@ -1,0 +1,242 @@
+"""TorchRL's ``DDPGLoss`` and ``SoftUpdate`` for the joint layout, with a direct tensor path.
+
+:class:`JointDDPGLoss` *is* a :class:`~torchrl.objectives.DDPGLoss` (same constructor options,
+keys, parameters, targets, value estimator, ``loss_value``/``loss_actor``/``forward``
+contracts and outputs, so ``SoftUpdate`` and :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss`
+work on it unchanged). Only the inside of ``loss_value`` and ``loss_actor`` differs: for a
+:class:`~ace_torchrl.modules.JointActor` and :class:`~ace_torchrl.modules.JointCritic` with
+TD(0) targets, they run the same tensor operations in the same order as ``DDPGLoss`` does
+through its TensorDict machinery (``select``, ``to_module`` parameter swaps, ``step_mdp``),
+on the joint tensors and the parameter tensors directly. On top:
+
+* the actor loss's critic pass reuses the value loss's first-layer pre-activations (the same
+  sampled observations, stored actions and critic parameters give the same values; the
+  actor loss's critic parameters are detached, so reuse is exact), adding only the own-action
+  correction, instead of recomputing them;
+* the TD(0) target is computed under ``no_grad`` (the targets have no gradient either way).
+
+Anything else (another value estimator, standardised rewards, other networks) falls back to
+``DDPGLoss``'s own code. :class:`JointSoftUpdate` is TorchRL's ``SoftUpdate`` whose ``step``
+applies the same ``lerp_`` to every target parameter in one ``torch._foreach_lerp_`` call.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value import TD0Estimator
+from torchrl.objectives.value.functional import td0_return_estimate
+
+from ace_torchrl.modules.joint import JOINT, JointActor, JointCritic
+
+__all__ = ["JointDDPGLoss", "JointSoftUpdate"]
+
+_OBS, _ACT, _BEHAVIOUR = (JOINT, "observation"), (JOINT, "action"), (JOINT, "behaviour_action")
+
+
+def _leaves(params: TensorDictBase, prefix: tuple[str, ...], count: int) -> list[torch.Tensor]:
+    return [params.get((*prefix, str(k))) for k in range(count)]
+
+
+class JointDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` over a :class:`JointActor` and a :class:`JointCritic` (MADDPG for all agents).
+
+    Args:
+        actor: the joint actor; it is wrapped in a ``TensorDictModule`` reading
+            ``("joint", "observation")`` and writing ``("joint", "action")``.
+        critic: the joint critic.
+
+    Keyword Args:
+        **kwargs: ``DDPGLoss``'s keyword options (``delay_actor``, ``delay_value``,
+            ``loss_function``, ``reduction``, ``use_prioritized_weights``, ...).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import ValueEstimators
+        >>> from ace_torchrl.modules import JointActor, JointCritic, JointLayout
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> loss = JointDDPGLoss(JointActor(layout), JointCritic(layout), delay_actor=True)
+        >>> loss.set_keys(reward=("joint", "reward"), done=("joint", "done"),
+        ...               terminated=("joint", "terminated"),
+        ...               state_action_value=("joint", "state_action_value"))
+        >>> loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+        >>> flags = torch.zeros(8, 6, 1, dtype=torch.bool)
+        >>> td = TensorDict({"joint": {"observation": torch.randn(8, 6, 24),
+        ...                            "action": torch.zeros(8, 6, 2)},
+        ...                  "next": {"joint": {"observation": torch.randn(8, 6, 24),
+        ...                                     "reward": torch.ones(8, 6, 1),
+        ...                                     "done": flags, "terminated": flags}}}, [8])
+        >>> out = loss(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_value']
+        >>> updater = JointSoftUpdate(loss, tau=0.01)
+        >>> updater.step()
+    """
+
+    def __init__(self, actor: JointActor, critic: JointCritic, **kwargs: Any) -> None:
+        if not isinstance(actor, JointActor) or not isinstance(critic, JointCritic):
+            raise TypeError(
+                "JointDDPGLoss needs a JointActor and a JointCritic, got "
+                f"{type(actor).__name__} and {type(critic).__name__}; use DDPGLoss for others"
+            )
+        module = TensorDictModule(actor, in_keys=[_OBS], out_keys=[_ACT])
+        super().__init__(module, critic, **kwargs)
+        self._first_cache: tuple[tuple, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def _joint_actor(self) -> JointActor:
+        return self.actor_network.module
+
+    @property
+    def _joint_critic(self) -> JointCritic:
+        return self.value_network
+
+    def _actor_params(self, params: TensorDictBase) -> tuple[list, list]:
+        n = len(self._joint_actor.mlp.weights)
+        return (
+            _leaves(params, ("module", "mlp", "weights"), n),
+            _leaves(params, ("module", "mlp", "biases"), n),
+        )
+
+    def _critic_params(
+        self, params: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, list, list]:
+        n = len(self._joint_critic.rest.weights)
+        return (
+            params.get(("first", "weights", "0")),
+            params.get(("first", "biases", "0")),
+            _leaves(params, ("rest", "weights"), n),
+            _leaves(params, ("rest", "biases"), n),
+        )
+
+    def _direct(self) -> bool:
+        """Whether the direct tensor path computes exactly what ``DDPGLoss`` would."""
+        estimator = self._value_estimator
+        return (
+            type(estimator) is TD0Estimator
+            and not estimator.average_rewards
+            and self.delay_actor
+            and self.delay_value
+            and self.tensor_keys.state_action_value == (JOINT, "state_action_value")
+        )
+
+    # ---------------------------------------------------------------------- losses
+    def _target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """TD(0) targets ``r + gamma * (1 - terminated) * Q'(o', mu'(o'))``, ``[B, N, 1]``."""
+        estimator = self.value_estimator
+        nxt = tensordict.get("next")
+        reward = nxt.get(self.tensor_keys.reward)
+        if tensordict.get(estimator.tensor_keys.steps_to_next_obs, None) is not None:
+            return self.value_estimator.value_estimate(  # n-step data: TorchRL's own path
+                tensordict, target_params=self._cached_target_params
+            )
+        gamma = estimator.gamma
+        if gamma.device != reward.device:
+            gamma = estimator.gamma = gamma.to(reward.device)
+        actor, critic = self._joint_actor, self._joint_critic
+        with torch.no_grad():
+            next_obs = nxt.get(_OBS)
+            next_act = actor.functional(
+                next_obs, *self._actor_params(self.target_actor_network_params)
+            )
+            w, b, rest_w, rest_b = self._critic_params(self.target_value_network_params)
+            h = critic.first_layer(next_obs, next_act, w, b)
+            next_value = critic.head(h, rest_w, rest_b, inplace=True)
+            next_value = next_value.reshape(*next_obs.shape[:-1], 1)
+        done = nxt.get(self.tensor_keys.done)
+        terminated = nxt.get(self.tensor_keys.terminated, default=done)
+        return td0_return_estimate(
+            gamma=gamma, next_state_value=next_value, reward=reward, terminated=terminated
+        )
+
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``DDPGLoss.loss_value``: the critics' TD(0) regression (same outputs and side effects)."""
+        if not self._direct():
+            return super().loss_value(tensordict)
+        weights = self._maybe_get_priority_weight(tensordict)
+        critic = self._joint_critic
+        obs, act = tensordict.get(_OBS), tensordict.get(_ACT)
+        behaviour = tensordict.get(_BEHAVIOUR, None)
+        stored = act if behaviour is None else behaviour
+        w, b, rest_w, rest_b = self._critic_params(self.value_network_params)
+        first = critic.first_layer(obs.detach(), stored.detach(), w, b)
+        self._first_cache = (self._cache_key(obs, stored, w, b), first.detach())
+        h = critic.own_action_correction(first, act.detach(), stored.detach(), w)
+        q = critic.head(h, rest_w, rest_b, inplace=False)  # `first` stays for loss_actor
+        pred_val = q.reshape(*obs.shape[:-1], 1).squeeze(-1)
+        target_value = self._target_value(tensordict).squeeze(-1)
+        loss_value = distance_loss(pred_val, target_value, loss_function=self.loss_function)
+        td_error = (pred_val - target_value).pow(2).detach()
+        if tensordict.device is not None:
+            td_error = td_error.to(tensordict.device)
+        tensordict.set(self.tensor_keys.priority, td_error, inplace=True)
+        with torch.no_grad():
+            metadata = {
+                "td_error": td_error,
+                "pred_value": pred_val,
+                "target_value": target_value,
+                "target_value_max": target_value.max(),
+                "pred_value_max": pred_val.max(),
+            }
+        loss_value = self._reduce_loss(loss_value, tensordict=tensordict, weights=weights)
+        return loss_value, metadata
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``DDPGLoss.loss_actor``: ``-Q_i(o, a_1, .., mu_i(o_i), .., a_N)`` per agent."""
+        if not self._direct():
+            return super().loss_actor(tensordict)
+        weights = self._maybe_get_priority_weight(tensordict)
+        actor, critic = self._joint_actor, self._joint_critic
+        obs = tensordict.get(_OBS).detach()
+        behaviour = tensordict.get(_BEHAVIOUR, None)
+        act = actor.functional(obs, *self._actor_params(self.actor_network_params))
+        w, b, rest_w, rest_b = self._critic_params(self.value_network_params)
+        w, b = w.detach(), b.detach()
+        cached, self._first_cache = self._first_cache, None
+        if behaviour is None:  # every agent's action from the current actors
+            h = critic.first_layer(obs, act, w, b)
+        else:  # the others' actions as stored, the own from the current actor
+            stored = behaviour.detach()
+            if cached is not None and cached[0] == self._cache_key(obs, stored, w, b):
+                first = cached[1]  # the value loss's: the same inputs and parameter versions
+            else:
+                first = critic.first_layer(obs, stored, w, b)
+            h = critic.own_action_correction(first, act, stored, w)
+        q = critic.head(h, [p.detach() for p in rest_w], [p.detach() for p in rest_b], inplace=True)
+        loss_actor = -q.reshape(*obs.shape[:-1], 1).squeeze(-1)
+        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        return loss_actor, {}
+
+    @staticmethod
+    def _cache_key(
+        obs: torch.Tensor, stored: torch.Tensor, w: torch.Tensor, b: torch.Tensor
+    ) -> tuple:
+        """Storage, layout and version counter of every input of the first layer."""
+        return tuple((t.data_ptr(), t._version, t.shape, t.stride()) for t in (obs, stored, w, b))
+
+
+class JointSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate``; ``step`` lerps every target in one ``_foreach_lerp_``.
+
+    Each target ``p'`` becomes ``p'.lerp_(p, tau)``, exactly ``SoftUpdate._step``'s update,
+    for the same (source, target) pairs ``SoftUpdate`` selected in ``init_``.
+    """
+
+    def step(self) -> None:
+        if not self.initialized:
+            super().step()  # TorchRL's error
+        pairs = self.__dict__.get("_pairs")
+        if pairs is None:
+            sources, targets = [], []
+            for key, source in self._sources.items(True, True):
+                key = key if isinstance(key, tuple) else (key,)
+                sources.append(source.data)
+                targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
+            pairs = self.__dict__["_pairs"] = (sources, targets)
+        torch._foreach_lerp_(pairs[1], pairs[0], 1 - self.eps)

@@ -1,0 +1,74 @@
+"""Where one MADDPG update's time goes: a torch.profiler breakdown of the runner's hot path.
+
+Builds the paper-scale update (500 VMAS worlds, both teams, 2x64 networks, batch 1024), fills
+a packed buffer, then profiles ``--updates`` updates exactly as the runner calls them
+(``minibatches`` of ``SAMPLE_CHUNK`` per buffer call, then ``MADDPG.update``). Prints the
+operators sorted by self CPU time, and the update's phases (sample, forward + losses,
+backward, clipping, Adam, soft update) timed with ``record_function`` labels.
+
+    python benchmarks/profile_update.py [--updates 64] [--rows 25]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torch.profiler import ProfilerActivity, profile, record_function
+from torchrl.data import LazyTensorStorage
+
+from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.envs import make_tag_env
+from ace_torchrl.experiments.maddpg import MADDPG
+from ace_torchrl.experiments.runner import SAMPLE_CHUNK, minibatches
+
+
+def build(num_envs: int, batch: int) -> tuple[MADDPG, ScreenedReplayBuffer]:
+    """A paper-scale agent and a buffer holding ``8 * batch`` or more transitions."""
+    torch.manual_seed(0)
+    env = make_tag_env("vmas", num_envs=num_envs, seed=0)
+    agent = MADDPG(env)
+    rb = ScreenedReplayBuffer(
+        storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
+    )
+    with torch.no_grad():
+        data = agent.layout.joint_transitions(env.rollout(25, agent.policy)).reshape(-1)
+    while len(rb) < 8 * batch:
+        rb.extend(data)
+    return agent, rb
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="profile one MADDPG update")
+    parser.add_argument("--num-envs", type=int, default=500)
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--updates", type=int, default=64)
+    parser.add_argument("--rows", type=int, default=25, help="operators listed")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    agent, rb = build(args.num_envs, args.batch)
+    for sample in minibatches(rb, 2 * SAMPLE_CHUNK, args.batch):  # warm-up
+        agent.update(sample)
+    start = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(args.updates // SAMPLE_CHUNK):
+            with record_function("sample"):
+                samples = list(minibatches(rb, SAMPLE_CHUNK, args.batch))
+            for sample in samples:
+                with record_function("update"):
+                    agent.update(sample)
+    wall = (time.perf_counter() - start) / args.updates * 1e3
+    print(f"{args.updates} updates profiled: {wall:.2f} ms per update (profiler on)")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.rows))
+    # the same updates without the profiler, timed as a whole
+    start = time.perf_counter()
+    for _ in range(args.updates // SAMPLE_CHUNK):
+        for sample in minibatches(rb, SAMPLE_CHUNK, args.batch):
+            agent.update(sample)
+    print(f"without profiler: {(time.perf_counter() - start) / args.updates * 1e3:.2f} ms/update")
+
+
+if __name__ == "__main__":
+    main()

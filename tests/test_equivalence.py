@@ -1,0 +1,224 @@
+"""The fast MADDPG update is the same algorithm as the TorchRL-generic one it replaced.
+
+The reference below is the update as it was before the direct tensor path (commit 6cb2045):
+TorchRL's own ``DDPGLoss`` (its TensorDict path: ``select``, ``to_module``, the TD(0)
+estimator's ``step_mdp``), ``SoftUpdate``, fused Adam, the same clipping and regulariser,
+over copies of the same networks. On CPU with deterministic algorithms, a few updates on a
+fixed batch must give the same losses, gradients, parameters and target parameters.
+
+"The same" is to float rounding: the direct path computes the critics' first layer as one
+matrix product over every input (observations, actions, a bias column) where the reference
+sums two batched products and a bias, so sums are rounded in another order. Measured: losses
+agree to ~1e-7, gradients to ~3e-8 (absolute), parameters after Adam to ~1e-5 (Adam divides
+by the gradients' running magnitude, which magnifies rounding on near-zero gradients); one
+Adam step moves a parameter by up to lr = 1e-2, so the tolerance below (1e-4) is 1% of one
+step, far below any algorithmic difference (a wrong target, action or weighting moves losses
+and parameters by orders of magnitude more).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.envs import make_tag_env
+from ace_torchrl.experiments.maddpg import MADDPG
+from ace_torchrl.modules import JOINT, JointDDPGLoss, JointSoftUpdate
+from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
+
+UPDATES = 4
+LOSS_TOL = {"rtol": 1e-5, "atol": 1e-6}
+GRAD_TOL = {"rtol": 1e-4, "atol": 1e-6}
+PARAM_TOL = {"rtol": 0.0, "atol": 1e-4}
+
+
+class Reference:
+    """Today's ``MADDPG`` pieces, built the generic way from copies of ``agent``'s networks."""
+
+    def __init__(self, agent: MADDPG, *, aw: dict | None, prioritized: bool) -> None:
+        self.actor = copy.deepcopy(agent.actor)
+        self.critic = copy.deepcopy(agent.critic)
+        self.critic._cache.clear()
+        module = TensorDictModule(
+            self.actor, in_keys=[(JOINT, "observation")], out_keys=[(JOINT, "action")]
+        )
+        self.ddpg = DDPGLoss(
+            module,
+            self.critic,
+            delay_actor=True,
+            delay_value=True,
+            use_prioritized_weights=prioritized,
+        )
+        self.ddpg.set_keys(
+            state_action_value=(JOINT, "state_action_value"),
+            reward=(JOINT, "reward"),
+            done=(JOINT, "done"),
+            terminated=(JOINT, "terminated"),
+        )
+        self.ddpg.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+        self.updater = SoftUpdate(self.ddpg, tau=0.01)
+        with torch.no_grad():  # targets as the agent's (equal to the online ones at start)
+            for ours, theirs in (
+                (self.ddpg.target_actor_network_params, agent.ddpg.target_actor_network_params),
+                (self.ddpg.target_value_network_params, agent.ddpg.target_value_network_params),
+            ):
+                for key, value in theirs.items(True, True):
+                    ours.get(key).data.copy_(value.data)
+        self.loss = self.ddpg
+        if aw is not None:
+            self.loss = AdaptiveWeightingLoss(self.ddpg, benchmark=_benchmark(agent), **aw)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": list(self.actor.parameters()), "lr": 1e-2, "name": "actors"},
+                {"params": list(self.critic.parameters()), "lr": 1e-2, "name": "critics"},
+            ],
+            fused=True,
+        )
+
+    def update(self, sample):
+        """``MADDPG.update`` as of commit 6cb2045."""
+        sample.set((JOINT, "behaviour_action"), sample.get((JOINT, "action")))
+        out = self.loss(sample)
+        loss = out["loss_actor"] + out["loss_value"]
+        reg = self.actor.last_preactivation.pow(2).mean()
+        out.set("actor_reg", reg.detach())
+        loss = loss + 1e-3 * reg
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for group in self.optimizer.param_groups:
+            params = group["params"]
+            norm = torch.nn.utils.get_total_norm([p.grad for p in params], foreach=True)
+            torch.nn.utils.clip_grads_with_norm_(params, 0.5, norm, foreach=True)
+        self.optimizer.step()
+        self.updater.step()
+        return out
+
+
+def _benchmark(agent: MADDPG) -> TeamRewardBenchmarks:
+    return TeamRewardBenchmarks(agent.layout.sizes, m=2)
+
+
+def _activate_aw(loss: AdaptiveWeightingLoss) -> None:
+    """AW on, with a benchmark per team (two episodes of known returns each)."""
+    loss.on_change()
+    for value, bench in zip((0.02, -0.3), loss.benchmark.benchmarks.values(), strict=True):
+        episodes = [torch.full((25,), value), torch.full((25,), value + 0.04)]
+        try:
+            bench.add_episodes(episodes)  # one tensor of rew_i values per episode
+        except TypeError:  # the earlier form: episode returns and their lengths
+            bench.add_episodes(torch.stack([e.sum() for e in episodes]), 25)
+    assert loss.benchmark.value is not None
+
+
+def build(*, aw: bool, prioritized: bool, seed: int = 0):
+    torch.manual_seed(seed)
+    env = make_tag_env("vmas", num_envs=16, seed=seed)
+    options = {"mode": "one_plus", "m": 2, "seed": seed} if aw else None
+    agent = MADDPG(env, adaptive_weighting=options, prioritized=prioritized)
+    if aw:
+        _activate_aw(agent.aw)
+    rb = ScreenedReplayBuffer(storage=LazyTensorStorage(2000), transform=PackTransitions())
+    with torch.no_grad():
+        rb.extend(agent.layout.joint_transitions(env.rollout(25, agent.policy)).reshape(-1))
+    reference = Reference(
+        agent, aw={"mode": "one_plus", "seed": seed} if aw else None, prioritized=prioritized
+    )
+    if aw:
+        _activate_aw(reference.loss)
+    batch = rb.sample(256)
+    if prioritized:
+        batch.set("priority_weight", torch.rand(256, generator=torch.Generator().manual_seed(1)))
+    return agent, reference, batch
+
+
+@pytest.fixture(autouse=True)
+def deterministic():
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.use_deterministic_algorithms(previous)
+
+
+def test_the_agent_uses_the_direct_path():
+    agent, _, _ = build(aw=False, prioritized=False)
+    assert isinstance(agent.ddpg, JointDDPGLoss) and agent.ddpg._direct()
+    assert isinstance(agent.updater, JointSoftUpdate)
+
+
+@pytest.mark.parametrize(
+    "aw, prioritized", [(False, False), (True, False), (False, True)], ids=["ddpg", "aw", "per"]
+)
+def test_losses_gradients_and_parameters_match_the_generic_update(aw, prioritized):
+    agent, reference, batch = build(aw=aw, prioritized=prioritized)
+    for step in range(UPDATES):
+        ours = agent.update(batch.clone())
+        theirs = reference.update(batch.clone())
+        for key in ("loss_value", "loss_actor", "actor_reg", "td_error", "target_value"):
+            torch.testing.assert_close(
+                ours[key], theirs[key], **LOSS_TOL, msg=f"{key} at update {step}"
+            )
+        if aw:
+            assert ours["aw_active"] and theirs["aw_active"]
+            torch.testing.assert_close(ours["weight_mean"], theirs["weight_mean"], **LOSS_TOL)
+        for name, a, b in (
+            ("actor", agent.actor, reference.actor),
+            ("critic", agent.critic, reference.critic),
+        ):
+            for (pname, p), q in zip(a.named_parameters(), b.parameters(), strict=True):
+                where = f"{name}.{pname} at update {step}"
+                torch.testing.assert_close(p.grad, q.grad, **GRAD_TOL, msg=f"gradient of {where}")
+                torch.testing.assert_close(p, q, **PARAM_TOL, msg=where)
+        for ours_t, theirs_t in (
+            (agent.ddpg.target_actor_network_params, reference.ddpg.target_actor_network_params),
+            (agent.ddpg.target_value_network_params, reference.ddpg.target_value_network_params),
+        ):
+            for key, value in theirs_t.items(True, True):
+                if value.is_floating_point():
+                    torch.testing.assert_close(
+                        ours_t.get(key), value, **PARAM_TOL, msg=f"target {key}"
+                    )
+
+
+def test_a_wrong_update_is_caught():
+    """The tolerances are tight enough to see a real difference: the same update on a
+    batch whose stored actions differ (halved) moves the critics far beyond them."""
+    agent, reference, batch = build(aw=False, prioritized=False)
+    agent.update(batch.clone())
+    wrong = batch.clone()
+    wrong.set((JOINT, "action"), wrong.get((JOINT, "action")) * 0.5)  # other stored actions
+    reference.update(wrong)
+    diffs = [
+        (p - q).abs().max()
+        for p, q in zip(agent.critic.parameters(), reference.critic.parameters(), strict=True)
+    ]
+    assert max(diffs) > 10 * PARAM_TOL["atol"]
+
+
+def test_other_value_estimators_fall_back_to_torchrls_code():
+    agent, _, batch = build(aw=False, prioritized=False)
+    agent.ddpg.make_value_estimator(ValueEstimators.TD0, gamma=0.95, average_rewards=True)
+    assert not agent.ddpg._direct()
+    out = agent.update(batch.clone())
+    assert torch.isfinite(out["loss_value"])
+
+
+def test_the_first_layer_cache_never_serves_changed_inputs():
+    agent, _, batch = build(aw=False, prioritized=False)
+    batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
+    loss = agent.ddpg
+    loss.loss_value(batch)
+    fresh = loss.loss_actor(batch)[0]
+    loss.loss_value(batch)
+    with torch.no_grad():
+        agent.critic.first.weights[0].add_(0.1)  # a new parameter version: must recompute
+    changed = loss.loss_actor(batch)[0]
+    loss._first_cache = None
+    recomputed = loss.loss_actor(batch)[0]
+    torch.testing.assert_close(changed, recomputed)
+    assert not torch.allclose(changed, fresh)
