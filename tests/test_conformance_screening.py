@@ -413,6 +413,18 @@ class TestMultiprocessWrites:
         assert answers[0].startswith("RuntimeError") and "share" in answers[0]
         assert sampler.window_size == 0 and not rb.can_sample()  # no wrong data served
 
+    def test_an_unshared_window_takes_other_processes_writes_while_not_screening(self):
+        """As RandomSampler: nothing to track before a change. The screening flag itself is
+        shared, so a change marked later makes those writers refuse instead of going unseen."""
+        sampler = ChangePointSampler(min_window=1)
+        storage = LazyTensorStorage(200, shared_init=True)
+        rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8).share(True)
+        rb.extend(items(100, 0))
+        assert _run_writers(rb, n=1) == ["ok"] and len(rb) == 120
+        sampler.mark_change()
+        answers = _run_writers(rb, n=1)
+        assert answers[0].startswith("RuntimeError") and sampler.window_size == 0
+
     def test_plain_buffer_with_a_shared_sampler(self):
         sampler = ChangePointSampler(200, min_window=1).share_memory_()
         storage = LazyTensorStorage(200, shared_init=True)

@@ -25,6 +25,7 @@ window. A window that is not shared refuses writes from another process rather t
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections import OrderedDict
 from multiprocessing.context import get_spawning_popen
@@ -45,6 +46,14 @@ _EMPTY_STORAGE_ERROR = "Cannot sample from an empty storage."
 _SCREENING, _SIZE, _CHANGES, _RUN = range(4)
 # window arrays of an unbounded storage (ListStorage() has max_size 2**63 - 1) grow from here
 _EAGER_ALLOC_LIMIT = 2**22
+
+
+def _new_meta(values: list[int] | tuple[int, ...] = (0, 0, 0, -1)) -> Any:
+    """The state vector, in memory that forked and spawned processes share (as TorchRL's
+    storages keep their length in a ``multiprocessing.Value``)."""
+    meta = multiprocessing.RawArray("q", 4)
+    np.frombuffer(meta, dtype=np.int64)[:] = values
+    return meta
 
 
 class WindowTooSmallError(RuntimeError):
@@ -147,7 +156,7 @@ class ChangePointSampler(Sampler):
         self._capacity = _check_positive(capacity, "capacity")
         self._min_window = _check_positive(min_window, "min_window")
         self._screened_key = screened_key
-        self._meta = torch.tensor([0, 0, 0, -1], dtype=torch.long)
+        self._meta = _new_meta()
         self._window = torch.empty(0, dtype=torch.long)  # distinct slots, first-write order
         self._member = torch.zeros(0, dtype=torch.bool)  # slot -> in the window
         self._shared = False
@@ -158,7 +167,7 @@ class ChangePointSampler(Sampler):
         self._views()
 
     def _views(self) -> None:
-        self._m = self._meta.numpy()  # a view: reads without going through torch
+        self._m = np.frombuffer(self._meta, dtype=np.int64)  # a view, read and written in place
 
     # ------------------------------------------------------------------ public state
     @property
@@ -207,6 +216,12 @@ class ChangePointSampler(Sampler):
             ValueError: the storage has more than one dimension, or its ``max_size`` differs
                 from the ``capacity`` given to the sampler. Nothing changes then.
         """
+        if not self._shared and os.getpid() != self._owner_pid:
+            raise RuntimeError(
+                "ChangePointSampler.mark_change() from another process, but the window lives in "
+                "the owner's private memory: share it before the processes start ("
+                "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_())"
+            )
         if storage is not None:
             self._see(storage)
         if self._ndim != 1:
@@ -254,31 +269,30 @@ class ChangePointSampler(Sampler):
         window[:n] = self._window[:n]
         member[: self._member.numel()] = self._member[: self._capacity]
         self._window, self._member = window.share_memory_(), member.share_memory_()
-        self._meta = self._meta.clone().share_memory_()
-        self._views()
         self._shared = True
         return self
 
     # ------------------------------------------------------------------- write path
     def _check_writer_process(self) -> None:
+        """While screening, refuse a write this process's window copy would miss."""
         if not self._shared and os.getpid() != self._owner_pid:
             raise RuntimeError(
-                f"ChangePointSampler: a write from process {os.getpid()}, but the window lives "
-                "in another process's private memory, so this write would never be screened "
-                "in. Share the buffer before starting the writers (ScreenedReplayBuffer("
-                "shared=True) or rb.share(), or sampler.share_memory_() for a plain buffer)."
+                f"ChangePointSampler: a write from process {os.getpid()} while screening, but "
+                "the window lives in the owner process's private memory, so this write would "
+                "never be screened in. Share the buffer before starting the writers ("
+                "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
+                "for a plain buffer)."
             )
 
     def add(self, index: int | torch.Tensor | None) -> None:
-        self._check_writer_process()
         if index is None or not self._m[_SCREENING]:
-            return  # None: the writer rejected the item
+            return  # None: the writer rejected the item; not screening: nothing to track
         self.extend(torch.as_tensor(index).reshape(1))
 
     def extend(self, index: torch.Tensor | tuple | None) -> None:
-        self._check_writer_process()
         if index is None or not self._m[_SCREENING]:
-            return
+            return  # the screening flag is shared with other processes, even unshared
+        self._check_writer_process()
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
             raise ValueError(
                 "ChangePointSampler supports storages with ndim=1 (one transition per slot); "
@@ -428,7 +442,7 @@ class ChangePointSampler(Sampler):
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         self._see(storage)
-        screening, n, _, start = self._meta.tolist()
+        screening, n, _, start = self._m.tolist()
         if not screening:
             if len(storage) == 0:
                 raise RuntimeError(_EMPTY_STORAGE_ERROR)
@@ -514,12 +528,16 @@ class ChangePointSampler(Sampler):
 
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
-        del state["_m"]  # a numpy view: rebuilt from the (possibly shared) tensor
-        if get_spawning_popen() is not None and not self._shared:
+        del state["_m"]  # a numpy view: rebuilt from _meta
+        if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector
+            state["_meta"] = self._m.tolist()
+        elif not self._shared:
             state["_owner_pid"] = -1  # a copy for another process: it must not take writes
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if isinstance(state["_meta"], list):
+            state["_meta"] = _new_meta(state["_meta"])
         if get_spawning_popen() is None and state["_owner_pid"] != -1 and not state["_shared"]:
             state["_owner_pid"] = os.getpid()  # an unpickled copy (deepcopy, checkpoint)
         state["_seen_storage"] = 0
