@@ -1,4 +1,4 @@
-"""Cost of a sample: ChangePointSampler against TorchRL's RandomSampler.
+"""Cost of a sample: ChangePointSampler against TorchRL's RandomSampler and PrioritizedSampler.
 
 Two levels, both at capacity 1e6 and batch 1024 by default:
 
@@ -10,6 +10,12 @@ ChangePointSampler is timed in each state it can be in: not screening; screening
 of slots (the circular writer, no wrap yet); over a run that wraps around the storage's end;
 over scattered slots (a writer that picks its own). Contenders alternate over several rounds
 and each reports its median, so machine noise hits all alike.
+
+TorchRL's ``PrioritizedSampler`` (alpha 0.6, beta 0.4, every slot holding a priority) is
+timed at the sampler level the way a prioritized run uses it: ``sample`` plus
+``update_priority`` of the sampled slots. ``prioritized_over_change_point`` is its cost over
+ChangePointSampler's most expensive state (the target is >= 3: screening costs a fraction
+of what prioritisation costs).
 
     python benchmarks/bench_samplers.py --json      # last line: one JSON object
 """
@@ -23,7 +29,12 @@ import time
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data import (
+    LazyTensorStorage,
+    PrioritizedSampler,
+    RandomSampler,
+    TensorDictReplayBuffer,
+)
 
 from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer
 
@@ -64,6 +75,21 @@ def screened(capacity: int, window: torch.Tensor) -> ChangePointSampler:
     sampler.mark_change()
     sampler.extend(window)
     return sampler
+
+
+def prioritized(capacity: int, seed: int = 0) -> PrioritizedSampler:
+    """A PrioritizedSampler over ``capacity`` slots, each with a random priority."""
+    sampler = PrioritizedSampler(capacity, alpha=0.6, beta=0.4)
+    sampler.extend(torch.arange(capacity))
+    gen = torch.Generator().manual_seed(seed)
+    sampler.update_priority(torch.arange(capacity), torch.rand(capacity, generator=gen) + 0.01)
+    return sampler
+
+
+def prioritized_step(sampler: PrioritizedSampler, storage, batch: int) -> None:
+    """One prioritized minibatch: sample, then new priorities for the sampled slots."""
+    index, _ = sampler.sample(storage, batch)
+    sampler.update_priority(index, torch.rand(index.shape[0]) + 0.01)
 
 
 def alternate(contenders: dict, calls: int, rounds: int) -> dict[str, float]:
@@ -111,9 +137,11 @@ def main(argv: list[str] | None = None) -> dict:
     }
     samplers = {"not_screening": ChangePointSampler(cap)}
     samplers.update({k: screened(cap, w) for k, w in windows.items()})
+    per = prioritized(cap)
     level1 = alternate(
         {"random": lambda: random.sample(storage, bs)}
-        | {k: (lambda s=s: s.sample(storage, bs)) for k, s in samplers.items()},
+        | {k: (lambda s=s: s.sample(storage, bs)) for k, s in samplers.items()}
+        | {"prioritized": lambda: prioritized_step(per, storage, bs)},
         args.calls,
         args.rounds,
     )
@@ -141,6 +169,11 @@ def main(argv: list[str] | None = None) -> dict:
     for level in ("sampler", "buffer"):
         ratios = [v for k, v in result.items() if k.startswith(level) and k.endswith("_ratio")]
         result[f"{level}_max_ratio"] = max(ratios)
+    # TorchRL's PrioritizedSampler (sample + update_priority) against our costliest state
+    result["sampler_prioritized_us"] = round(level1["prioritized"], 2)
+    result["sampler_prioritized_ratio"] = round(level1["prioritized"] / level1["random"], 3)
+    worst = max(level1[k] for k in samplers)
+    result["prioritized_over_change_point"] = round(level1["prioritized"] / worst, 2)
     result.update(rounds=args.rounds, threads=args.threads)
     if not args.json:
         for k, v in result.items():
