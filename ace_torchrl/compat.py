@@ -13,7 +13,8 @@ in one module:
 - :class:`TensorDictReplayBuffer` and :class:`TensorDictPrioritizedReplayBuffer`: torchrl
   0.14 added ``ReplayBuffer.can_sample(batch_size=None)`` (asks the sampler whether it can
   serve a batch, which is how Experience Screening's ``min_window`` is honoured). On older
-  releases these subclasses add that method with the same meaning.
+  releases these subclasses add that method with the same meaning (and the private
+  ``_clear_prefetch_queue_locked`` that ``ScreenedReplayBuffer.mark_change`` calls).
 - :func:`WandbLogger`: torchrl 0.15's logger takes ``log_env_packages`` (and logs the
   installed packages by default); older ones pass unknown keywords on to ``wandb.init``,
   which refuses it. They never log packages, so ``False``/``None`` is accepted there.
@@ -39,6 +40,7 @@ Examples:
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib
 import importlib.metadata
 import inspect
@@ -127,7 +129,8 @@ else:
 
 
 class _CanSample:
-    """``can_sample(batch_size=None)`` as torchrl 0.14 defines it, for older buffers."""
+    """torchrl 0.14's ``can_sample(batch_size=None)`` (and the prefetch-queue helper behind
+    its ``ReplayBuffer`` subclasses), for older buffers."""
 
     _batch_size: int | None
 
@@ -149,6 +152,15 @@ class _CanSample:
             if ask is not None:
                 return bool(ask(self._storage, batch_size))  # type: ignore[attr-defined]
             return len(self._storage) > 0  # type: ignore[attr-defined]
+
+    def _clear_prefetch_queue_locked(self) -> None:
+        """Cancel and drop the prefetched batches (torchrl 0.14's helper; hold the futures lock)."""
+        futures = tuple(self._prefetch_queue)  # type: ignore[attr-defined]
+        for future in futures:
+            future.cancel()
+        if futures:
+            concurrent.futures.wait(futures)
+        self._prefetch_queue.clear()  # type: ignore[attr-defined]
 
 
 if HAS_BUFFER_CAN_SAMPLE:

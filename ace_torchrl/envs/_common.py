@@ -117,12 +117,31 @@ class EpisodeBookkeeping:
 
     # ----------------------------------------------------------------------------- specs
     def done_spec(self) -> Composite:
-        """The unbatched root done spec: ``done``, ``terminated``, ``truncated``."""
+        """The unbatched done spec: root ``done``/``terminated``/``truncated``, and each group's
+        ``(group, "done")``/``(group, "terminated")`` (the root flags expanded to its agents).
+
+        The group flags are done flags, so they live here and not in the observation spec:
+        code that builds a policy from the observation spec (BenchMARL's models, a
+        ``MultiAgentMLP`` over ``full_observation_spec[group]``) never takes them as inputs.
+        """
         flag = Categorical(n=2, shape=torch.Size((1,)), dtype=torch.bool, device=self.device)
-        return Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
+        spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
+        for g, n in self.group_sizes.items():
+            group_flag = Categorical(
+                n=2, shape=torch.Size((n, 1)), dtype=torch.bool, device=self.device
+            )
+            spec[g] = Composite(
+                done=group_flag, terminated=group_flag.clone(), shape=torch.Size((n,))
+            )
+        return spec
 
     def add_observation_specs(self, observation_spec: Composite) -> None:
-        """Add the bookkeeping entries to an unbatched observation spec, in place."""
+        """Add the bookkeeping entries to an unbatched observation spec, in place.
+
+        ``step_count``, ``phase`` and each group's ``episode_reward`` (the return so far, as
+        TorchRL's ``RewardSum`` would write it; an observation in TorchRL's convention, not
+        a policy input: a policy should read ``(group, "observation")``).
+        """
         observation_spec["step_count"] = Bounded(
             low=0,
             high=self.max_steps,
@@ -138,9 +157,6 @@ class EpisodeBookkeeping:
             device=self.device,
         )
         for g, n in self.group_sizes.items():
-            flag = Categorical(n=2, shape=torch.Size((n, 1)), dtype=torch.bool, device=self.device)
-            observation_spec[g, "done"] = flag
-            observation_spec[g, "terminated"] = flag.clone()
             observation_spec[g, "episode_reward"] = Unbounded(
                 shape=torch.Size((n, 1)), device=self.device
             )
