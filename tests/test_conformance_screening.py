@@ -351,18 +351,21 @@ class TestPrefetch:
         """Documented limitation, not a contract of ours."""
 
 
-def _shared_writer(rb, queue) -> None:
+def _shared_writer(rb, queue, action: str = "extend") -> None:
     try:
-        rb.extend(items(20, 1, start=500))
+        if action == "extend":
+            rb.extend(items(20, 1, start=500))
+        else:
+            rb.sample()
         queue.put("ok")
     except Exception as err:  # report, so the parent can assert on the message
         queue.put(f"{type(err).__name__}: {err}")
 
 
-def _run_writers(rb, n: int = 2) -> list[str]:
+def _run_writers(rb, n: int = 2, action: str = "extend") -> list[str]:
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
-    procs = [ctx.Process(target=_shared_writer, args=(rb, queue)) for _ in range(n)]
+    procs = [ctx.Process(target=_shared_writer, args=(rb, queue, action)) for _ in range(n)]
     for p in procs:
         p.start()
     for p in procs:
@@ -412,6 +415,9 @@ class TestMultiprocessWrites:
         answers = _run_writers(rb, n=1)
         assert answers[0].startswith("RuntimeError") and "share" in answers[0]
         assert sampler.window_size == 0 and not rb.can_sample()  # no wrong data served
+        rb.extend(items(10, 1))
+        draw = _run_writers(rb, n=1, action="sample")  # the copy's window is stale: refused
+        assert draw[0].startswith("RuntimeError") and "a draw from process" in draw[0]
 
     def test_an_unshared_window_takes_other_processes_writes_while_not_screening(self):
         """As RandomSampler: nothing to track before a change. The screening flag itself is

@@ -273,13 +273,14 @@ class ChangePointSampler(Sampler):
         return self
 
     # ------------------------------------------------------------------- write path
-    def _check_writer_process(self) -> None:
-        """While screening, refuse a write this process's window copy would miss."""
+    def _check_process(self, action: str = "write") -> None:
+        """While screening, refuse a write (or draw) that this process's window copy would get
+        wrong."""
         if not self._shared and os.getpid() != self._owner_pid:
             raise RuntimeError(
-                f"ChangePointSampler: a write from process {os.getpid()} while screening, but "
-                "the window lives in the owner process's private memory, so this write would "
-                "never be screened in. Share the buffer before starting the writers ("
+                f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
+                "the window lives in the owner process's private memory, so this process cannot "
+                "follow it. Share the buffer before starting the processes ("
                 "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
                 "for a plain buffer)."
             )
@@ -292,7 +293,7 @@ class ChangePointSampler(Sampler):
     def extend(self, index: torch.Tensor | tuple | None) -> None:
         if index is None or not self._m[_SCREENING]:
             return  # the screening flag is shared with other processes, even unshared
-        self._check_writer_process()
+        self._check_process()
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
             raise ValueError(
                 "ChangePointSampler supports storages with ndim=1 (one transition per slot); "
@@ -447,6 +448,7 @@ class ChangePointSampler(Sampler):
             if len(storage) == 0:
                 raise RuntimeError(_EMPTY_STORAGE_ERROR)
             return storage._rand_given_ndim(batch_size), self._info(False, batch_size)
+        self._check_process("draw")
         if n < self._required(batch_size):
             raise WindowTooSmallError(
                 f"Experience Screening: only {n} transition(s) were written since the last "
