@@ -415,9 +415,15 @@ class TestMultiprocessWrites:
         answers = _run_writers(rb, n=1)
         assert answers[0].startswith("RuntimeError") and "share" in answers[0]
         assert sampler.window_size == 0 and not rb.can_sample()  # no wrong data served
+
+    def test_an_unshared_window_refuses_draws_in_other_processes(self):
+        sampler = ChangePointSampler(min_window=1)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=sampler, batch_size=8)
+        rb.extend(items(100, 0))
+        sampler.mark_change()
         rb.extend(items(10, 1))
-        draw = _run_writers(rb, n=1, action="sample")  # the copy's window is stale: refused
-        assert draw[0].startswith("RuntimeError") and "a draw from process" in draw[0]
+        answers = _run_writers(rb, n=1, action="sample")  # a forked copy's window goes stale
+        assert answers[0].startswith("RuntimeError") and "a draw from process" in answers[0]
 
     def test_an_unshared_window_takes_other_processes_writes_while_not_screening(self):
         """As RandomSampler: nothing to track before a change. The screening flag itself is
