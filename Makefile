@@ -1,25 +1,67 @@
 # Two commands are the whole set-up on a fresh machine: `make test` and `make demo`.
-# Both create .venv when it is missing and install the package with its dev and ray extras.
+# Both create .venv when it is missing and install the package with its dev and ray extras,
+# at the exact versions of constraints/high.txt (today's torchrl). `make test` also builds
+# .venv-low at constraints/low.txt (the oldest supported torchrl, with BenchMARL) and runs
+# the fast suite there too, then builds the sdist and wheel and tests the installed wheel.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+LOCK := constraints/high.txt
+EXTRAS := dev,ray
+LOW_VENV ?= .venv-low
+LOW_PY := $(LOW_VENV)/bin/python
+LOW_STAMP := $(LOW_VENV)/.installed
+LOW_LOCK := constraints/low.txt
+LOW_EXTRAS := dev,benchmarl
 
-.PHONY: test test-slow demo env-demo lint format bench clean
+# $(call install,VENV,LOCK,EXTRAS): an editable install at exactly the lock's versions.
+define install
+	test -x $(1)/bin/python || $(PYTHON) -m venv $(1)
+	$(1)/bin/python -m pip install --quiet -c $(2) pip
+	$(1)/bin/python -m pip install --quiet -c $(2) -e ".[$(3)]"
+	touch $(1)/.installed
+endef
 
-$(STAMP): pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev,ray]"
-	$(PY) -c "import torchrl.data as d; d.PrioritizedSampler(8, 0.6, 0.4)"
-	touch $(STAMP)
+.PHONY: test test-high test-low test-dist dist lock test-slow demo env-demo lint format bench clean
+
+$(STAMP): pyproject.toml $(LOCK)
+	$(call install,$(VENV),$(LOCK),$(EXTRAS))
+
+$(LOW_STAMP): pyproject.toml $(LOW_LOCK)
+	$(call install,$(LOW_VENV),$(LOW_LOCK),$(LOW_EXTRAS))
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# The two suites run side by side (one per core), each in its own venv; then the packaging.
 test: lint
-	$(PY) -m pytest -q -m "not slow"
+	$(MAKE) -j2 --output-sync=target test-high test-low
+
+# The fast suite at the newest supported torchrl (the lock every other target uses).
+test-high: $(STAMP)
+	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow"
+
+# The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed.
+test-low: $(LOW_STAMP)
+	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" \
+		-p no:cacheprovider -p torchrl_low
+
+# sdist + wheel, checked by twine; then the wheel installed into a fresh venv (see the test).
+dist: $(STAMP)
+	rm -rf dist
+	$(PY) -m build --outdir dist . > /dev/null
+	$(VENV)/bin/twine check --strict dist/*
+
+test-dist: dist $(LOW_STAMP)
+	ACE_TORCHRL_DIST=dist ACE_TORCHRL_DEPS_VENV=$(LOW_VENV) $(PY) -m pytest -q tests/test_wheel.py -p no:cacheprovider
+
+# Rewrite both locks from what the two venvs resolved to (after changing a range, run
+# `pip install -U` in the venv first).
+lock: $(STAMP) $(LOW_STAMP)
+	$(PY) .ci/lock.py $(EXTRAS) > $(LOCK)
+	$(LOW_PY) .ci/lock.py $(LOW_EXTRAS) > $(LOW_LOCK)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
@@ -44,4 +86,4 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(LOW_VENV) dist demo_out .pytest_cache .ruff_cache
