@@ -7,7 +7,9 @@ on) and number of worlds, for the same number of env steps. The reference is
 critics over all agents as ours). Reported:
 
 * ``ours_env_steps_per_s`` / ``reference_env_steps_per_s`` and ``speedup``: whole loops
-  (collection, buffer, updates), each in a fresh process;
+  (collection, buffer, updates; no evaluation, as the reference has none), each in a fresh
+  process, over the largest multiple of ``3 * num_envs`` episodes in ``--steps`` (the preset's
+  change at one third must land on a batch);
 * ``ours_update_ms`` / ``reference_update_ms`` and ``update_speedup``: one update of every
   agent (sample, losses, backward, optimisers, soft update), medians over rounds that
   alternate between the two in one process (machine noise hits both alike);
@@ -15,7 +17,20 @@ critics over all agents as ours). Reported:
   rate measured in this run on the update's own shapes (``matmul_gflops``);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
   step, one update per 100 steps, the loop's other overhead per step);
-* ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer.
+* ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer;
+* ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``.
+
+And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation
+--method ma-d --seed 0 --no-progress keep_checkpoints=false`` (30,000 episodes, the 1e6
+buffer, every default) in a fresh process:
+
+* ``paper_scale_measured_s``: its wall time end to end (process start to exit, imports
+  included), ``paper_scale_train_s`` the run's own ``wall_s``, ``paper_scale_peak_rss_mb``
+  its peak resident memory, ``paper_scale_updates`` / ``paper_scale_env_steps`` its counts;
+* ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps at raw
+  VMAS speed (``vmas_raw_env_steps_per_s``: ``vmas.make_env`` stepping our scenario with
+  random actions, ``num_envs`` worlds), both measured in this process;
+* ``floor_ratio``: ``paper_scale_measured_s / paper_scale_floor_s``.
 
     python benchmarks/bench_train.py --json      # last line: one JSON object
 """
@@ -24,6 +39,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -112,7 +129,8 @@ import json, resource, sys, time, torch
 torch.set_num_threads({threads})
 from ace_torchrl.experiments import TrainConfig, Run
 run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
-                      batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False))
+                      batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False,
+                      eval_every=0))
 start = time.perf_counter()
 result = run.run()
 wall = result.summary["wall_s"]
@@ -140,6 +158,64 @@ def _subprocess(code: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+# The paper-scale run: the CLI's own entry point in a fresh process, which reports its peak
+# RSS last (after the run and its final evaluation).
+_PAPER = """
+import json, resource, sys
+from ace_torchrl.experiments.cli import main
+code = main({argv!r})
+print(json.dumps({{"code": code,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+"""
+
+
+def paper_scale_run(extra: list[str], threads: int) -> dict:
+    """A real ``ace-torchrl train`` run of ma-d on the ablation preset; wall, RSS, counts."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "run"
+        argv = ["train", "--preset", "ablation", "--method", "ma-d", "--seed", "0"]
+        argv += ["--no-progress", "--run-dir", str(run_dir), *extra, "keep_checkpoints=false"]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        start = time.perf_counter()
+        out = subprocess.run(
+            [sys.executable, "-c", _PAPER.format(argv=argv)],
+            capture_output=True,
+            text=True,
+            check=True,
+            env=env,
+        )
+        wall = time.perf_counter() - start
+        info = json.loads(out.stdout.strip().splitlines()[-1])
+        if info["code"] != 0:
+            raise RuntimeError(f"the paper-scale run failed: {out.stderr[-2000:]}")
+        summary = json.loads((run_dir / "summary.json").read_text())
+    return {
+        "wall_s": wall,
+        "train_s": summary["wall_s"],
+        "peak_rss_mb": info["peak_rss_mb"],
+        "updates": summary["updates"],
+        "env_steps": summary["env_steps"],
+        "episodes": summary["episodes"],
+    }
+
+
+def vmas_raw_rate(num_envs: int, steps: int = 200, repeats: int = 3) -> float:
+    """Env steps per second of raw VMAS on our scenario (best of ``repeats``)."""
+    sys.path.insert(0, str(HERE))
+    from bench_envs import vmas_raw
+
+    from ace_torchrl.envs import get_preset
+
+    run = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
+    run(25)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run(steps)
+        best = min(best, time.perf_counter() - start)
+    return steps * num_envs / best
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="training throughput benchmark")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
@@ -149,9 +225,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--buffer", type=int, default=1_000_000)
     parser.add_argument("--rounds", type=int, default=15, help="alternating update-timing rounds")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--paper-args",
+        default="",
+        help="extra `ace-torchrl train` arguments for the paper-scale run (tests shrink it)",
+    )
+    parser.add_argument(
+        "--no-paper", action="store_true", help="skip the real paper-scale run (~4 min)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    steps = max(args.num_envs * 25, args.steps - args.steps % (args.num_envs * 25))
+    # whole episodes of every world, in a count whose one-third change lands on a batch
+    unit = 3 * args.num_envs * 25
+    steps = max(unit, args.steps - args.steps % unit)
 
     gflops = matmul_gflops(args.batch)
     floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
@@ -188,6 +274,11 @@ def main(argv: list[str] | None = None) -> dict:
     )
     projected = PAPER_STEPS / ours["collect_steps_per_s"] + PAPER_STEPS / 100 * ours_ms / 1e3
     projected += PAPER_STEPS * other_per_step
+    paper = None
+    if not args.no_paper:
+        paper = paper_scale_run(shlex.split(args.paper_args), args.threads)
+        raw_rate = vmas_raw_rate(args.num_envs)
+        floor_s = paper["updates"] * floor_ms / 1e3 + paper["env_steps"] / raw_rate
     result = {
         "ours_env_steps_per_s": round(ours_rate, 1),
         "reference_env_steps_per_s": round(ref_rate, 1),
@@ -208,7 +299,20 @@ def main(argv: list[str] | None = None) -> dict:
         "peak_rss_mb": round(ours["peak_rss_mb"], 1),
         "buffer": args.buffer,
         "threads": args.threads,
+        "update_over_floor": round(ours_ms / floor_ms, 2),
     }
+    if paper is not None:
+        result.update(
+            paper_scale_measured_s=round(paper["wall_s"], 2),
+            paper_scale_train_s=round(paper["train_s"], 1),
+            paper_scale_peak_rss_mb=round(paper["peak_rss_mb"], 1),
+            paper_scale_updates=paper["updates"],
+            paper_scale_env_steps=paper["env_steps"],
+            paper_scale_episodes=paper["episodes"],
+            vmas_raw_env_steps_per_s=round(raw_rate, 1),
+            paper_scale_floor_s=round(floor_s, 3),
+            floor_ratio=round(paper["wall_s"] / floor_s, 2),
+        )
     if not args.json:
         for k, v in result.items():
             print(f"{k:28s} {v}")

@@ -33,3 +33,33 @@ def test_sampler_benchmark_compares_with_torchrls_prioritized_sampler(capsys):
     assert result["prioritized_over_change_point"] == pytest.approx(
         result["sampler_prioritized_us"] / worst, rel=0.02
     )
+
+
+def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
+    result = _run(
+        "bench_train.py",
+        [
+            *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
+            *("--rounds", "1"),
+            "--paper-args",
+            "--episodes 60 --num-envs 10 batch_size=64 buffer_size=5000 learning_starts=300"
+            " num_cells=16,16 eval_episodes=8 eval_every=20",
+        ],
+        capsys,
+    )
+    assert result["paper_scale_episodes"] == 60
+    assert result["paper_scale_env_steps"] == 60 * 25
+    assert result["paper_scale_updates"] > 0
+    assert result["paper_scale_peak_rss_mb"] > 100
+    assert result["paper_scale_measured_s"] >= result["paper_scale_train_s"] > 0
+    floor = (
+        result["paper_scale_updates"] * result["flop_floor_update_ms"] / 1e3
+        + result["paper_scale_env_steps"] / result["vmas_raw_env_steps_per_s"]
+    )
+    assert result["paper_scale_floor_s"] == pytest.approx(floor, rel=0.05, abs=0.05)
+    assert result["floor_ratio"] == pytest.approx(
+        result["paper_scale_measured_s"] / result["paper_scale_floor_s"], rel=0.05
+    )
+    assert result["update_over_floor"] == pytest.approx(
+        result["ours_update_ms"] / result["flop_floor_update_ms"], rel=0.02
+    )

@@ -98,6 +98,7 @@ def test_train_benchmark_runs_and_prints_its_json(capsys):
             "64",
             "--rounds",
             "1",
+            "--no-paper",  # the real paper-scale run: tests/test_benchmarks.py, shrunk
         ]
     )
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
