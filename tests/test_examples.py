@@ -15,6 +15,7 @@ def test_every_example_is_covered():
     assert {p.name for p in EXAMPLES.glob("*.py")} == {
         "dynamic_env_demo.py",
         "components_in_torchrl.py",
+        "benchmarl_ace.py",  # tests/test_benchmarl.py runs it (it needs BenchMARL)
     }
 
 

@@ -1,0 +1,43 @@
+"""``python -m ace_torchrl.integrations.benchmarl algorithm=maddpg_ace task=ace/ablation [hydra overrides]``.
+
+BenchMARL's ``benchmarl/run.py`` with this package's algorithm and tasks registered, and,
+for an ``ace/<preset>`` task, the :class:`EnvChangeCallback` that fires its changes. Any
+BenchMARL algorithm runs on the dynamic tasks this way (``algorithm=maddpg`` is the paper's
+MA-D), and ``maddpg_ace`` on any BenchMARL task (without changes, ES and AW stay off).
+"""
+
+from __future__ import annotations
+
+import time
+
+import hydra
+from benchmarl.hydra_config import load_experiment_from_hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from ace_torchrl.integrations.benchmarl import ENV_NAME, EnvChangeCallback
+from ace_torchrl.integrations.benchmarl.registry import CONF_DIR
+
+
+@hydra.main(version_base=None, config_path=str(CONF_DIR), config_name="config")
+def main(cfg: DictConfig) -> None:
+    """Build the experiment from the hydra config and run it; print frames and env steps/s."""
+    choices = HydraConfig.get().runtime.choices
+    task_name, algorithm_name = choices.task, choices.algorithm
+    print(f"\nAlgorithm: {algorithm_name}, Task: {task_name}")
+    print("\nLoaded config:\n")
+    print(OmegaConf.to_yaml(cfg))
+    callbacks = [EnvChangeCallback()] if task_name.split("/")[0] == ENV_NAME else []
+    experiment = load_experiment_from_hydra(cfg, task_name=task_name, callbacks=callbacks)
+    start = time.perf_counter()
+    experiment.run()
+    seconds = time.perf_counter() - start
+    fired = callbacks[0].hook.fired if callbacks else []
+    print(
+        f"frames={experiment.total_frames} seconds={seconds:.1f} "
+        f"env_steps_per_s={experiment.total_frames / seconds:.0f} changes_fired={fired}"
+    )
+
+
+if __name__ == "__main__":
+    main()

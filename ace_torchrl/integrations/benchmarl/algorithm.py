@@ -1,0 +1,193 @@
+"""ACE-D as a BenchMARL algorithm: MADDPG with Experience Screening and Adaptive Weighting.
+
+:class:`MaddpgAce` is BenchMARL's own :class:`~benchmarl.algorithms.Maddpg` with two
+changes, each switchable: each group's replay buffer is a
+:class:`~ace_torchrl.data.ScreenedReplayBuffer` (ES) and each group's loss is BenchMARL's
+``DDPGLoss`` wrapped in :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss` (AW). With
+both off it is exactly BenchMARL's MADDPG (the paper's MA-D). The environment changes are
+fired by :class:`~ace_torchrl.integrations.benchmarl.EnvChangeCallback`, which tells the
+buffers and the losses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from benchmarl.algorithms import Maddpg, MaddpgConfig
+from benchmarl.algorithms.common import Algorithm
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, Transform
+from torchrl.objectives import LossModule
+
+from ace_torchrl.data import ScreenedReplayBuffer
+from ace_torchrl.objectives import (
+    AW_MODES,
+    AW_REWARDS,
+    DEFAULT_AW_MODE,
+    DEFAULT_AW_REWARD,
+    REWARD_KEYS,
+    AdaptiveWeightingLoss,
+    RewardBenchmark,
+)
+
+__all__ = ["MaddpgAce", "MaddpgAceConfig"]
+
+
+class MaddpgAce(Maddpg):
+    """BenchMARL's MADDPG with Experience Screening and Adaptive Weighting (ACE-D).
+
+    Args:
+        screening: give each group a :class:`~ace_torchrl.data.ScreenedReplayBuffer`.
+        min_window: ES updates wait until the window holds this many transitions (``None``:
+            one minibatch, ``off_policy_train_batch_size``). BenchMARL cannot skip an update,
+            so ``off_policy_collected_frames_per_batch`` must be at least this.
+        adaptive_weighting: wrap each group's ``DDPGLoss`` in
+            :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss`.
+        aw_mode: one of :data:`~ace_torchrl.objectives.AW_MODES`.
+        aw_reward: the ``rew_i`` AW weighs by, one of :data:`~ace_torchrl.objectives.AW_REWARDS`.
+        aw_m: episodes per benchmark refresh (the paper's ``m``).
+        aw_max_duration: AW switches off this many episodes after a change (``None``: at the
+            next change only).
+        **kwargs: BenchMARL's MADDPG options and ``experiment``.
+    """
+
+    def __init__(
+        self,
+        screening: bool,
+        min_window: int | None,
+        adaptive_weighting: bool,
+        aw_mode: str,
+        aw_reward: str,
+        aw_m: int,
+        aw_max_duration: int | None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self.screening = screening
+        self.min_window = min_window
+        self.adaptive_weighting = adaptive_weighting
+        self.aw_mode = aw_mode
+        self.aw_reward = aw_reward
+        self.aw_m = aw_m
+        self.aw_max_duration = aw_max_duration
+        self._check()
+
+    def _check(self) -> None:
+        cfg = self.experiment_config
+        if self.screening:
+            if cfg.off_policy_use_prioritized_replay_buffer:
+                raise ValueError(
+                    "maddpg_ace: screening=true replaces the sampler, so it cannot be combined "
+                    "with experiment.off_policy_use_prioritized_replay_buffer=true"
+                )
+            if self.has_rnn:
+                raise ValueError("maddpg_ace: screening=true does not support RNN models")
+            window = self.min_window or cfg.train_minibatch_size(self.on_policy)
+            frames = cfg.collected_frames_per_batch(self.on_policy)
+            if frames < window:
+                raise ValueError(
+                    f"maddpg_ace: after a change the ES window holds one batch of "
+                    f"experiment.off_policy_collected_frames_per_batch={frames} transitions, "
+                    f"fewer than min_window={window} (default: off_policy_train_batch_size), "
+                    "and BenchMARL cannot skip the update: lower min_window or collect more"
+                )
+
+    # ------------------------------------------------------------------- buffers
+    def get_replay_buffer(
+        self, group: str, transforms: list[Transform] | None = None
+    ) -> ReplayBuffer:
+        if not self.screening:
+            return super().get_replay_buffer(group, transforms)
+        cfg = self.experiment_config
+        size = cfg.replay_buffer_memory_size(self.on_policy)
+        if self.buffer_device == "disk":
+            storage = LazyMemmapStorage(
+                size,
+                device=self.device,
+                scratch_dir=self.experiment.folder_name / f"buffer_{group}",
+            )
+        else:
+            storage = LazyTensorStorage(size, device=self.buffer_device)
+        return ScreenedReplayBuffer(
+            storage=storage,
+            batch_size=cfg.train_minibatch_size(self.on_policy),
+            min_window=self.min_window,
+            transform=Compose(*transforms) if transforms else None,
+        )
+
+    # --------------------------------------------------------------------- losses
+    def _get_loss(
+        self, group: str, policy_for_loss: TensorDictModule, continuous: bool
+    ) -> tuple[LossModule, bool]:
+        loss, use_target = super()._get_loss(group, policy_for_loss, continuous)
+        if not self.adaptive_weighting:
+            return loss, use_target
+        aw = AdaptiveWeightingLoss(
+            loss,
+            mode=self.aw_mode,
+            benchmark=RewardBenchmark(self.aw_m, reward=self.aw_reward),
+            max_duration=self.aw_max_duration,
+            seed=self.experiment.seed,
+        )
+        aw.set_keys(reward=(group, REWARD_KEYS[self.aw_reward]))
+        return aw, use_target
+
+
+@dataclass
+class MaddpgAceConfig(MaddpgConfig):
+    """Configuration of :class:`MaddpgAce` (``algorithm=maddpg_ace``; yaml in ``conf/algorithm``).
+
+    The MADDPG fields are BenchMARL's; the ES and AW fields are :class:`MaddpgAce`'s
+    arguments. Unknown fields are refused by BenchMARL/hydra; bad values here, naming the
+    field.
+
+    Examples:
+        >>> cfg = MaddpgAceConfig.get_from_yaml()
+        >>> cfg.screening, cfg.adaptive_weighting, cfg.aw_mode
+        (True, True, 'robust')
+        >>> MaddpgAceConfig(**{**cfg.__dict__, "aw_mode": "bold"})
+        Traceback (most recent call last):
+        ...
+        ValueError: maddpg_ace: aw_mode must be one of ('paper_signed', 'one_plus', 'robust'), got 'bold'
+    """
+
+    share_param_critic: bool = True
+    loss_function: str = "l2"
+    delay_value: bool = True
+    use_tanh_mapping: bool = True
+    screening: bool = True
+    min_window: int | None = None
+    adaptive_weighting: bool = True
+    aw_mode: str = DEFAULT_AW_MODE
+    aw_reward: str = DEFAULT_AW_REWARD
+    aw_m: int = 100
+    aw_max_duration: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.aw_mode not in AW_MODES:
+            raise ValueError(f"maddpg_ace: aw_mode must be one of {AW_MODES}, got {self.aw_mode!r}")
+        if self.aw_reward not in AW_REWARDS:
+            raise ValueError(
+                f"maddpg_ace: aw_reward must be one of {AW_REWARDS}, got {self.aw_reward!r}"
+            )
+        for name in ("aw_m", "min_window", "aw_max_duration"):
+            value = getattr(self, name)
+            if value is None and name != "aw_m":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"maddpg_ace: {name} must be an int >= 1, got {value!r}")
+
+    @classmethod
+    def get_from_yaml(cls, path: str | None = None) -> MaddpgAceConfig:
+        """The config from ``path`` (default: this package's ``conf/algorithm/maddpg_ace.yaml``)."""
+        from benchmarl.utils import _read_yaml_config
+
+        from ace_torchrl.integrations.benchmarl.registry import CONF_DIR
+
+        return cls(**_read_yaml_config(str(path or CONF_DIR / "algorithm" / "maddpg_ace.yaml")))
+
+    @staticmethod
+    def associated_class() -> type[Algorithm]:
+        return MaddpgAce

@@ -1,0 +1,150 @@
+"""The BenchMARL callback that fires a dynamic task's environment changes (ES and AW listen).
+
+Where in BenchMARL's iteration the change fires matters. A BenchMARL iteration is: collect a
+batch, ``on_batch_collected``, then for each group extend its buffer, train and
+``on_train_end``. Firing in ``on_batch_collected`` would let the pre-change batch into the
+ES window (it is written after the callback), and the next batch would still be played in
+the old phase (the collector has already reset the finished worlds). So the change fires
+in ``on_train_end`` of the iteration's last group, and the collector is reset, so the next
+batch is played entirely in the new phase and is the first thing in the window.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from benchmarl.experiment.callback import Callback
+from tensordict import TensorDictBase
+
+from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
+from ace_torchrl.trainers import EnvChangeHook
+
+__all__ = ["EnvChangeCallback"]
+
+_STATE_KEY = "ace_env_change"
+
+
+class _Envs:
+    """The training and evaluation envs, switched together."""
+
+    def __init__(self, *envs: Any) -> None:
+        self.envs = envs
+        self.phases = envs[0].phases
+
+    def set_phase(self, index: int) -> None:
+        for env in self.envs:
+            env.set_phase(index)
+
+
+class EnvChangeCallback(Callback):
+    """Fire the task's scheduled changes after the iteration's training, then reset the collector.
+
+    At each change every group's buffer that screens (``mark_change``) and every AW loss
+    (``on_change``) is told. Each batch's finished episodes feed the AW losses' benchmarks
+    (with the return-to-go/episode-return keys written first where ``aw_reward`` needs them).
+    The schedule comes from the task (:meth:`AceTagClass.schedule`) or is given here. The
+    fired changes are saved in BenchMARL's checkpoint (the ES and AW state is in the
+    buffers' and losses' own state) and restored with it.
+
+    Before training, a schedule whose change falls outside the experiment's frames is
+    refused, naming the change.
+
+    Args:
+        schedule: a :class:`~ace_torchrl.envs.ChangeSchedule` (default: the task's).
+
+    Examples:
+        >>> from ace_torchrl.integrations.benchmarl import EnvChangeCallback
+        >>> callback = EnvChangeCallback()  # Experiment(..., callbacks=[callback])
+        >>> callback.hook is None  # built when the experiment is set up
+        True
+    """
+
+    def __init__(self, schedule: Any = None) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self.hook: EnvChangeHook | None = None
+        self._trained: set[str] = set()
+
+    # ---------------------------------------------------------------- set-up
+    def on_setup(self) -> None:
+        exp = self.experiment
+        schedule = self.schedule
+        if schedule is None:
+            if not hasattr(exp.task, "schedule"):
+                raise TypeError(
+                    f"EnvChangeCallback: task {exp.task.name} has no change schedule; use an "
+                    "ace/<preset> task or pass schedule="
+                )
+            schedule = exp.task.schedule()
+        max_steps = exp.max_steps
+        frames = exp.config.get_max_n_frames(exp.on_policy)
+        for i, episode in enumerate(schedule.change_episodes, 1):
+            if episode * max_steps >= frames:
+                raise ValueError(
+                    f"EnvChangeCallback: change {i} of task {exp.task.name.lower()} is at episode "
+                    f"{episode} (frame {episode * max_steps} at {max_steps} steps an episode), "
+                    f"outside the experiment's max frames {frames} ({frames // max_steps} "
+                    "episodes): raise experiment.max_n_frames or set the task's episodes to "
+                    "the experiment's"
+                )
+        env = exp.collector.env
+        self.hook = EnvChangeHook(
+            schedule,
+            _Envs(env, exp.test_env),
+            on_change=[self._tell],
+            collector=exp.collector,
+        )
+
+    # ------------------------------------------------------------- iteration
+    def on_batch_collected(self, batch: TensorDictBase) -> None:
+        assert self.hook is not None
+        self.hook.count(batch)
+        self._trained.clear()
+        losses = self._aw_losses()
+        if not losses:
+            return
+        if any(loss.benchmark.reward != "step" for loss in losses.values()):
+            add_return_keys(batch, list(losses), gamma=self.experiment.config.gamma)
+        for group, loss in losses.items():
+            loss.benchmark.update(batch, group)
+
+    def on_train_end(self, training_td: TensorDictBase, group: str) -> None:
+        assert self.hook is not None
+        self._trained.add(group)
+        if self._trained >= set(self.experiment.train_group_map):
+            self.hook.step()  # after the iteration's last group has trained
+
+    def _tell(self, phase: int, episodes: int) -> None:
+        for buffer in self.experiment.replay_buffers.values():
+            if hasattr(buffer, "mark_change"):
+                buffer.mark_change()
+        for loss in self._aw_losses().values():
+            loss.on_change()
+
+    def _aw_losses(self) -> dict[str, AdaptiveWeightingLoss]:
+        return {
+            g: loss
+            for g, loss in self.experiment.losses.items()
+            if isinstance(loss, AdaptiveWeightingLoss)
+        }
+
+    # ----------------------------------------------------------- checkpoints
+    def on_state_dict(self, state_dict: dict[str, Any]) -> None:
+        assert self.hook is not None
+        state_dict[_STATE_KEY] = self.hook.state_dict()
+
+    def on_load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        assert self.hook is not None
+        if _STATE_KEY not in state_dict:
+            raise KeyError(
+                f"EnvChangeCallback: the checkpoint has no {_STATE_KEY!r} entry; it was saved "
+                "without this callback"
+            )
+        self.hook.load_state_dict(state_dict[_STATE_KEY])
+
+    def __getstate__(self) -> dict[str, Any]:
+        # BenchMARL pickles its callbacks beside the checkpoints: keep only the settings.
+        return {"schedule": self.schedule}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["schedule"])

@@ -1,0 +1,11 @@
+# The dynamic simple_tag preset "agents_bunker" (ace_torchrl.envs.PRESETS) as a BenchMARL task.
+# Its changes are fired by ace_torchrl.integrations.benchmarl.EnvChangeCallback.
+defaults:
+  - ace_agents_bunker_config
+  - _self_
+
+backend: "vmas"      # vmas | mpe
+episodes: null       # scale the preset's change schedule to this many episodes (null: the preset's)
+max_steps: 25
+reward: null         # shaped | sparse (null: the preset's)
+mpe_faithful: null   # vmas only (null: the preset's)

@@ -1,0 +1,183 @@
+"""ACE-D in BenchMARL (ace_torchrl.integrations.benchmarl): registration, one change, checkpoints.
+
+BenchMARL 1.5.2 needs torchrl < 0.12, so these run in the low-end venv (`make test-low`).
+"""
+
+from __future__ import annotations
+
+import runpy
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("benchmarl", reason="BenchMARL is installed in the low-end venv only")
+
+import torch
+from benchmarl.algorithms import algorithm_config_registry
+from benchmarl.environments import task_config_registry
+from benchmarl.experiment import Callback, Experiment
+
+from ace_torchrl.envs import PRESETS
+from ace_torchrl.integrations.benchmarl import (
+    CONF_DIR,
+    AceTagTask,
+    EnvChangeCallback,
+    MaddpgAceConfig,
+)
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "benchmarl_ace.py"
+NUM_ENVS, EPISODES = 4, 24  # 6 iterations of one episode per world; the change at episode 8
+
+
+class Record(Callback):
+    """Per iteration: the phases the batch was played in, and AW's switch during training."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.phases: list[list[int]] = []
+        self.aw_active: dict[str, list[float]] = {}
+
+    def on_batch_collected(self, batch):
+        self.phases.append(sorted(batch["phase"].unique().tolist()))
+
+    def on_train_end(self, training_td, group):
+        self.aw_active.setdefault(group, []).append(float(training_td["aw_active"].mean()))
+
+
+def _example():
+    return runpy.run_path(str(EXAMPLE), run_name="example")
+
+
+def _tiny(tmp_path, **kwargs):
+    experiment, callback = _example()["build"](
+        episodes=EPISODES, num_envs=NUM_ENVS, out=tmp_path, **kwargs
+    )
+    experiment.config.off_policy_n_optimizer_steps = 2
+    return experiment, callback
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One tiny ACE-D experiment, run to the end (a checkpoint is written at the end)."""
+    experiment, callback = _tiny(tmp_path_factory.mktemp("bm"))
+    record = Record()
+    record.experiment = experiment
+    experiment.callbacks.append(record)
+    experiment.run()
+    return experiment, callback, record
+
+
+class TestRegistration:
+    def test_algorithm_and_every_preset_are_registered(self):
+        assert algorithm_config_registry["maddpg_ace"] is MaddpgAceConfig
+        assert {t.name.lower() for t in AceTagTask} == set(PRESETS)
+        for name in PRESETS:
+            assert task_config_registry[f"ace/{name}"] is AceTagTask[name.upper()]
+            assert (CONF_DIR / "task" / "ace" / f"{name}.yaml").is_file()
+            AceTagTask[name.upper()].get_from_yaml()  # the yaml is a valid config
+
+    def test_yaml_defaults_are_the_dataclass_defaults(self):
+        assert MaddpgAceConfig.get_from_yaml() == MaddpgAceConfig()
+
+    def test_unknown_task_option_is_named(self):
+        with pytest.raises(ValueError, match=r"ace/ablation: unknown task option 'episode'"):
+            AceTagTask.ABLATION.get_task({"episode": 10})
+
+    def test_bad_task_value_is_named(self):
+        with pytest.raises(ValueError, match=r"backend must be one of"):
+            AceTagTask.ABLATION.get_task({"backend": "gym"})
+
+    def test_unknown_algorithm_option_is_named(self):
+        with pytest.raises(TypeError, match="aw_mod"):
+            MaddpgAceConfig(aw_mod="robust")
+        with pytest.raises(ValueError, match=r"aw_mode must be one of"):
+            MaddpgAceConfig(aw_mode="bold")
+
+
+class TestRefusedBeforeTraining:
+    def test_a_change_outside_the_frames_names_it(self, tmp_path):
+        task = AceTagTask.ABLATION.get_task({})  # the preset's 30,000 episodes, change at 10,000
+        experiment, _ = _tiny(tmp_path)
+        with pytest.raises(ValueError, match=r"change 1 of task ablation is at episode 10000"):
+            Experiment(
+                task=task,
+                algorithm_config=experiment.algorithm_config,
+                model_config=experiment.model_config,
+                seed=0,
+                config=experiment.config,
+                callbacks=[EnvChangeCallback()],
+            )
+
+    def test_a_window_smaller_than_a_batch_names_the_fields(self, tmp_path):
+        experiment, _ = _tiny(tmp_path)
+        algorithm = MaddpgAceConfig(min_window=10_000)
+        with pytest.raises(
+            ValueError, match=r"off_policy_collected_frames_per_batch=100.*min_window=10000"
+        ):
+            Experiment(
+                task=experiment.task,
+                algorithm_config=algorithm,
+                model_config=experiment.model_config,
+                seed=0,
+                config=experiment.config,
+                callbacks=[EnvChangeCallback()],
+            )
+
+
+class TestOneChange:
+    def test_fires_once_after_the_iteration_that_reaches_it(self, finished):
+        _, callback, record = finished
+        assert callback.hook.fired == [(1, 8)]  # 4 episodes an iteration; change at 8
+        # The change fires after iteration 2's training and the collector is reset, so
+        # iteration 3's batch is played entirely in the new phase.
+        assert record.phases == [[0], [0], [1], [1], [1], [1]]
+
+    def test_es_window_holds_only_post_change_data(self, finished):
+        experiment, _, _ = finished
+        for group, buffer in experiment.replay_buffers.items():
+            assert buffer.screening, group
+            assert len(buffer) == 6 * NUM_ENVS * 25
+            assert buffer.window_size == 4 * NUM_ENVS * 25  # the 4 post-change batches
+            phases = torch.cat([buffer.sample()["phase"] for _ in range(20)])
+            assert (phases == 1).all(), group
+
+    def test_aw_switches_on_at_the_change(self, finished):
+        experiment, _, record = finished
+        for group, active in record.aw_active.items():
+            assert active == [0.0, 0.0, 1.0, 1.0, 1.0, 1.0], group
+            assert experiment.losses[group].active
+            assert experiment.losses[group].benchmark.num_changes == 1
+
+    def test_example_summary(self, tmp_path, capsys):
+        summary = _example()["main"](
+            ["--episodes", "16", "--num-envs", "4", "--method", "ma-d", "--out", str(tmp_path)]
+        )
+        assert summary["changes_fired"] == [(1, 8)]
+        assert summary["screening"] == {"adversary": None, "agent": None}  # plain MADDPG
+        assert summary["env_steps_per_s"] > 0
+        assert "env_steps_per_s" in capsys.readouterr().out
+
+
+class TestCheckpoint:
+    def test_round_trip_restores_es_aw_and_the_phase(self, finished):
+        experiment, callback, _ = finished
+        checkpoint = sorted(Path(experiment.folder_name).glob("checkpoints/*.pt"))[-1]
+        restored = Experiment.reload_from_file(str(checkpoint))
+        (again,) = [c for c in restored.callbacks if isinstance(c, EnvChangeCallback)]
+        assert again.hook.fired == callback.hook.fired
+        for group in experiment.group_map:
+            before, after = experiment.replay_buffers[group], restored.replay_buffers[group]
+            assert (after.screening, after.window_size, len(after)) == (
+                before.screening,
+                before.window_size,
+                len(before),
+            )
+            assert (after.sample()["phase"] == 1).all()
+            a, b = experiment.losses[group], restored.losses[group]
+            assert b.active and b.benchmark.state_dict().keys() == a.benchmark.state_dict().keys()
+            assert b.benchmark.episodes_since_change == a.benchmark.episodes_since_change
+            for k, v in a.state_dict().items():
+                if isinstance(v, torch.Tensor):
+                    assert torch.equal(v, b.state_dict()[k]), k
+        assert (restored.collector.env.rollout(2)["phase"] == 1).all()  # the env's phase too
+        restored.close()
