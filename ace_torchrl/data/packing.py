@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.transforms import Transform
 
 __all__ = ["PackTransitions"]
@@ -26,11 +26,19 @@ class PackTransitions(Transform):
 
     The layout (keys, trailing shapes, dtypes) is learned from the first ``extend`` and kept
     in the transform's state (``state_dict``), so a buffer restored with ``loads`` or
-    ``load_state_dict`` unpacks correctly. Integer and boolean leaves round-trip exactly
-    while they fit float32's 24-bit mantissa (flags, phases, step counts).
+    ``load_state_dict`` unpacks correctly. Integer leaves round-trip exactly while they fit
+    float32's 24-bit mantissa (phases, step counts). Boolean leaves (done flags) are stored
+    as bits, 24 to a float, exactly.
 
     Args:
         packed_key: where the packed row lives in the storage.
+
+    Keyword Args:
+        zeros: ``{key: mask}``, entries of a leaf that are zero by construction (``mask`` is
+            ``True`` where an entry is real, over the leaf's trailing shape), e.g. the
+            padding of the joint observations (:meth:`JointLayout.packing`). They are not
+            stored; unpacking restores them as zeros. Extending with a non-zero value there
+            is refused.
 
     Examples:
         >>> import torch
@@ -43,15 +51,28 @@ class PackTransitions(Transform):
         >>> _ = rb.extend(data)
         >>> sorted(rb.storage._storage.keys())  # the writer adds its index
         ['index', 'packed']
+        >>> rb.storage._storage["packed"].shape  # 6 floats of obs, 1 of flag bits
+        torch.Size([10, 7])
         >>> sample = rb.sample()
         >>> sample["obs"].shape, sample["next", "done"].dtype
         (torch.Size([4, 3, 2]), torch.bool)
     """
 
-    def __init__(self, packed_key: NestedKey = "packed") -> None:
+    BITS = 24  #: booleans per float32 (exact integers up to 2**24)
+
+    def __init__(
+        self,
+        packed_key: NestedKey = "packed",
+        *,
+        zeros: dict[NestedKey, torch.Tensor] | None = None,
+    ) -> None:
         super().__init__(in_keys=[], out_keys=[])
         self.packed_key = packed_key
+        self._zeros = {
+            unravel_key(k): torch.as_tensor(m, dtype=torch.bool) for k, m in (zeros or {}).items()
+        }
         self._layout: list[tuple[NestedKey, tuple[int, ...], torch.dtype]] | None = None
+        self._bitpack = True  # False: a state saved before bit-packing (one float per flag)
 
     def _learn(self, td: TensorDictBase) -> None:
         ndim = td.batch_dims
@@ -59,39 +80,104 @@ class PackTransitions(Transform):
             (key, tuple(value.shape[ndim:]), value.dtype)
             for key, value in td.items(include_nested=True, leaves_only=True)
         ]
+        for key, mask in self._zeros.items():
+            shape = next((sh for k, sh, _ in self._layout if unravel_key(k) == key), None)
+            if shape is None or tuple(mask.shape) != shape:
+                raise ValueError(
+                    f"PackTransitions: zeros[{key!r}] has shape {tuple(mask.shape)}, the leaf "
+                    f"{'is missing' if shape is None else f'has {shape}'}"
+                )
+
+    def _real(self, key: NestedKey) -> torch.Tensor | None:
+        """Flat indices of the stored entries of a leaf with a zeros mask (else ``None``)."""
+        mask = self._zeros.get(unravel_key(key))
+        return None if mask is None else mask.reshape(-1).nonzero().squeeze(-1)
+
+    def _sizes(self) -> tuple[list[int], int]:
+        """Stored floats of each non-boolean leaf, and the number of boolean entries."""
+        sizes, bits = [], 0
+        for key, shape, dtype in self._layout or []:
+            if dtype == torch.bool and self._bitpack:
+                bits += math.prod(shape)
+                sizes.append(0)
+            else:
+                real = self._real(key)
+                sizes.append(math.prod(shape) if real is None else int(real.numel()))
+        return sizes, bits
 
     @property
     def width(self) -> int:
         """Floats per packed row (0 before the first ``extend``)."""
-        return sum(math.prod(shape) for _, shape, _ in self._layout or [])
+        sizes, bits = self._sizes()
+        return sum(sizes) + math.ceil(bits / self.BITS)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._layout is None:
             self._learn(tensordict)
         lead = tensordict.batch_size
-        parts = []
-        for key, shape, _ in self._layout:
+        parts, flags = [], []
+        for key, shape, dtype in self._layout:
             value = tensordict.get(key)
             if tuple(value.shape[len(lead) :]) != shape:
                 raise ValueError(
                     f"PackTransitions: {key!r} has shape {tuple(value.shape)}, the layout says {shape}"
                 )
-            parts.append(value.reshape(*lead, -1).to(torch.float32))
+            flat = value.reshape(*lead, -1)
+            if dtype == torch.bool and self._bitpack:
+                flags.append(flat)
+                continue
+            real = self._real(key)
+            if real is not None:
+                mask = self._zeros[unravel_key(key)].reshape(-1)
+                if flat[..., ~mask].any():
+                    raise ValueError(
+                        f"PackTransitions: {key!r} is non-zero where its zeros mask says zero"
+                    )
+                flat = flat.index_select(-1, real.to(flat.device))
+            parts.append(flat.to(torch.float32))
+        if flags:
+            parts.append(self._pack_bits(torch.cat(flags, dim=-1)))
         packed = torch.cat(parts, dim=-1)
         return TensorDict({self.packed_key: packed}, batch_size=lead, device=tensordict.device)
+
+    def _pack_bits(self, bits: torch.Tensor) -> torch.Tensor:
+        n = bits.shape[-1]
+        cols = math.ceil(n / self.BITS)
+        padded = torch.nn.functional.pad(bits.to(torch.int32), (0, cols * self.BITS - n))
+        weights = 1 << torch.arange(self.BITS, dtype=torch.int32, device=bits.device)
+        words = (padded.reshape(*bits.shape[:-1], cols, self.BITS) * weights).sum(-1)
+        return words.to(torch.float32)  # < 2**24: exact
+
+    def _unpack_bits(self, words: torch.Tensor, n: int) -> torch.Tensor:
+        shifts = torch.arange(self.BITS, dtype=torch.int32, device=words.device)
+        bits = (words.to(torch.int32).unsqueeze(-1) >> shifts) & 1
+        return bits.reshape(*words.shape[:-1], -1)[..., :n].bool()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         packed = tensordict.get(self.packed_key)
         lead = packed.shape[:-1]
         out = tensordict.exclude(self.packed_key)
-        start = 0
-        for key, shape, dtype in self._layout:
-            size = math.prod(shape)
-            value = packed[..., start : start + size].reshape(*lead, *shape)
-            if dtype == torch.bool:
-                value = value > 0.5
-            elif dtype != torch.float32:
-                value = value.to(dtype)
+        sizes, n_bits = self._sizes()
+        start = sum(sizes)
+        bits = self._unpack_bits(packed[..., start:], n_bits) if n_bits else None
+        start, bit = 0, 0
+        for (key, shape, dtype), size in zip(self._layout, sizes, strict=True):
+            numel = math.prod(shape)
+            if dtype == torch.bool and self._bitpack:
+                value = bits[..., bit : bit + numel].reshape(*lead, *shape)
+                bit += numel
+            else:
+                value = packed[..., start : start + size]
+                real = self._real(key)
+                if real is not None:
+                    full = value.new_zeros(*lead, numel)
+                    full[..., real.to(full.device)] = value
+                    value = full
+                value = value.reshape(*lead, *shape)
+                if dtype == torch.bool:
+                    value = value > 0.5
+                elif dtype != torch.float32:
+                    value = value.to(dtype)
             out.set(key, value)
             start += size
         return out
@@ -100,8 +186,15 @@ class PackTransitions(Transform):
         return self.forward(tensordict)
 
     def get_extra_state(self) -> dict[str, Any]:
-        return {"layout": self._layout, "packed_key": self.packed_key}
+        return {
+            "layout": self._layout,
+            "packed_key": self.packed_key,
+            "zeros": dict(self._zeros),
+            "version": 2,
+        }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
+        self._bitpack = state.get("version", 1) >= 2  # earlier states: one float per flag
         self._layout = state["layout"]
         self.packed_key = state["packed_key"]
+        self._zeros = dict(state.get("zeros", {}))

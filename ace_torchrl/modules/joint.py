@@ -179,6 +179,17 @@ class JointLayout:
             parts.append(obs)
         return torch.cat(parts, dim=-2)
 
+    def padding_masks(self) -> dict[tuple[str, ...], torch.Tensor]:
+        """``{key: mask}`` of the joint transitions' observations, ``True`` where real.
+
+        For :class:`~ace_torchrl.data.PackTransitions`'s ``zeros``: a replay buffer then
+        stores no padding (``PackTransitions(zeros=layout.padding_masks())``).
+        """
+        return {
+            (JOINT, "observation"): self.obs_mask,
+            ("next", JOINT, "observation"): self.obs_mask,
+        }
+
     def split(self, joint: torch.Tensor) -> dict[str, torch.Tensor]:
         """Split a ``[..., N, X]`` tensor back into the groups."""
         return dict(zip(self.groups, joint.split(list(self.sizes.values()), dim=-2), strict=True))

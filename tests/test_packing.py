@@ -1,0 +1,111 @@
+"""PackTransitions: exact round trips of every dtype, flags as bits, padding not stored."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from ace_torchrl.data import PackTransitions
+from ace_torchrl.envs import make_tag_env
+from ace_torchrl.modules import JOINT, JointActor, JointLayout, JointPolicy
+
+
+def transitions(n: int, seed: int = 0) -> TensorDict:
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, 3, 4, generator=gen)
+    obs[:, 2, 3:] = 0.0  # padding
+    return TensorDict(
+        {
+            "obs": obs,
+            "phase": torch.randint(0, 5, (n, 1), generator=gen),
+            "next": {
+                "done": torch.rand(n, 3, 1, generator=gen) > 0.5,
+                "terminated": torch.rand(n, 30, generator=gen) > 0.7,  # more than 24 bits
+                "reward": torch.randn(n, 3, 1, generator=gen),
+            },
+        },
+        [n],
+    )
+
+
+def buffer(**kwargs) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100), transform=PackTransitions(**kwargs)
+    )
+
+
+MASK = torch.ones(3, 4, dtype=torch.bool)
+MASK[2, 3:] = False
+
+
+@pytest.mark.parametrize("zeros", [None, {"obs": MASK}], ids=["plain", "zeros"])
+def test_round_trip_is_exact_for_every_dtype(zeros):
+    rb = buffer(zeros=zeros)
+    data = transitions(50)
+    rb.extend(data)
+    index = torch.arange(50)
+    out = rb.transform(rb.storage.get(index))
+    for key in data.keys(True, True):
+        assert out.get(key).dtype == data.get(key).dtype, key
+        assert torch.equal(out.get(key), data.get(key)), key
+
+
+def test_flags_are_bits_and_padding_is_not_stored():
+    plain, lean = buffer(), buffer(zeros={"obs": MASK})
+    data = transitions(10)
+    plain.extend(data)
+    lean.extend(data)
+    # obs 12 + phase 1 + reward 3 floats, 33 flags in 2 floats; the lean one drops 1 padding
+    assert plain.transform[0].width == 12 + 1 + 3 + 2
+    assert lean.transform[0].width == plain.transform[0].width - 1
+    assert lean.storage._storage["packed"].shape[-1] == lean.transform[0].width
+
+
+def test_non_zero_padding_is_refused():
+    rb = buffer(zeros={"obs": MASK})
+    data = transitions(4)
+    data["obs"][0, 2, 3] = 1.0
+    with pytest.raises(ValueError, match="non-zero where its zeros mask says zero"):
+        rb.extend(data)
+
+
+def test_a_mask_of_the_wrong_shape_is_refused():
+    with pytest.raises(ValueError, match="zeros"):
+        buffer(zeros={"obs": torch.ones(3, 5, dtype=torch.bool)}).extend(transitions(4))
+
+
+def test_state_round_trip_and_the_earlier_one_float_per_flag_state():
+    rb = buffer(zeros={"obs": MASK})
+    rb.extend(transitions(20))
+    fresh = PackTransitions()
+    fresh.load_state_dict(rb.transform[0].state_dict())
+    assert fresh.width == rb.transform[0].width
+    torch.testing.assert_close(
+        fresh(rb.storage.get(torch.arange(20)))["obs"], transitions(20)["obs"]
+    )
+    # a state saved before bit-packing: one float per flag, no zeros
+    old = PackTransitions()
+    layout = [("flag", (2,), torch.bool), ("x", (1,), torch.float32)]
+    old.set_extra_state({"layout": layout, "packed_key": "packed"})
+    packed = TensorDict({"packed": torch.tensor([[1.0, 0.0, 3.5]])}, [1])
+    out = old(packed)
+    assert out["flag"].tolist() == [[True, False]] and out["x"].item() == 3.5
+
+
+def test_joint_layout_padding_masks_drop_the_observation_padding():
+    env = make_tag_env("vmas", num_envs=4, seed=0)
+    layout = JointLayout.from_env(env)
+    with torch.no_grad():
+        joint = layout.joint_transitions(env.rollout(5, JointPolicy(JointActor(layout))))
+    joint = joint.reshape(-1)
+    plain, lean = buffer(), buffer(zeros=layout.padding_masks())
+    plain.extend(joint)
+    lean.extend(joint)
+    padding = 2 * int((~layout.obs_mask).sum())
+    assert lean.transform[0].width == plain.transform[0].width - padding
+    out = lean.transform(lean.storage.get(torch.arange(20)))
+    for key in joint.keys(True, True):
+        assert torch.equal(out.get(key), joint.get(key)), key
+    assert out[JOINT, "observation"].shape == (20, 6, 24)
