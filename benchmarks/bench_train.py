@@ -169,10 +169,13 @@ print(json.dumps({{"code": code,
 """
 
 
-def paper_scale_run(extra: list[str], threads: int) -> dict:
-    """A real ``ace-torchrl train`` run of ma-d on the ablation preset; wall, RSS, counts."""
+def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> dict:
+    """A real ``ace-torchrl train`` run of ma-d on the ablation preset; wall, RSS, counts.
+
+    ``keep``: a run directory to write (and keep) the run in, instead of a temporary one.
+    """
     with tempfile.TemporaryDirectory() as tmp:
-        run_dir = Path(tmp) / "run"
+        run_dir = Path(keep) if keep else Path(tmp) / "run"
         argv = ["train", "--preset", "ablation", "--method", "ma-d", "--seed", "0"]
         argv += ["--no-progress", "--run-dir", str(run_dir), *extra, "keep_checkpoints=false"]
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
@@ -233,6 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--no-paper", action="store_true", help="skip the real paper-scale run (~4 min)"
     )
+    parser.add_argument("--paper-run-dir", default=None, help="keep the paper-scale run here")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     # whole episodes of every world, in a count whose one-third change lands on a batch
@@ -276,7 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
     projected += PAPER_STEPS * other_per_step
     paper = None
     if not args.no_paper:
-        paper = paper_scale_run(shlex.split(args.paper_args), args.threads)
+        paper = paper_scale_run(shlex.split(args.paper_args), args.threads, args.paper_run_dir)
         raw_rate = vmas_raw_rate(args.num_envs)
         floor_s = paper["updates"] * floor_ms / 1e3 + paper["env_steps"] / raw_rate
     result = {
