@@ -378,8 +378,11 @@ class ChangePointSampler(Sampler):
     # -------------------------------------------------------------- storage checks
     def _see(self, storage: Storage) -> None:
         """Check a storage the first time it is seen: dimensions, capacity, device."""
-        if id(storage) == self._seen_storage:
-            return
+        if id(storage) != self._seen_storage:
+            self._see_new(storage)
+
+    @torch.compiler.disable  # keeps torch.compile from guarding on this one-off bookkeeping
+    def _see_new(self, storage: Storage) -> None:
         self._ndim = int(storage.ndim)
         device = getattr(storage, "device", None)
         self._device = torch.device("cpu" if device in (None, "auto") else device)
