@@ -1,14 +1,15 @@
 # Two commands are the whole set-up on a fresh machine: `make test` and `make demo`.
-# Both create .venv when it is missing and install the package with its dev and ray extras,
+# Both create .venv when it is missing and install the package with its dev, ray and docs extras,
 # at the exact versions of constraints/high.txt (today's torchrl). `make test` also builds
 # .venv-low at constraints/low.txt (the oldest supported torchrl, with BenchMARL) and runs
-# the fast suite there too, then builds the sdist and wheel and tests the installed wheel.
+# the fast suite there too, then builds the sdist and wheel and tests the installed wheel,
+# and builds the docs strictly.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 LOCK := constraints/high.txt
-EXTRAS := dev,ray
+EXTRAS := dev,ray,docs
 LOW_VENV ?= .venv-low
 LOW_PY := $(LOW_VENV)/bin/python
 LOW_STAMP := $(LOW_VENV)/.installed
@@ -23,7 +24,7 @@ define install
 	touch $(1)/.installed
 endef
 
-.PHONY: test test-high test-low test-dist dist lock test-slow demo env-demo lint format bench clean
+.PHONY: docs test test-high test-low test-dist dist lock test-slow demo env-demo lint format bench clean
 
 $(STAMP): pyproject.toml $(LOCK)
 	$(call install,$(VENV),$(LOCK),$(EXTRAS))
@@ -38,6 +39,7 @@ lint: $(STAMP)
 # The two suites run side by side (one per core), each in its own venv; then the packaging.
 test: lint
 	$(MAKE) -j2 --output-sync=target test-high test-low
+	$(MAKE) test-dist docs
 
 # The fast suite at the newest supported torchrl (the lock every other target uses).
 test-high: $(STAMP)
@@ -54,8 +56,15 @@ dist: $(STAMP)
 	$(PY) -m build --outdir dist . > /dev/null
 	$(VENV)/bin/twine check --strict dist/*
 
+# The fresh venv borrows the low-end venv's dependencies (BenchMARL included) through a .pth
+# line rather than installing torch a third time; see tests/test_wheel.py.
 test-dist: dist $(LOW_STAMP)
-	ACE_TORCHRL_DIST=dist ACE_TORCHRL_DEPS_VENV=$(LOW_VENV) $(PY) -m pytest -q tests/test_wheel.py -p no:cacheprovider
+	ACE_TORCHRL_DIST=dist ACE_TORCHRL_DEPS_VENV=$(LOW_VENV) $(PY) -m pytest -q \
+		-p no:cacheprovider tests/test_wheel.py
+
+# The documentation site (mkdocs-material + mkdocstrings), built strictly into site/.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 
 # Rewrite both locks from what the two venvs resolved to (after changing a range, run
 # `pip install -U` in the venv first).
