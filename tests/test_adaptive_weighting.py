@@ -1,4 +1,4 @@
-"""Adaptive Weighting: the weight modes, the reward benchmark, the DDPGLoss wrapper."""
+"""Adaptive Weighting: the DDPGLoss wrapper (its formulas and benchmark have their own files)."""
 
 from __future__ import annotations
 
@@ -13,103 +13,7 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import DDPGLoss, DQNLoss, SoftUpdate
 
 from ace_torchrl.envs import make_tag_env
-from ace_torchrl.objectives import AdaptiveWeightingLoss, RewardBenchmark, adaptive_weights
-
-
-# ----------------------------------------------------------------------------- weights
-class TestWeights:
-    def test_paper_inside_range(self):
-        w, redrawn = adaptive_weights(torch.tensor([3.0, 1.0, 0.5]), 1.0, "paper")
-        torch.testing.assert_close(w, torch.tensor([0.5, 0.0, -1 / 3]))
-        assert not redrawn.any()
-
-    def test_paper_redraws_out_of_range(self):
-        gen = torch.Generator().manual_seed(0)
-        # (r - m)/(r + m) with m = 1: r = -3 -> 2 (> 1), r = -0.5 -> -3 (< -1)
-        reward = torch.tensor([-3.0] * 500 + [-0.5] * 500)
-        w, redrawn = adaptive_weights(reward, 1.0, "paper", generator=gen)
-        assert redrawn.all()
-        assert ((w[:500] > 0) & (w[:500] < 1)).all() and ((w[500:] < 0) & (w[500:] > -1)).all()
-        assert abs(w[:500].mean().item() - 0.5) < 0.05  # U(0, 1)
-
-    def test_paper_zero_or_non_finite_denominator_by_sign(self):
-        gen = torch.Generator().manual_seed(1)
-        reward = torch.tensor([-2.0, 2.0, 0.0, float("inf")])
-        w, redrawn = adaptive_weights(reward, 2.0, "paper", generator=gen)  # r + m = 0 for -2
-        assert -1 < w[0] < 0 and redrawn[0]  # d = -4 < 0
-        assert w[1] == 0 and not redrawn[1]
-        w0, r0 = adaptive_weights(torch.tensor([0.0]), 0.0, "paper")  # 0/0, d = 0
-        assert w0.item() == 0 and not r0.any()
-        assert 0 < w[3] < 1 and redrawn[3]  # inf/inf, d > 0
-
-    def test_one_plus_is_one_more_than_paper(self):
-        reward = torch.linspace(-3, 3, 61)
-        g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-        paper, _ = adaptive_weights(reward, 1.5, "paper", generator=g1)
-        one_plus, _ = adaptive_weights(reward, 1.5, "one_plus", generator=g2)
-        torch.testing.assert_close(one_plus, 1 + paper)
-        assert ((one_plus >= 0) & (one_plus <= 2)).all()
-
-    def test_normalized_is_sign_correct_for_negative_rewards(self):
-        # prey rewards are negative: -5 beats a benchmark of -10
-        w, redrawn = adaptive_weights(torch.tensor([-5.0, -15.0, -10.0]), -10.0, "normalized")
-        torch.testing.assert_close(w, torch.tensor([5 / 15, -5 / 25, 0.0]))
-        assert not redrawn.any()
-        paper, _ = adaptive_weights(torch.tensor([-5.0]), -10.0, "paper")
-        assert paper.item() < 0  # the paper's formula gets the sign wrong here
-
-    def test_unknown_mode(self):
-        with pytest.raises(
-            ValueError, match=r"mode must be one of \['paper', 'one_plus', 'normalized'\]"
-        ):
-            adaptive_weights(torch.zeros(2), 0.0, "softmax")
-
-
-# --------------------------------------------------------------------------- benchmark
-class TestRewardBenchmark:
-    def test_refreshes_every_m_episodes_over_the_last_m(self):
-        b = RewardBenchmark(m=4)
-        assert not b.add_episodes(torch.tensor([1.0, 2.0, 3.0]), 1)
-        assert b.value is None
-        assert b.add_episodes(torch.tensor([4.0, 5.0]), 1)  # 5 seen, refresh on the last 4
-        assert b.value == pytest.approx(3.5)
-        assert not b.add_episodes(torch.tensor([100.0]), 1)  # 1 since refresh: unchanged
-        assert b.value == pytest.approx(3.5)
-        assert b.add_episodes(torch.tensor([0.0, 0.0, 0.0]), 1)  # 1 + 3 = 4 since the refresh
-        assert b.value == pytest.approx(25.0)  # mean of [100, 0, 0, 0]
-
-    def test_per_step_means(self):
-        b = RewardBenchmark(m=2)
-        b.add_episodes(torch.tensor([25.0, 10.0]), torch.tensor([25, 5]))
-        assert b.value == pytest.approx((1.0 + 2.0) / 2)
-
-    def test_on_change_restarts(self):
-        b = RewardBenchmark(m=2)
-        b.add_episodes(torch.tensor([1.0, 1.0]), 1)
-        b.on_change()
-        assert b.value is None and b.episodes_since_change == 0 and b.num_changes == 1
-        b.add_episodes(torch.tensor([3.0]), 1)
-        assert b.value is None  # not the old phase's benchmark, not one episode's
-
-    def test_update_from_an_env_batch(self):
-        env = make_tag_env("vmas", num_envs=6, seed=0)
-        batch = env.rollout(25)
-        b = RewardBenchmark(m=6)
-        assert b.update(batch, "adversary")
-        expected = batch["next", "adversary", "reward"].mean(-2).sum(1).mean() / 25
-        assert b.value == pytest.approx(expected.item(), rel=1e-5)
-
-    @pytest.mark.parametrize("m", [0, -1, 2.0, True])
-    def test_bad_m(self, m):
-        with pytest.raises(ValueError, match="m must be an int >= 1"):
-            RewardBenchmark(m)
-
-    def test_state_round_trip(self):
-        b = RewardBenchmark(m=3)
-        b.add_episodes(torch.tensor([1.0, 2.0, 3.0, 4.0]), 2)
-        c = RewardBenchmark(m=1)
-        c.load_state_dict(b.state_dict())
-        assert c.state_dict() == b.state_dict()
+from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
 
 
 # ------------------------------------------------------------------------------- loss
@@ -165,7 +69,7 @@ class TestAdaptiveWeightingLoss:
         ddpg.zero_grad()
         out = aw(td.clone())
         (out["loss_actor"] + out["loss_value"]).backward()
-        assert not aw.active and not bool(out["aw_active"])
+        assert not aw.active and out["aw_active"].item() == 0.0
         for key in ("loss_actor", "loss_value"):
             torch.testing.assert_close(out[key], ref[key], rtol=0, atol=0)
         for a, b in zip(grads(aw), ref_grads, strict=True):
@@ -173,9 +77,9 @@ class TestAdaptiveWeightingLoss:
 
     def test_active_actor_loss_is_the_weighted_mean(self):
         ddpg = single_agent_ddpg()
-        aw = AdaptiveWeightingLoss(ddpg, mode="normalized", m=2)
+        aw = AdaptiveWeightingLoss(ddpg, mode="robust", m=2)
         aw.on_change()
-        aw.benchmark.add_episodes(torch.tensor([5.0, -5.0, 12.5]), 25)
+        aw.benchmark.add_episodes([torch.tensor([0.2, -0.2]), torch.tensor([0.5, 0.0])])
         td = single_agent_batch()
         per_sample_loss = copy.deepcopy(ddpg)
         per_sample_loss.reduction = "none"
@@ -186,7 +90,7 @@ class TestAdaptiveWeightingLoss:
         torch.testing.assert_close(
             out["loss_value"], ddpg(td.clone())["loss_value"], rtol=0, atol=0
         )
-        assert bool(out["aw_active"]) and out["aw_benchmark"].item() == pytest.approx(
+        assert out["aw_active"].item() == 1.0 and out["aw_benchmark"].item() == pytest.approx(
             aw.benchmark.value
         )
         torch.testing.assert_close(out["weight_mean"], w.mean())
@@ -202,9 +106,9 @@ class TestAdaptiveWeightingLoss:
             torch.testing.assert_close(target[key], 0.5 * before[key] + 0.5 * online[key].detach())
 
     def test_paper_mode_reports_redraws(self):
-        aw = AdaptiveWeightingLoss(single_agent_ddpg(), mode="paper", m=1, seed=3)
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), mode="paper_signed", m=1, seed=3)
         aw.on_change()
-        aw.benchmark.add_episodes(torch.tensor([0.5]), 1)
+        aw.benchmark.add_episodes([torch.tensor([0.5])])
         td = single_agent_batch()
         td["next", "reward"] = torch.full((32, 1), -2.0)  # (-2.5)/(-1.5) > 1: all redrawn
         out = aw(td)
@@ -225,10 +129,10 @@ class TestAdaptiveWeightingLoss:
     def test_switches_off_by_duration_and_by_criterion(self):
         aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=2, max_duration=4)
         aw.on_change()
-        aw.benchmark.add_episodes(torch.ones(3), 1)
+        aw.benchmark.add_episodes([torch.ones(1)] * 3)
         aw(single_agent_batch())
         assert aw.active
-        aw.benchmark.add_episodes(torch.ones(1), 1)
+        aw.benchmark.add_episodes([torch.ones(1)])
         aw(single_agent_batch())
         assert not aw.active
         calls = []
@@ -242,6 +146,27 @@ class TestAdaptiveWeightingLoss:
         assert not flag.active
         flag.on_change()
         assert flag.active
+
+    def test_soft_update_and_params_through_the_wrapper(self):
+        """TorchRL code that takes the wrapper for the DDPGLoss it wraps (BenchMARL does):
+        SoftUpdate finds the targets, the parameters are the wrapped loss's, and every
+        output is a float tensor that can be averaged."""
+        ddpg = single_agent_ddpg()
+        aw = AdaptiveWeightingLoss(ddpg, m=1)
+        updater = SoftUpdate(aw, tau=0.5)
+        assert aw.actor_network_params is ddpg.actor_network_params
+        assert aw.target_value_network_params is ddpg.target_value_network_params
+        assert {id(p) for p in aw.parameters()} == {id(p) for p in ddpg.parameters()}
+        assert set(aw.state_dict()) == {f"loss.{k}" for k in ddpg.state_dict()} | {"_extra_state"}
+        before = ddpg.target_actor_network_params.clone()
+        out = aw(single_agent_batch())
+        assert all(out[k].dtype.is_floating_point and out[k].mean().ndim == 0 for k in out.keys())
+        (out["loss_actor"] + out["loss_value"]).backward()
+        torch.optim.SGD(aw.parameters(), lr=0.1).step()
+        updater.step()
+        online, target = ddpg.actor_network_params, ddpg.target_actor_network_params
+        for key in before.keys(True, True):
+            torch.testing.assert_close(target[key], 0.5 * before[key] + 0.5 * online[key].detach())
 
     def test_diagnostics_are_not_losses(self):
         out = AdaptiveWeightingLoss(single_agent_ddpg())(single_agent_batch())
@@ -260,18 +185,18 @@ class TestAdaptiveWeightingLoss:
         ddpg.use_prioritized_weights = False
         aw = AdaptiveWeightingLoss(ddpg, m=1)
         aw.on_change()
-        aw.benchmark.add_episodes(torch.tensor([0.0]), 1)
+        aw.benchmark.add_episodes([torch.tensor([0.0])])
         td = single_agent_batch()
         out = aw(td)
         assert "priority_weight" not in td.keys() and "priority_weight" not in out.keys()
 
     def test_state_dict_round_trip(self):
-        aw = AdaptiveWeightingLoss(single_agent_ddpg(), mode="paper", m=2, seed=7)
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), mode="paper_signed", m=2, seed=7)
         aw.on_change()
-        aw.benchmark.add_episodes(torch.tensor([1.0, 3.0]), 1)
-        other = AdaptiveWeightingLoss(single_agent_ddpg(seed=1), mode="normalized", m=5)
+        aw.benchmark.add_episodes([torch.tensor([1.0]), torch.tensor([3.0])])
+        other = AdaptiveWeightingLoss(single_agent_ddpg(seed=1), mode="robust", m=5)
         other.load_state_dict(aw.state_dict())
-        assert other.active and other.mode == "paper" and other.benchmark.value == 2.0
+        assert other.active and other.mode == "paper_signed" and other.benchmark.value == 2.0
         reward = -torch.ones(64)  # all redrawn: the generators must agree
         torch.testing.assert_close(other.weights(reward), aw.weights(reward))
         td = single_agent_batch()
@@ -281,11 +206,13 @@ class TestAdaptiveWeightingLoss:
         env = make_tag_env("vmas", num_envs=16, seed=0)
         ddpg = group_ddpg_loss(env, "agent")
         updater = SoftUpdate(ddpg, tau=0.5)
-        aw = AdaptiveWeightingLoss(ddpg, mode="normalized", m=16)
+        aw = AdaptiveWeightingLoss(
+            ddpg, m=16, benchmark=TeamRewardBenchmarks({"agent": 3}, m=16, reward="step")
+        )
         assert aw.tensor_keys.reward == ("agent", "reward")  # follows the wrapped loss
         batch = env.rollout(25).reshape(-1)
         aw.on_change()
-        assert aw.benchmark.update(batch.reshape(16, 25), "agent")
+        assert aw.benchmark.update(batch.reshape(16, 25))
         target_before = ddpg.target_value_network_params.clone()
         opt = torch.optim.Adam(aw.parameters(), lr=1e-2)
         for _ in range(3):
@@ -294,7 +221,8 @@ class TestAdaptiveWeightingLoss:
             opt.step()
             opt.zero_grad()
             updater.step()
-        assert bool(out["aw_active"]) and out["weight_abs_mean"].item() > 0
+        assert out["aw_active"].item() == 1.0 and out["weight_abs_mean"].item() > 0
+        assert {"weight_q05_agent", "weight_q95_agent", "weight_low_frac_agent"} <= set(out.keys())
         moved = (ddpg.target_value_network_params - target_before).abs().sum()
         assert sum(v.sum() for v in moved.values(True, True)) > 0
         # per-agent weights line up with [B, n_agents] per-sample losses
@@ -324,6 +252,7 @@ class TestBadInput:
         "kw, exc, words",
         [
             ({"mode": "Paper"}, ValueError, "mode must be one of"),
+            ({"mode": "paper"}, ValueError, "use 'paper_signed'"),
             ({"m": 0}, ValueError, "m must be an int >= 1"),
             ({"max_duration": 0}, ValueError, "max_duration must be an int >= 1"),
             ({"benchmark": 5}, TypeError, "benchmark must be a RewardBenchmark"),

@@ -32,63 +32,73 @@ def settling(level_before=20.0, level_after=30.0, tau=2000.0, change=10_000, noi
 
 class TestSteadyState:
     def test_known_start_and_stable_reward(self):
-        s = steady_state(EP, settling(), change=10_000, window=500)
-        # band = 10% of 30 = 3: 10 exp(-t/2000) < 3 from t = 2408, i.e. the point at 12,500
-        assert s.reached and s.start == 12_500 and s.k == 2_500
+        s = steady_state(EP, settling(), change=10_000)
+        # band = 10% of max(|30|, span 10) = 3: 10 exp(-t/2000) < 3 from t = 2408, the point
+        # at 12,500
+        assert s.settled and s.start == 12_500 and s.k == 2_500 and not s.censored
         assert s.stable_reward == pytest.approx(settling()[EP >= 12_500].mean())
+        assert s.final_level == pytest.approx(settling()[EP > 25_000].mean())
+
+    def test_a_curve_that_settles_at_90_percent_gets_k_at_90_percent(self):
+        """No ceiling: a start inside the segment's last quarter is measured as it is."""
+        y = np.where(EP <= 28_000, 5.0 + 0.5 * (EP % 1000 == 0), 30.0)  # jumps at 90%
+        s = steady_state(EP, y, change=10_000)
+        assert s.settled and s.k == 18_500  # 28,500 is the first point of the new level
+        assert s.k / (30_000 - 10_000) == pytest.approx(0.925)
+        y = np.where(EP <= 28_000, 5.0, 30.0)
+        assert steady_state(EP, y, change=10_000).k == 18_500
 
     def test_a_slower_method_settles_later(self):
-        fast = steady_state(EP, settling(tau=1000), change=10_000, window=500)
-        slow = steady_state(EP, settling(tau=4000), change=10_000, window=500)
+        fast = steady_state(EP, settling(tau=1000), change=10_000)
+        slow = steady_state(EP, settling(tau=4000), change=10_000)
         assert fast.k < slow.k
 
     def test_noise_widens_the_band_but_keeps_a_start(self):
         s = steady_state(EP, settling(noise=0.5), change=10_000)
-        assert s.reached and 10_000 < s.start <= 20_000
+        assert s.settled and 10_000 < s.start <= 20_000
 
-    def test_flat_noisy_trending_and_short_are_not_reached(self):
-        assert steady_state(EP, np.full(len(EP), 5.0), change=10_000).reason == "flat"
-        noisy = 5.0 + 15.0 * np.random.default_rng(1).standard_normal(len(EP))
-        assert steady_state(EP, noisy, change=10_000).reason == "noisy"
+    def test_unsettled_segments_are_censored_at_their_length(self):
         ramp = np.linspace(0, 60, len(EP))
-        assert steady_state(EP, ramp, change=10_000).reason == "trend"
-        assert steady_state(EP[:5], settling()[:5], change=0).reason == "short"
         s = steady_state(EP, ramp, change=10_000)
-        assert s.start is None and s.k is None and s.stable_reward is None
+        assert s.reason == "trend" and s.censored and s.k == 20_000 and s.start is None
+        assert s.stable_reward is None and s.final_level is not None
+        late = np.where(EP < 29_500, 5.0, 40.0)  # still moving at its last point
+        assert steady_state(EP, late, change=10_000).censored
+        short = steady_state(EP[:5], settling()[:5], change=0)
+        assert short.reason == "short" and short.k is None and not short.censored
 
-    def test_noise_around_a_constant_has_no_transient(self):
-        # white noise at SNR 20/15 sometimes leaves and re-enters the band by chance; without
-        # the transient check 16 of these 40 curves "reached" a steady state
-        reached, reasons = 0, set()
-        for seed in range(40):
-            y = 20.0 + 15.0 * np.random.default_rng(seed).standard_normal(len(EP))
-            s = steady_state(EP, y, change=10_000)
-            reached += s.reached
-            reasons.add(s.reason)
-        assert reached <= 2 and "no transient" in reasons
-        off = sum(
+    def test_white_noise_around_a_level_is_settled_from_the_start(self):
+        """A stationary curve is at its level throughout: k is its first point, not the
+        chance last excursion of its noise."""
+        ks = [
             steady_state(
-                EP,
-                20.0 + 15.0 * np.random.default_rng(seed).standard_normal(len(EP)),
-                change=10_000,
-                min_transient=0.0,
-            ).reached
+                EP, 20.0 + 5.0 * np.random.default_rng(seed).standard_normal(len(EP)), change=10_000
+            ).k
             for seed in range(40)
-        )
-        assert off == 16  # the check is what rejects them
-        assert steady_state(EP, settling(noise=0.5), change=10_000).reached  # a real transient
+        ]
+        assert sum(k is not None and k <= 1000 for k in ks) >= 34, ks
+
+    def test_a_flat_segment_is_settled_from_its_first_point(self):
+        s = steady_state(EP, np.full(len(EP), 5.0), change=10_000)
+        assert s.settled and s.k == 500 and s.reason == "settled from the first point"
+
+    def test_levels_near_zero_use_the_curve_span(self):
+        y = settling(level_before=-10.0, level_after=0.0)  # shaped returns can settle near 0
+        s = steady_state(EP, y, change=10_000)
+        seg = y[EP > 10_000]
+        assert s.settled and s.band == pytest.approx(0.1 * (seg.max() - seg.min()))
 
     def test_segment_ends_at_the_next_change(self):
         y = settling()
         y[EP > 20_000] = 100.0  # a later phase must not leak into this segment
-        s = steady_state(EP, y, change=10_000, end=20_000, window=500)
-        assert s.reached and s.end == 20_000 and s.stable_reward < 31
+        s = steady_state(EP, y, change=10_000, end=20_000)
+        assert s.settled and s.end == 20_000 and s.stable_reward < 31
 
     def test_bad_parameters(self):
-        with pytest.raises(ValueError, match="tail must be in"):
-            steady_state(EP, settling(), change=0, tail=1.5)
-        with pytest.raises(ValueError, match="min_transient must be in"):
-            steady_state(EP, settling(), change=0, min_transient=1.5)
+        with pytest.raises(ValueError, match="ref and final_fraction must be in"):
+            steady_state(EP, settling(), change=0, ref=1.5)
+        with pytest.raises(ValueError, match="window must be"):
+            steady_state(EP, settling(), change=0, window=0)
         with pytest.raises(ValueError, match="same length"):
             steady_state(EP, settling()[:-1], change=0)
 

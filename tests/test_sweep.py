@@ -42,10 +42,10 @@ class TestParsing:
             parse_seeds(text)
 
     def test_methods_with_overrides_get_their_own_label(self):
-        assert parse_methods("ma-s, ace-d, ace-d:aw_mode=paper") == [
+        assert parse_methods("ma-s, ace-d, ace-d:aw_mode=paper_signed") == [
             ("ma-s", "ma-s", {}),
             ("ace-d", "ace-d", {}),
-            ("ace-d-paper", "ace-d", {"aw_mode": "paper"}),
+            ("ace-d-paper_signed", "ace-d", {"aw_mode": "paper_signed"}),
         ]
 
     @pytest.mark.parametrize(
@@ -82,7 +82,7 @@ class TestPlan:
             plan("ablation", "ma-d", "0", tmp_path, batch_size=0)
         # a per-method override that the method cannot use names the field
         with pytest.raises(ConfigError, match="aw_mode"):
-            plan("ablation", "ma-d:aw_mode=paper", "0", tmp_path)
+            plan("ablation", "ma-d:aw_mode=paper_signed", "0", tmp_path)
         assert not (tmp_path / "ablation").exists()
 
     def test_finished_skipped_interrupted_resumed_dead_restarted(self, tmp_path):

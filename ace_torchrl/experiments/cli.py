@@ -180,9 +180,8 @@ def _report(args: argparse.Namespace) -> int:
         beside["label"] = args.beside_label
     out = write_report(report, args.out or Path(args.runs_dir) / "report", beside=beside)
     for claim in report["claims"]:
-        print(
-            f"change {claim['change']}: {claim['claim']}: {claim['verdict']} ({claim['evidence']})"
-        )
+        reason = f" ({claim['reason']})" if claim["reason"] else ""
+        print(f"change {claim['change']}: {claim['claim']}: {claim['verdict']}{reason}")
     if report["excluded"]:
         print(
             f"excluded: {', '.join(e['run'] + ' (' + e['problem'] + ')' for e in report['excluded'])}"

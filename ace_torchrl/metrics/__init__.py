@@ -1,5 +1,12 @@
 """The paper's metrics as pure functions, and their online counterparts."""
 
+from ace_torchrl.metrics.aggregate import (
+    iqm,
+    kaplan_meier,
+    mean_ci,
+    paired_difference,
+    probability_of_improvement,
+)
 from ace_torchrl.metrics.change_detection import PageHinkley, match_detections
 from ace_torchrl.metrics.steady_state import (
     OnlineSteadyState,
@@ -17,8 +24,13 @@ __all__ = [
     "PageHinkley",
     "SteadyState",
     "efficiency_growth_rate",
+    "iqm",
+    "kaplan_meier",
     "local_optimum_degree",
     "match_detections",
+    "mean_ci",
+    "paired_difference",
+    "probability_of_improvement",
     "reward_growth_rate",
     "smooth",
     "steady_state",

@@ -4,19 +4,23 @@ A *curve* is a pair of arrays: the episode count at each point (increasing) and 
 return at that point (``metrics.csv``'s ``episodes`` and ``hunters_return``). A *segment* is
 the part of a curve between a change and the next change (or the end).
 
-Steady state (DESIGN.md section 4): on the smoothed segment, the first point from which the
-curve stays inside a band around its final level until the segment ends. The final level is
-the mean of the segment's last ``tail`` fraction; the band's half-width is
-``max(tolerance * |level|, noise * std(tail))``, so a noisy tail widens it. The start is
-*not reached* (``None``, with a reason) when the segment is too short, when it never leaves
-the band at all (flat: no transient to measure), when the tail's own noise exceeds
-``max_noise * |level|`` (noisy), when the tail still trends by more than the band (never
-settling), when the curve only enters the band inside the tail itself, or when fewer than
-``min_transient`` of the points before the start lie outside the band (no transient: the
-excursions are scattered noise, as on a noisy flat curve, not a curve settling).
+Steady state (DESIGN.md section 4): on the (optionally smoothed) segment, the first point
+from which the curve stays inside a band around its final reference level until the segment
+ends. The reference level is the mean of the segment's last ``ref`` fraction (at least
+``min_ref`` points); the band's half-width is ``max(tolerance * max(|level|, span),
+noise * sd)``, ``span`` the segment's range and ``sd`` the curve's
+point-to-point noise (from the MAD of its first differences, blind to a smooth transient),
+so the band scales with the curve's own excursion even where the level is near 0 (shaped returns), and a noisy end widens it.
+The start may lie anywhere in the segment: there is no ceiling. A segment that never leaves
+the band is settled from its first point. A segment that does not settle (its reference
+stretch is noisier than ``max_noise`` of the scale, or still trends by more than the band)
+(or its settled stretch drifts by more than the band) is **right-censored**: ``k`` is the segment's length and ``settled`` is False, so that
+survival estimates (:func:`ace_torchrl.metrics.kaplan_meier`) count it, never drop it.
 
-Stable reward ``R``: mean raw return from the steady-state start to the segment end.
-Number of training ``k``: episodes from the change to the steady-state start.
+Final level: the mean of the segment's last quarter (``final_fraction``), defined for every
+segment, settled or not. Stable reward ``R``: the mean from the steady-state start to the
+segment end (settled segments only). Number of training ``k``: episodes from the change to
+the steady-state start (the segment's length when censored).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = [
+    "DEFAULTS",
     "OnlineSteadyState",
     "SteadyState",
     "efficiency_growth_rate",
@@ -38,16 +43,21 @@ __all__ = [
     "trapped",
 ]
 
-#: Defaults, in the curve's own units (episodes); see :func:`steady_state`.
+#: Defaults, in the curve's own units (episodes); see :func:`steady_state`. They suit the
+#: evaluation curve (one point every 500 episodes): no smoothing, the last 10% of the
+#: segment as the reference. ``OnlineSteadyState`` (AW's switch-off, on training returns)
+#: keeps its own smoothing window.
 DEFAULTS = {
-    "window": 1500,
-    "tail": 0.25,
+    "window": 1,
+    "ref": 0.1,
+    "min_ref": 4,
+    "final_fraction": 0.25,
     "tolerance": 0.1,
-    "noise": 2.0,
+    "noise": 3.0,
     "max_noise": 0.5,
     "min_points": 8,
-    "min_transient": 0.5,
 }
+ONLINE_WINDOW = 1500
 
 
 def smooth(values: Sequence[float], window: int) -> np.ndarray:
@@ -71,7 +81,12 @@ def smooth(values: Sequence[float], window: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SteadyState:
-    """Where a segment settles: ``start`` (episode) or ``None`` with a ``reason``."""
+    """Where a segment settles.
+
+    ``start`` is the steady-state start (``None`` when censored or too short), ``k`` the
+    episodes from the change to it (the segment's length when censored), ``settled`` whether
+    the event was observed, ``final_level`` the mean of the segment's last quarter.
+    """
 
     change: int
     end: int
@@ -80,21 +95,27 @@ class SteadyState:
     k: int | None
     level: float | None
     band: float | None
+    final_level: float | None = None
+    settled: bool = False
     reason: str = ""
 
     @property
     def reached(self) -> bool:
-        return self.start is not None
+        return self.settled
+
+    @property
+    def censored(self) -> bool:
+        return self.k is not None and not self.settled
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _points_per_window(episodes: np.ndarray, window_episodes: int) -> int:
+def _points(episodes: np.ndarray, span_episodes: int) -> int:
     if len(episodes) < 2:
         return 1
     step = float(np.median(np.diff(episodes)))
-    return max(1, round(window_episodes / max(step, 1e-9)))
+    return max(1, round(span_episodes / max(step, 1e-9)))
 
 
 def steady_state(
@@ -104,12 +125,13 @@ def steady_state(
     change: int,
     end: int | None = None,
     window: int = DEFAULTS["window"],
-    tail: float = DEFAULTS["tail"],
+    ref: float = DEFAULTS["ref"],
+    min_ref: int = DEFAULTS["min_ref"],
+    final_fraction: float = DEFAULTS["final_fraction"],
     tolerance: float = DEFAULTS["tolerance"],
     noise: float = DEFAULTS["noise"],
     max_noise: float = DEFAULTS["max_noise"],
     min_points: int = DEFAULTS["min_points"],
-    min_transient: float = DEFAULTS["min_transient"],
 ) -> SteadyState:
     """The steady state of the segment ``(change, end]`` of a curve; see the module docstring.
 
@@ -117,31 +139,31 @@ def steady_state(
         episodes, values: the curve.
         change: the episode of the change that starts the segment (0 for the first phase).
         end: the last episode of the segment (default: the curve's end).
-        window: smoothing window, in episodes.
-        tail: fraction of the segment that defines its final level.
-        tolerance: band half-width relative to ``|level|``.
-        noise: band half-width in standard deviations of the smoothed tail (the larger wins).
-        max_noise: the tail's noise above ``max_noise * |level|`` makes the segment "noisy".
-        min_points: fewer points in the segment make it "short".
-        min_transient: the fraction of the points before the start that must lie outside
-            the band; below it the segment has "no transient" (0 turns the check off).
+        window: trailing smoothing window, in points (1: none).
+        ref: fraction of the segment whose mean is the reference level (>= ``min_ref`` points).
+        final_fraction: fraction of the segment whose mean is the final level.
+        tolerance: band half-width relative to ``max(|level|, span)``.
+        noise: band half-width in standard deviations of the curve's noise.
+        max_noise: a reference stretch noisier than ``max_noise`` of the scale: censored.
+        min_points: fewer points in the segment: "short" (no k, no final level).
 
     Examples:
         >>> import numpy as np
-        >>> ep = np.arange(0, 30_000, 500) + 500
+        >>> ep = np.arange(500, 30_001, 500)
         >>> curve = np.where(ep <= 10_000, 20.0, 30.0 - 10.0 * np.exp(-(ep - 10_000) / 2000))
-        >>> s = steady_state(ep, curve, change=10_000, window=500)
-        >>> s.reached, s.k, round(s.stable_reward, 1)
+        >>> s = steady_state(ep, curve, change=10_000)
+        >>> s.settled, s.k, round(s.stable_reward, 1)
         (True, 2500, 29.6)
-        >>> steady_state(ep, np.full(60, 5.0), change=10_000).reason
-        'flat'
+        >>> ramp = steady_state(ep, ep / 1000.0, change=10_000)
+        >>> ramp.settled, ramp.k, ramp.reason
+        (False, 20000, 'trend')
     """
-    if not 0 < tail < 1:
-        raise ValueError(f"tail must be in (0, 1), got {tail}")
-    if not 0 <= min_transient <= 1:
-        raise ValueError(f"min_transient must be in [0, 1], got {min_transient}")
+    if not 0 < ref < 1 or not 0 < final_fraction <= 1:
+        raise ValueError(f"ref and final_fraction must be in (0, 1), got {ref}, {final_fraction}")
     if tolerance < 0 or noise < 0:
         raise ValueError("tolerance and noise must be >= 0")
+    if window < 1:
+        raise ValueError(f"window must be >= 1 point, got {window}")
     ep = np.asarray(episodes, dtype=float)
     y = np.asarray(values, dtype=float)
     if ep.shape != y.shape:
@@ -151,38 +173,63 @@ def steady_state(
     end = int(ep.max()) if end is None and len(ep) else int(end or 0)
     keep = (ep > change) & (ep <= end) & np.isfinite(y)
     ep, y = ep[keep], y[keep]
-
-    def none(reason: str, level=None, band=None) -> SteadyState:
-        return SteadyState(change, end, None, None, None, level, band, reason)
-
+    length = end - change
     if len(ep) < min_points:
-        return none("short")
-    s = smooth(y, _points_per_window(ep, window))
-    n_tail = max(2, math.ceil(tail * len(s)))
-    tail_s = s[-n_tail:]
-    level, band, problem = _settled(ep[-n_tail:], tail_s, tolerance, noise, max_noise)
+        return SteadyState(change, end, None, None, None, None, None, reason="short")
+    final_level = float(y[-max(1, math.ceil(final_fraction * len(y))) :].mean())
+    s = smooth(y, window)
+    n_ref = min(len(s), max(min_ref, math.ceil(ref * len(s))))
+    span = float(s.max() - s.min())
+    # the curve's point-to-point noise, robust to a smooth transient: the MAD of its first
+    # differences (for white noise of std sd, 1.4826 MAD(diff) / sqrt(2) estimates sd)
+    jitter = 1.4826 * float(np.median(np.abs(np.diff(s) - np.median(np.diff(s))))) / math.sqrt(2)
+    level, band, problem = _settled(
+        ep[-n_ref:], s[-n_ref:], tolerance, noise, max_noise, span, jitter
+    )
+
+    def censored(reason: str) -> SteadyState:
+        return SteadyState(change, end, None, None, length, level, band, final_level, False, reason)
+
     if problem:
-        return none(problem, level, band)
+        return censored(problem)
     outside = np.abs(s - level) > band
-    if not outside.any():
-        return none("flat", level, band)
-    first = int(np.nonzero(outside)[0][-1]) + 1  # the point after the last excursion
-    if first >= len(s) - n_tail + 1:
-        return none("settles only in the tail", level, band)
-    if outside[:first].mean() < min_transient:
-        return none("no transient", level, band)
+    if outside[-1]:
+        return censored("ends outside the band")
+    first = int(np.nonzero(outside)[0][-1]) + 1 if outside.any() else 0
+    if len(s) - first >= 3:  # the settled stretch itself must not drift out of its band
+        slope = np.polyfit(ep[first:], s[first:], 1)[0]
+        if abs(slope) * (ep[-1] - ep[first]) > band:
+            return censored("trend")
     start = int(ep[first])
-    return SteadyState(change, end, start, float(y[first:].mean()), start - change, level, band)
+    return SteadyState(
+        change,
+        end,
+        start,
+        float(y[first:].mean()),
+        start - change,
+        level,
+        band,
+        final_level,
+        True,
+        "" if outside.any() else "settled from the first point",
+    )
 
 
 def _settled(
-    ep: np.ndarray, tail_s: np.ndarray, tolerance: float, noise: float, max_noise: float
+    ep: np.ndarray,
+    tail_s: np.ndarray,
+    tolerance: float,
+    noise: float,
+    max_noise: float,
+    span: float = 0.0,
+    jitter: float | None = None,
 ) -> tuple[float, float, str]:
-    """Level and band of a smoothed tail, and why it is not settled ("" if it is)."""
+    """Level and band of a smoothed stretch, and why it is not settled ("" if it is)."""
     level = float(tail_s.mean())
     spread = float(tail_s.std())
-    band = max(tolerance * abs(level), noise * spread)
-    if spread > max_noise * abs(level):
+    scale = max(abs(level), span)
+    band = max(tolerance * scale, noise * (spread if jitter is None else jitter))
+    if spread > max_noise * scale:
         return level, band, "noisy"
     slope = np.polyfit(ep, tail_s, 1)[0] if len(ep) >= 3 else 0.0
     if abs(slope) * (ep[-1] - ep[0]) > band:
@@ -209,7 +256,7 @@ class OnlineSteadyState:
         self,
         *,
         hold: int = 5000,
-        window: int = DEFAULTS["window"],
+        window: int = ONLINE_WINDOW,
         tolerance: float = DEFAULTS["tolerance"],
         noise: float = DEFAULTS["noise"],
         max_noise: float = DEFAULTS["max_noise"],
@@ -236,7 +283,7 @@ class OnlineSteadyState:
         ep = np.asarray(self._ep)
         if ep[-1] - self.since < self.hold + self.window:
             return self.converged
-        s = smooth(self._y, _points_per_window(ep, self.window))
+        s = smooth(self._y, _points(ep, self.window))
         recent = ep > ep[-1] - self.hold
         if recent.sum() < 2:
             return self.converged

@@ -1,0 +1,193 @@
+"""A report as Markdown: the tables, the claims' verdicts, the premise and the figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ace_torchrl.experiments.report.runs import TEAMS
+
+__all__ = ["markdown"]
+
+
+def _num(v: float | None, digits: int = 2, pct: bool = False) -> str:
+    if v is None:
+        return "n/a"
+    return f"{100 * v:.1f}%" if pct else f"{v:.{digits}f}"
+
+
+def cell(
+    stat: dict[str, Any] | None, digits: int = 2, *, pct: bool = False, key: str = "mean"
+) -> str:
+    """``mean [low, high]`` (or the ``key`` estimate) of a statistics dict; n/a when empty."""
+    if not stat or stat.get(key) is None:
+        return "n/a"
+    text = _num(stat[key], digits, pct)
+    if stat.get("low") is not None and stat.get("high") is not None:
+        text += f" [{_num(stat['low'], digits, pct)}, {_num(stat['high'], digits, pct)}]"
+    return text
+
+
+def _km(stat: dict[str, Any]) -> str:
+    med = "not reached" if stat["median"] is None else f"{stat['median']:.0f}"
+    lo = "?" if stat["low"] is None else f"{stat['low']:.0f}"
+    hi = "inf" if stat["high"] is None else f"{stat['high']:.0f}"
+    return f"{med} [{lo}, {hi}] ({stat['censored']}/{stat['n']} censored)"
+
+
+def _table(rows: dict[str, Any]) -> list[str]:
+    lines = [
+        "| method | n | final level | IQM | R (settled seeds) | settled | k: KM median [95%] | "
+        "vs MA-D: level diff | vs MA-D: rel. | P(> MA-D) | vs MA-S: rel. (sigma) | vs MA-S: k rel. |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for label, row in rows.items():
+        d, s = row.get("vs_ma-d", {}), row.get("vs_ma-s", {})
+        lines.append(
+            f"| {label} | {row['n']} | {cell(row['final_level'])} | "
+            f"{cell(row['final_level_iqm'], key='iqm')} | {cell(row['R_settled'])} | "
+            f"{row['settled']} | {_km(row['k_km'])} | {cell(d.get('final_level_diff'))} | "
+            f"{cell(d.get('final_level_rel'), pct=True)} | "
+            f"{cell(d.get('prob_of_improvement'), key='p')} | "
+            f"{cell(s.get('final_level_rel'), 3)} | {cell(s.get('k_rel'), pct=True)} |"
+        )
+    return lines
+
+
+def _paper_rows(paper: dict[str, Any]) -> list[str]:
+    if not paper:
+        return []
+    lines = ["Paper (one run per cell): ", ""]
+    lines += ["| method | R | sigma | trapped | k | reward growth | efficiency growth |"]
+    lines += ["| --- | --- | --- | --- | --- | --- | --- |"]
+    for label, p in paper.items():
+        lines.append(
+            f"| {label} | {p['R']} | {p['sigma']} | {'yes' if p['trapped'] else 'no'} | {p['k']} | "
+            f"{p['rgr']}% | {p['egr']}% |"
+        )
+    return [*lines, ""]
+
+
+def markdown(report: dict[str, Any], figures: list[Path]) -> str:
+    """The report's ``summary.md``."""
+    runs = ", ".join(f"{k} x{v}" for k, v in sorted(report["runs"].items()))
+    lines = [
+        f"# Report: preset `{report['preset']}` ({report['backend']}, {report['reward']} reward)",
+        "",
+        f"Runs: {runs}. Every number is read from the **deterministic evaluation curve** "
+        f"(both teams' trained policies, no exploration noise, every {report['protocol']['eval_every']} "
+        f"episodes, {report['protocol']['eval_episodes']} episodes per point); training returns "
+        "under noise appear only where labelled. Returns are per-hunter (prey) episode returns: "
+        "the sum over the 25 steps, the mean over the team (the hunters share one reward, so the "
+        "team sum is 3x).",
+        "",
+        "- **final level**: mean of the segment's last quarter, defined for every seed; the "
+        "claims are judged on it. **R**: mean from the steady-state start, over the seeds that "
+        "settled only (shown beside, never instead). **k**: episodes from the change to the "
+        "steady-state start; a seed that never settles is right-censored at the segment's "
+        "length (Kaplan-Meier, lifelines).",
+        "- Comparisons are **paired**: seed s is the same run up to the change for every method; "
+        "differences are per seed, bootstrapped paired. IQM and P(> MA-D) are rliable's.",
+        f"- {report['ci']}.",
+        f"- {report['ma_s']}",
+        "",
+    ]
+    if any(1 < n < 5 for n in report["runs"].values()):
+        lines += [
+            "With fewer than 5 seeds a percentile bootstrap only resamples those few: read an "
+            "interval as their spread, narrower than the true uncertainty.",
+            "",
+        ]
+    if report["excluded"]:
+        lines += ["Excluded runs (never averaged in):", ""]
+        lines += [f"- `{e['run']}`: {e['problem']}" for e in report["excluded"]]
+        lines.append("")
+    lines += ["## Verdicts", "", "| change | claim | verdict | paired estimate [95%] | n | how |"]
+    lines += ["| --- | --- | --- | --- | --- | --- |"]
+    for c in report["claims"]:
+        verdict = c["verdict"] + (f" ({c['reason']})" if c["reason"] else "")
+        pct = c["key"] != "trapped"
+        n = (c["stat"] or {}).get("n", 0)
+        lines.append(
+            f"| {c['change']} | {c['claim']} | {verdict} | {cell(c['stat'], 3, pct=pct)} | {n} | {c['evidence']} |"
+        )
+    lines.append("")
+    for table in report["tables"]:
+        for team in TEAMS:
+            lines += [f"## Change {table['change']}, {team}", ""]
+            lines += _table(table["teams"][team])
+            lines.append("")
+            if team == "hunters":
+                lines += _paper_rows(report["paper"].get(table["change"], {}))
+    lines += [
+        "## The premise: settled before each change",
+        "",
+        "The paper assumes the agents are at a steady state when the environment changes. "
+        "Per method: the seeds whose evaluation curve settled in the segment before the change, "
+        "and that segment's final level.",
+        "",
+        "| method | before | hunters settled | hunters level | prey settled | prey level |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for label, items in report["premise"].items():
+        changes = sorted({k.split("_")[2] for k in items})
+        for c in changes:
+            h, p = items[f"before_change_{c}_hunters"], items[f"before_change_{c}_prey"]
+            lines.append(
+                f"| {label} | change {c} | {h['settled']} | {cell(h['level'])} | "
+                f"{p['settled']} | {cell(p['level'])} |"
+            )
+    lines.append("")
+    shape = report.get("shape", {})
+    if shape:
+        lines += ["Shape of the mean evaluation curve (all runs):", ""]
+        for team, s in shape.items():
+            lines.append(
+                f"- {team}: peak {s['peak_before_change']:.2f} at episode {s['peak_episode']:,}, "
+                f"{s['at_change']:.2f} at the change, {s['final']:.2f} at the end; "
+                f"{'no' if s['monotone_before_change'] else 'a'} marked decline before the change."
+            )
+        lines.append("")
+    if report.get("final_eval"):
+        lines += [
+            "## Final cross-play evaluation, hunters",
+            "",
+            "Each team either trained (T) or uniformly random (R), hunters first: TR measures the "
+            "hunters against a fixed opponent, RT the prey (lower is better for the prey).",
+            "",
+            "| method | n | TT | TR | RT | RR |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for label, ev in report["final_eval"].items():
+            cells = " | ".join(cell(ev[p]) for p in ("TT", "TR", "RT", "RR"))
+            lines.append(f"| {label} | {ev['n']} | {cells} |")
+        lines.append("")
+    aw = report.get("aw_variants", {})
+    if aw.get("rows"):
+        d = aw["default"]
+        lines += [
+            "## Adaptive Weighting variants (ACE-D)",
+            "",
+            f"After change 1. The package default is mode `{d['mode']}`, rew_i `{d['rew_i']}`.",
+            "",
+            "| label | mode | rew_i | n | hunters level | vs MA-D rel. | prey level | TR | RT |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for label, row in aw["rows"].items():
+            lines.append(
+                f"| {label} | {row['mode']} | {row['rew_i']} | {row['n']} | "
+                f"{cell(row['hunters_level'])} | {cell(row['hunters_vs_ma-d'], pct=True)} | "
+                f"{cell(row['prey_level'])} | {cell(row['TR'])} | {cell(row['RT'])} |"
+            )
+        lines.append("")
+    if "beside" in report:
+        b = report["beside"]
+        lines += [f"## Beside: {b['label']} (`{b['runs_dir']}`)", ""]
+        for table in b["tables"]:
+            lines += [f"### Change {table['change']}, hunters", ""]
+            lines += _table(table["teams"]["hunters"])
+            lines.append("")
+    lines += ["## Figures", ""]
+    lines += [f"![{f.stem}]({f.name})" for f in figures]
+    lines.append("")
+    return "\n".join(lines)

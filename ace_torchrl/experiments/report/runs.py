@@ -1,0 +1,180 @@
+"""Reading a tree of runs for a report: each run's config, curves and summary, and the check
+that every run followed the same protocol."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ace_torchrl.experiments.config import ConfigError
+
+__all__ = ["PROTOCOL_FIELDS", "TEAMS", "RunRecord", "load_runs"]
+
+TEAMS = ("hunters", "prey")
+#: The config fields every run of one report must share (a method's own options aside):
+#: the environment, the reward, the evaluation, MADDPG and its exploration.
+PROTOCOL_FIELDS: tuple[str, ...] = (
+    "preset",
+    "backend",
+    "reward",
+    "episodes",
+    "num_envs",
+    "max_steps",
+    "env_options",
+    "eval_every",
+    "eval_episodes",
+    "num_cells",
+    "share_params",
+    "lr_actor",
+    "lr_critic",
+    "gamma",
+    "tau",
+    "batch_size",
+    "buffer_size",
+    "update_every",
+    "updates_per_round",
+    "learning_starts",
+    "max_grad_norm",
+    "noise",
+    "noise_sigma_init",
+    "noise_sigma_end",
+    "noise_anneal_fraction",
+)
+_ABSENT = "<absent: a run from before this field existed>"
+
+
+@dataclass
+class RunRecord:
+    """One run directory: its config, curves and summary, or why it cannot be used.
+
+    ``eval`` is the deterministic evaluation curve (``episodes``, ``hunters``, ``prey``) the
+    metrics read; ``train`` the training returns under exploration noise; ``aw`` the AW
+    weight quantiles per team over the run (``aw_weight_*`` columns; empty without AW).
+    """
+
+    path: Path
+    label: str
+    seed: int | None
+    config: dict[str, Any] = field(default_factory=dict)
+    eval: dict[str, np.ndarray] = field(default_factory=dict)
+    train: dict[str, np.ndarray] = field(default_factory=dict)
+    aw: dict[str, np.ndarray] = field(default_factory=dict)
+    summary: dict[str, Any] | None = None
+    problem: str = ""
+
+    @property
+    def usable(self) -> bool:
+        return not self.problem
+
+    @property
+    def changes(self) -> list[int]:
+        return [c["episode"] for c in (self.summary or {}).get("changes", [])]
+
+    def segments(self) -> list[tuple[int, int]]:
+        """``(start, end)`` of every phase: the first from episode 0."""
+        bounds = [0, *self.changes, int(self.summary["episodes"])]
+        return list(itertools.pairwise(bounds))
+
+
+def _column(rows: list[dict[str, str]], key: str) -> np.ndarray:
+    return np.array([float(r.get(key) or "nan") for r in rows])
+
+
+def _read_run(path: Path, label: str) -> RunRecord:
+    seed = int(path.name[4:]) if path.name.startswith("seed") and path.name[4:].isdigit() else None
+    rec = RunRecord(path, label, seed)
+    try:
+        rec.config = json.loads((path / "config.json").read_text())
+    except FileNotFoundError:
+        rec.problem = "corrupt: no config.json"
+        return rec
+    except json.JSONDecodeError as err:
+        rec.problem = f"corrupt: config.json is not JSON ({err.msg})"
+        return rec
+    try:
+        with open(path / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+    except (FileNotFoundError, ValueError) as err:
+        rec.problem = f"corrupt: metrics.csv unreadable ({err})"
+        return rec
+    need = ("episodes", "hunters_return", "prey_return", "eval_TT_hunters")
+    if not rows or any(k not in rows[0] for k in need):
+        rec.problem = "corrupt: metrics.csv lacks episodes, returns or the evaluation curve"
+        return rec
+    episodes = _column(rows, "episodes")
+    rec.train = {
+        "episodes": episodes,
+        "hunters": _column(rows, "hunters_return"),
+        "prey": _column(rows, "prey_return"),
+    }
+    evaluated = [r for r in rows if r.get("eval_TT_hunters")]
+    rec.eval = {
+        "episodes": _column(evaluated, "episodes"),
+        "hunters": _column(evaluated, "eval_TT_hunters"),
+        "prey": _column(evaluated, "eval_TT_prey"),
+    }
+    aw_keys = [k for k in rows[0] if k.startswith("aw_weight_q")]
+    if aw_keys:
+        rec.aw = {"episodes": episodes, **{k: _column(rows, k) for k in aw_keys}}
+    try:
+        rec.summary = json.loads((path / "summary.json").read_text())
+    except FileNotFoundError:
+        rec.problem = f"partial: no summary.json ({int(episodes[-1])} episodes so far)"
+    except json.JSONDecodeError:
+        rec.problem = "corrupt: summary.json is not JSON"
+    if rec.usable and len(rec.eval["episodes"]) == 0:
+        rec.problem = "no evaluation curve (eval_every=0): the metrics need one"
+    return rec
+
+
+def _check_protocol(records: list[RunRecord], root: Path) -> None:
+    """Refuse runs whose protocol fields differ, saying which runs differ and how."""
+    for name in PROTOCOL_FIELDS:
+        groups: dict[str, list[str]] = {}
+        for r in records:
+            if r.config:
+                value = json.dumps(r.config.get(name, _ABSENT), sort_keys=True)
+                groups.setdefault(value, []).append(f"{r.label}/{r.path.name}")
+        if len(groups) > 1:
+            detail = "; ".join(
+                f"{name}={json.loads(v)!r}: {', '.join(runs[:6])}{' ...' if len(runs) > 6 else ''}"
+                for v, runs in sorted(groups.items(), key=lambda kv: -len(kv[1]))
+            )
+            hint = " (use --beside for another backend)" if name == "backend" else ""
+            raise ConfigError(
+                f"the runs in {str(root)!r} used different protocols{hint}: {detail}; "
+                "report them apart"
+            )
+
+
+def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
+    """The preset and every run under ``runs_dir`` (``<label>/seed<k>``).
+
+    Raises ``ConfigError`` when there is no run, or when the runs' protocols differ
+    (:data:`PROTOCOL_FIELDS`: preset, backend, reward, evaluation, MADDPG settings).
+    """
+    root = Path(runs_dir)
+    if not root.is_dir():
+        raise ConfigError(f"runs directory {str(root)!r} does not exist")
+    records = [
+        _read_run(seed_dir, label_dir.name)
+        for label_dir in sorted(p for p in root.iterdir() if p.is_dir())
+        for seed_dir in sorted(
+            p for p in label_dir.iterdir() if p.is_dir() and p.name.startswith("seed")
+        )
+    ]
+    if not records:
+        raise ConfigError(
+            f"runs directory {str(root)!r} holds no runs (expected <method>/seed<k>/)"
+        )
+    _check_protocol(records, root)
+    presets = {r.config.get("preset") for r in records if r.config}
+    if not presets:
+        raise ConfigError(f"no readable run in {str(root)!r}")
+    return presets.pop(), records
