@@ -215,6 +215,7 @@ class ChangePointSampler(Sampler):
         Raises:
             ValueError: the storage has more than one dimension, or its ``max_size`` differs
                 from the ``capacity`` given to the sampler. Nothing changes then.
+            RuntimeError: called in another process than the window's, which is not shared.
         """
         if not self._shared and os.getpid() != self._owner_pid:
             raise RuntimeError(
@@ -265,9 +266,9 @@ class ChangePointSampler(Sampler):
             )
         window = torch.empty(self._capacity, dtype=torch.long)
         member = torch.zeros(self._capacity, dtype=torch.bool)
-        n = self.window_size
+        n, k = self.window_size, min(self._member.numel(), self._capacity)
         window[:n] = self._window[:n]
-        member[: self._member.numel()] = self._member[: self._capacity]
+        member[:k] = self._member[:k]
         self._window, self._member = window.share_memory_(), member.share_memory_()
         self._shared = True
         return self
