@@ -13,15 +13,19 @@ import pytest
 import torch
 
 from ace_torchrl.envs import MPETagEnv, VmasTagEnv
+from ace_torchrl.envs.presets import REWARDS
 
 POS_TOL = 1e-4
 REW_TOL = 1e-3
 SEEDS = range(8)
 
 
-def episode_divergence(seed: int, mpe_faithful: bool) -> tuple[float, float]:
-    mpe = MPETagEnv(num_envs=1, seed=seed)
-    vmas = VmasTagEnv(num_envs=1, seed=seed, mpe_faithful=mpe_faithful)
+def episode_divergence(
+    seed: int, mpe_faithful: bool, reward: str = "sparse"
+) -> tuple[float, float]:
+    options = REWARDS[reward]  # the same scenario options on both backends
+    mpe = MPETagEnv(num_envs=1, seed=seed, **options)
+    vmas = VmasTagEnv(num_envs=1, seed=seed, mpe_faithful=mpe_faithful, **options)
     td_m, td_v = mpe.reset(), vmas.reset()
     # Same start: copy mpe2's initial state into the VMAS world.
     world_m = mpe.worlds[0]
@@ -48,11 +52,26 @@ def episode_divergence(seed: int, mpe_faithful: bool) -> tuple[float, float]:
     return max_pos, max_rew
 
 
+@pytest.mark.parametrize("reward", ["sparse", "shaped"])
 @pytest.mark.parametrize("seed", SEEDS)
-def test_mpe_faithful_vmas_tracks_mpe2_for_an_episode(seed):
-    max_pos, max_rew = episode_divergence(seed, mpe_faithful=True)
+def test_mpe_faithful_vmas_tracks_mpe2_for_an_episode(seed, reward):
+    """Positions and both teams' rewards, with the capture rewards alone and with MPE's
+    distance shaping for hunters and prey (the paper's reward, the presets' default)."""
+    max_pos, max_rew = episode_divergence(seed, mpe_faithful=True, reward=reward)
     assert max_pos < POS_TOL, max_pos
     assert max_rew < REW_TOL, max_rew
+
+
+def test_the_shaping_is_really_on():
+    """The shaped rewards differ from the sparse ones on the same episode (else the test
+    above would compare the sparse rewards twice)."""
+    rewards = {}
+    for reward in ("sparse", "shaped"):
+        env = VmasTagEnv(num_envs=4, seed=0, mpe_faithful=True, **REWARDS[reward])
+        torch.manual_seed(0)
+        rewards[reward] = env.rollout(5)["next", "adversary", "reward"]
+    assert not torch.allclose(rewards["sparse"], rewards["shaped"])
+    assert (rewards["shaped"] < 0).any()  # the hunters' distance penalty
 
 
 def test_stock_vmas_does_not():

@@ -270,3 +270,33 @@ def test_aw_stop_is_refused_without_aw(tmp_path):
         Run(tiny(tmp_path, method="ma-d", aw_stop="steady"))
     with pytest.raises(ConfigError, match="aw_stop"):
         Run(tiny(tmp_path, method="aw", aw_stop="sometimes"))
+
+
+@pytest.mark.parametrize("aw_reward", ["step", "return_to_go", "episode_return"])
+def test_aw_weighs_by_the_chosen_rew_i_and_logs_its_weights(tmp_path, aw_reward):
+    run = Run(tiny(tmp_path, method="ace-d", aw_reward=aw_reward, aw_stop="never"))
+    assert run.agent.aw.tensor_keys.reward == (
+        "joint",
+        {"step": "reward"}.get(aw_reward, aw_reward),
+    )
+    assert {b.reward for b in run.agent.aw.benchmark.benchmarks.values()} == {aw_reward}
+    table = rows(run.run().run_dir)
+    after = [
+        r for r in table if r["phase"] == "1" and r["aw_weight_q50_hunters"] not in ("", "nan")
+    ]
+    assert after, "AW weights are logged per team once a benchmark exists"
+    for r in after:
+        for team in ("hunters", "prey"):
+            q05, q50, q95 = (float(r[f"aw_weight_{q}_{team}"]) for q in ("q05", "q50", "q95"))
+            assert 0 <= q05 <= q50 <= q95 <= 2  # the default mode never reverses a gradient
+    sample = run.buffer.sample(8)
+    if aw_reward != "step":  # stored at collection time, through the buffer
+        assert torch.isfinite(sample.get(("next", "joint", aw_reward))).all()
+
+
+def test_the_reward_setting_reaches_the_env(tmp_path):
+    sparse = Run(tiny(tmp_path / "a", method="ma-d", reward="sparse"))
+    shaped = Run(tiny(tmp_path / "b", method="ma-d"))
+    assert shaped.config.reward == "shaped"
+    assert not sparse.env.scenario.shape_adversary_rew and shaped.env.scenario.shape_adversary_rew
+    assert shaped.env.scenario.shape_agent_rew

@@ -14,7 +14,7 @@ With ``d = rew - mean``:
   negative rewards** (a prey step with reward -10 against a mean of -0.5 gets ~1.9, the
   highest weight) and collapses to 0 for sparse ``{0, 10}`` rewards below a positive mean.
 * ``"robust"``: the prose's intent for any sign of reward, ``w = 1 + tanh((rew - med) / s)``
-  in ``(0, 2)``, with ``med`` the median of the benchmark window's ``rew_i`` values and ``s``
+  in ``[0, 2]`` (the bounds only where float32's ``tanh`` saturates), with ``med`` the median of the benchmark window's ``rew_i`` values and ``s``
   their robust spread (1.4826 x the median absolute deviation; their standard deviation when
   that is 0, as for sparse rewards). Monotone in ``rew``: above the benchmark a sample is
   weighted more, below it less, never negatively; a sample at the benchmark gets exactly 1
