@@ -23,7 +23,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
-from ace_torchrl.objectives import AdaptiveWeightingLoss
+from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
 from ace_torchrl.trainers import EnvChangeHook
 
 
@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ddpg = {g: group_loss(env, g) for g in groups}
     updaters = [SoftUpdate(loss, tau=0.01) for loss in ddpg.values()]
     losses = {
-        g: AdaptiveWeightingLoss(loss, mode="normalized", m=args.num_envs)
-        for g, loss in ddpg.items()
+        g: AdaptiveWeightingLoss(loss, mode="robust", m=args.num_envs) for g, loss in ddpg.items()
     }
     optimizers = {g: torch.optim.Adam(loss.parameters(), lr=1e-3) for g, loss in losses.items()}
     policy = TensorDictSequential(
@@ -125,6 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     last: dict[str, float] = {}
     for batch in collector:
         hook.count(batch)
+        add_return_keys(batch, groups, gamma=0.99)  # AW's default rew_i is the return-to-go
         buffer.extend(batch.reshape(-1))
         for g, loss in losses.items():
             loss.benchmark.update(batch, g)
