@@ -58,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sweep.add_argument("--preset", required=True, choices=sorted(PRESETS))
     sweep.add_argument(
-        "--methods", required=True, help="e.g. ma-s,ma-d,es,aw,ace-d or ace-d:aw_mode=paper"
+        "--methods", required=True, help="e.g. ma-s,ma-d,es,aw,ace-d or ace-d:aw_mode=paper_signed"
     )
     sweep.add_argument("--seeds", required=True, help="e.g. 0-4 or 0,2,5")
     sweep.add_argument("--executor", default="local", choices=["local", "ray"])
