@@ -23,7 +23,7 @@ TIMING = {"wall_s", "env_steps_per_s"}  # the only columns that may differ betwe
 
 
 def config(run_dir: Path, **overrides) -> TrainConfig:
-    return tiny_config(run_dir, **{"eval_every": 30, "checkpoint_every": 20, **overrides})
+    return tiny_config(run_dir, **{"eval_every": 10, "checkpoint_every": 20, **overrides})
 
 
 def rows(run_dir: Path) -> list[dict[str, str]]:
@@ -130,7 +130,7 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path):
 
 def test_resume_refuses_a_changed_config_or_schema(tmp_path):
     run_dir = tmp_path / "run"
-    Run(config(run_dir, episodes=40)).run()
+    Run(config(run_dir)).run()
     saved = json.loads((run_dir / "config.json").read_text())
     edited = dict(saved, lr_actor=0.5)
     (run_dir / "config.json").write_text(json.dumps(edited))

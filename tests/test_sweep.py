@@ -170,6 +170,7 @@ def test_bad_executor_and_workers(tmp_path):
 def test_cli_sweep_then_report(tmp_path, capsys):
     args = ["--episodes", "60", "--runs-dir", str(tmp_path), "num_envs=10", "batch_size=64"]
     args += ["buffer_size=5000", "learning_starts=300", "num_cells=16,16", "eval_episodes=8"]
+    args += ["eval_every=10"]
     code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args])
     out = capsys.readouterr().out
     assert code == 0 and "1 runs, 0 already finished, 1 to run" in out and "ma-d/seed0: ok" in out

@@ -99,7 +99,10 @@ def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list
 def plot_aw_weights(runs_dir: str | Path, out: Path) -> list[Path]:
     """The AW weights' 5/50/95% quantiles over the run per team, for every AW label."""
     plt = _plt()
-    by_label = {k: v for k, v in _usable(runs_dir).items() if all(r.aw for r in v)}
+    def weighted(r: RunRecord) -> bool:  # a method without AW logs empty columns
+        return bool(r.aw) and bool(np.isfinite(r.aw.get("aw_weight_q50_hunters", [])).any())
+
+    by_label = {k: v for k, v in _usable(runs_dir).items() if all(weighted(r) for r in v)}
     if not by_label:
         return []
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
