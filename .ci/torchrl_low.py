@@ -50,6 +50,10 @@ SKIPS: dict[str, tuple[bool, str]] = {
         compat.TORCHRL_VERSION < (0, 14),
         _ENSEMBLE,
     ),
+    "tests/test_benchmarks.py::test_sampler_benchmark_compares_with_torchrls_prioritized_sampler": (
+        not compat.HAS_TORCHRL_EXTENSION,
+        _EXTENSION,
+    ),
     "tests/test_runner.py::test_per_really_uses_priorities": (
         not compat.HAS_TORCHRL_EXTENSION,
         _EXTENSION,

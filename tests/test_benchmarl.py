@@ -6,6 +6,8 @@ BenchMARL 1.5.2 needs torchrl < 0.12, so these run in the low-end venv (`make te
 from __future__ import annotations
 
 import runpy
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -181,3 +183,35 @@ class TestCheckpoint:
                     assert torch.equal(v, b.state_dict()[k]), k
         assert (restored.collector.env.rollout(2)["phase"] == 1).all()  # the env's phase too
         restored.close()
+
+
+class TestCommandLine:
+    TINY = (
+        "algorithm=maddpg_ace",
+        "task=ace/ablation",
+        f"task.episodes={EPISODES}",
+        f"experiment.max_n_frames={EPISODES * 25}",
+        f"experiment.off_policy_n_envs_per_worker={NUM_ENVS}",
+        f"experiment.off_policy_collected_frames_per_batch={NUM_ENVS * 25}",
+        "experiment.off_policy_train_batch_size=64",
+        "experiment.off_policy_n_optimizer_steps=1",
+        "experiment.off_policy_memory_size=2000",
+        "experiment.loggers=[]",
+        "experiment.evaluation=false",
+        "experiment.render=false",
+        "experiment.create_json=false",
+    )
+
+    def _run(self, args, cwd):
+        cmd = [sys.executable, "-m", "ace_torchrl.integrations.benchmarl", *args]
+        return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+
+    def test_one_command_runs_with_the_change(self, tmp_path):
+        out = self._run(self.TINY, tmp_path)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert "changes_fired=[(1, 8)]" in out.stdout
+        assert "env_steps_per_s=" in out.stdout
+
+    def test_an_unknown_option_is_named(self, tmp_path):
+        out = self._run([*self.TINY, "+algorithm.aw_mod=robust"], tmp_path)
+        assert out.returncode != 0 and "aw_mod" in out.stderr

@@ -95,10 +95,17 @@ class EnvChangeCallback(Callback):
             collector=exp.collector,
         )
 
+    def _ready(self) -> EnvChangeHook:
+        if self.hook is None:
+            raise RuntimeError(
+                "EnvChangeCallback is used before the experiment set it up: pass it in "
+                "Experiment(..., callbacks=[...]) rather than adding it afterwards"
+            )
+        return self.hook
+
     # ------------------------------------------------------------- iteration
     def on_batch_collected(self, batch: TensorDictBase) -> None:
-        assert self.hook is not None
-        self.hook.count(batch)
+        self._ready().count(batch)
         self._trained.clear()
         losses = self._aw_losses()
         if not losses:
@@ -109,10 +116,9 @@ class EnvChangeCallback(Callback):
             loss.benchmark.update(batch, group)
 
     def on_train_end(self, training_td: TensorDictBase, group: str) -> None:
-        assert self.hook is not None
         self._trained.add(group)
         if self._trained >= set(self.experiment.train_group_map):
-            self.hook.step()  # after the iteration's last group has trained
+            self._ready().step()  # after the iteration's last group has trained
 
     def _tell(self, phase: int, episodes: int) -> None:
         for buffer in self.experiment.replay_buffers.values():
@@ -130,17 +136,16 @@ class EnvChangeCallback(Callback):
 
     # ----------------------------------------------------------- checkpoints
     def on_state_dict(self, state_dict: dict[str, Any]) -> None:
-        assert self.hook is not None
-        state_dict[_STATE_KEY] = self.hook.state_dict()
+        state_dict[_STATE_KEY] = self._ready().state_dict()
 
     def on_load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        assert self.hook is not None
+        hook = self._ready()
         if _STATE_KEY not in state_dict:
             raise KeyError(
                 f"EnvChangeCallback: the checkpoint has no {_STATE_KEY!r} entry; it was saved "
                 "without this callback"
             )
-        self.hook.load_state_dict(state_dict[_STATE_KEY])
+        hook.load_state_dict(state_dict[_STATE_KEY])
 
     def __getstate__(self) -> dict[str, Any]:
         # BenchMARL pickles its callbacks beside the checkpoints: keep only the settings.
