@@ -1,4 +1,4 @@
-"""The documentation's Python snippets run, page by page, as written (docs/**/*.md).
+"""The documentation's Python snippets run, page by page, as written (README.md, docs/**/*.md).
 
 A ```` ```python ```` block is executed; the blocks of one page share a namespace, in order,
 as a reader would paste them. A ```` ```py ```` block is illustrative (a fragment of a larger
@@ -14,8 +14,9 @@ from pathlib import Path
 
 import pytest
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = sorted(DOCS.rglob("*.md"))
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+PAGES = [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.M | re.S)
 
 
@@ -24,7 +25,7 @@ def _blocks(page: Path) -> list[str]:
 
 
 def test_pages_exist_and_the_components_have_snippets():
-    names = {p.relative_to(DOCS).as_posix() for p in PAGES}
+    names = {p.relative_to(DOCS).as_posix() for p in PAGES if p.is_relative_to(DOCS)}
     for page in (
         "index.md",
         "components/screening.md",
