@@ -31,9 +31,9 @@ from torchrl.data import (
     ReplayBuffer,
     ReplayBufferEnsemble,
     TensorDictMaxValueWriter,
-    TensorDictReplayBuffer,
 )
 
+from ace_torchrl.compat import TORCHRL_VERSION, TensorDictReplayBuffer
 from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer
 
 CAPACITY, OLD, NEW, BATCH = 100, 60, 30, 16
@@ -317,6 +317,9 @@ class TestEnsemble:
         if screening:
             assert (batch["tag"] == 1).all()
 
+    @pytest.mark.skipif(
+        TORCHRL_VERSION < (0, 14), reason="SamplerEnsemble(p='sampleable') is torchrl >= 0.14"
+    )
     def test_sampleable_weights_skip_a_member_below_min_window(self, component):
         members = [build(component, screening=True, seed=i) for i in range(2)]
         mark_change(members[1])  # member 1: empty window

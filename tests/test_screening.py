@@ -9,9 +9,9 @@ from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
     RandomSampler,
-    TensorDictReplayBuffer,
 )
 
+from ace_torchrl.compat import TensorDictReplayBuffer
 from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer, WindowTooSmallError
 from ace_torchrl.envs import make_tag_env
 

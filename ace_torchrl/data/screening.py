@@ -122,7 +122,7 @@ class ChangePointSampler(Sampler):
         ... )
         >>> _ = rb.extend(TensorDict({"phase": torch.zeros(60)}, [60]))
         >>> rb.sampler.mark_change(storage=rb.storage)
-        >>> rb.can_sample()  # the window is still empty
+        >>> rb.sampler.can_sample(rb.storage, 8)  # the window is still empty
         False
         >>> _ = rb.extend(TensorDict({"phase": torch.ones(10)}, [10]))
         >>> batch = rb.sample()
