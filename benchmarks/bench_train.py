@@ -17,7 +17,8 @@ critics over all agents as ours). Reported:
   rate measured in this run on the update's own shapes (``matmul_gflops``);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
   step, one update per 100 steps, the loop's other overhead per step);
-* ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer;
+* ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
+  writes no checkpoint; the paper-scale run below keeps the defaults and does);
 * ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``.
 
 And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation
@@ -130,7 +131,7 @@ torch.set_num_threads({threads})
 from ace_torchrl.experiments import TrainConfig, Run
 run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
                       batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False,
-                      eval_every=0))
+                      eval_every=0, checkpoint_every=0, keep_checkpoints=False))
 start = time.perf_counter()
 result = run.run()
 wall = result.summary["wall_s"]
