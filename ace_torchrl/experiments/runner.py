@@ -121,7 +121,8 @@ def train(config: TrainConfig) -> RunResult:
 
     Examples:
         >>> import tempfile
-        >>> cfg = TrainConfig(preset="ablation", method="ace-d", episodes=40, num_envs=10,
+        >>> cfg = TrainConfig(preset="ablation", method="ace-d", episodes=60, num_envs=10,
+        ...                   eval_every=10, eval_episodes=8,
         ...                   batch_size=64, learning_starts=500, num_cells=(16, 16),
         ...                   run_dir=tempfile.mkdtemp(), progress=False)
         >>> result = train(cfg)

@@ -56,8 +56,10 @@ MODE_BOUNDS: dict[str, tuple[float, float]] = {
 #: What ``rew_i`` is (DESIGN.md 2.2): the sampled step's reward, its discounted return-to-go,
 #: or its episode's return; the benchmark is always computed on the same scale.
 AW_REWARDS: tuple[str, ...] = ("step", "return_to_go", "episode_return")
-#: The defaults of :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss` and the runner,
-#: chosen by the shaped-reward ablation (``reports/ablation/``, README "Results").
+#: The defaults of :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss` and the runner.
+#: The mode is the shaped-reward ablation's best (``reports/ablation/``, docs "Results"; 2-3
+#: seeds): the only one sign-correct by construction. ``rew_i`` is a design choice (a step's
+#: return-to-go reflects its action's consequences), not yet compared at scale.
 DEFAULT_AW_MODE: AWMode = "robust"
 DEFAULT_AW_REWARD: AWReward = "return_to_go"
 
