@@ -34,7 +34,11 @@ BAD = [
     (["--episodes", "700", "--num-envs", "500"], "episodes", "not a multiple of num_envs=500"),
     (["eval_every=700"], "eval_every", "not a multiple of num_envs=500"),
     (["aw_m=0"], "aw_m", ">= 1"),
-    (["--method", "ma-d", "aw_mode=paper_signed"], "aw_mode", "method 'ma-d' has no Adaptive Weighting"),
+    (
+        ["--method", "ma-d", "aw_mode=paper_signed"],
+        "aw_mode",
+        "method 'ma-d' has no Adaptive Weighting",
+    ),
     (
         ["--method", "aw", "es_min_window=64"],
         "es_min_window",

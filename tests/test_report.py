@@ -16,6 +16,8 @@ from ace_torchrl.metrics import steady_state
 
 EP = np.arange(500, 30_001, 500)
 CHANGE = 10_000
+
+
 @pytest.fixture(autouse=True)
 def quick_bootstraps(monkeypatch):
     """Fewer bootstrap replications: the statistics are the same code, the suite is quicker."""

@@ -99,6 +99,7 @@ def plot_curves(runs_dir: str | Path, out: Path, report: dict[str, Any]) -> list
 def plot_aw_weights(runs_dir: str | Path, out: Path) -> list[Path]:
     """The AW weights' 5/50/95% quantiles over the run per team, for every AW label."""
     plt = _plt()
+
     def weighted(r: RunRecord) -> bool:  # a method without AW logs empty columns
         return bool(r.aw) and bool(np.isfinite(r.aw.get("aw_weight_q50_hunters", [])).any())
 
