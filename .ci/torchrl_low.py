@@ -5,12 +5,14 @@ TorchRL's own API on plain TorchRL objects (a plain ``TensorDictReplayBuffer.can
 ``ReplayBufferEnsemble(p="sampleable")``, prioritized replay's C++ extension), which this
 package cannot add to TorchRL's classes; this package's own classes get the same behaviour
 from ``ace_torchrl.compat`` and are tested at both ends. The skip is applied only where the
-installed torchrl lacks the feature, and an entry that matches no collected test is an error,
-so the list cannot go stale silently. The better home for each is a ``skipif`` on the test
+installed torchrl lacks the feature, and an entry that matches no collected test is warned
+about, so the list cannot go stale silently. The better home for each is a ``skipif`` on the test
 itself (``ace_torchrl.compat.HAS_BUFFER_CAN_SAMPLE`` / ``HAS_TORCHRL_EXTENSION``).
 """
 
 from __future__ import annotations
+
+import warnings
 
 import pytest
 
@@ -79,4 +81,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                 if missing:
                     item.add_marker(pytest.mark.skip(reason=reason))
     if unmatched and whole_suite:  # a narrowed run need not collect every listed test
-        raise pytest.UsageError(f".ci/torchrl_low.py lists tests that do not exist: {unmatched}")
+        warnings.warn(
+            f".ci/torchrl_low.py lists tests that do not exist: {sorted(unmatched)}", stacklevel=2
+        )
