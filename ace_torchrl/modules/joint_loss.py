@@ -184,8 +184,19 @@ class JointDDPGLoss(DDPGLoss):
                 "target_value_max": target_value.max(),
                 "pred_value_max": pred_val.max(),
             }
-        loss_value = self._reduce_loss(loss_value, tensordict=tensordict, weights=weights)
+        loss_value = self._reduce(loss_value, tensordict, weights)
         return loss_value, metadata
+
+    def _reduce(
+        self, loss: torch.Tensor, tensordict: TensorDictBase, weights: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The loss reduced as ``DDPGLoss`` reduces it (torchrl >= 0.14 has ``_reduce_loss``,
+        which also honours loss masks; older releases reduce with ``utils._reduce``)."""
+        if hasattr(type(self), "_reduce_loss"):
+            return self._reduce_loss(loss, tensordict=tensordict, weights=weights)
+        from torchrl.objectives.utils import _reduce
+
+        return _reduce(loss, self.reduction, weights=weights)
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``DDPGLoss.loss_actor``: ``-Q_i(o, a_1, .., mu_i(o_i), .., a_N)`` per agent."""
@@ -210,7 +221,7 @@ class JointDDPGLoss(DDPGLoss):
             h = critic.own_action_correction(first, act, stored, w)
         q = critic.head(h, [p.detach() for p in rest_w], [p.detach() for p in rest_b], inplace=True)
         loss_actor = -q.reshape(*obs.shape[:-1], 1).squeeze(-1)
-        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        loss_actor = self._reduce(loss_actor, tensordict, weights)
         return loss_actor, {}
 
     @staticmethod
