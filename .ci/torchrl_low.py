@@ -60,6 +60,10 @@ SKIPS: dict[str, tuple[bool, str]] = {
         not compat.HAS_TORCHRL_EXTENSION,
         _EXTENSION,
     ),
+    "tests/test_equivalence.py::test_losses_gradients_and_parameters_match_the_generic_update[per]": (
+        not compat.HAS_TORCHRL_EXTENSION,
+        _EXTENSION,
+    ),
     "tests/test_runner.py::test_every_method_runs_on_both_backends[vmas-per]": (
         not compat.HAS_TORCHRL_EXTENSION,
         _EXTENSION,
