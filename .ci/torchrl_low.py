@@ -64,6 +64,10 @@ SKIPS: dict[str, tuple[bool, str]] = {
         not compat.HAS_TORCHRL_EXTENSION,
         _EXTENSION,
     ),
+    "tests/test_examples.py::test_sampler_benchmark_runs_and_prints_its_json": (
+        not compat.HAS_TORCHRL_EXTENSION,
+        _EXTENSION,
+    ),
     "tests/test_runner.py::test_every_method_runs_on_both_backends[vmas-per]": (
         not compat.HAS_TORCHRL_EXTENSION,
         _EXTENSION,
