@@ -36,11 +36,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# The two suites run side by side (one per core, one torch thread each), each in its own
-# venv; then the packaging and the docs.
+# Two jobs at a time (one per core, one torch thread each): the two suites, each in its own
+# venv, then the packaging and the docs on whichever core frees first.
 test: lint
-	OMP_NUM_THREADS=1 $(MAKE) -j2 --output-sync=target test-high test-low
-	$(MAKE) test-dist docs
+	OMP_NUM_THREADS=1 $(MAKE) -j2 --output-sync=target test-high test-low test-dist docs
 
 # The fast suite at the newest supported torchrl (the lock every other target uses).
 test-high: $(STAMP)

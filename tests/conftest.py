@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +13,20 @@ from torchrl.objectives import DDPGLoss
 
 from ace_torchrl.experiments import TrainConfig, get_method
 
-torch.set_num_threads(2)
+# two threads, or what OMP_NUM_THREADS says: `make test` runs two suites side by side, one
+# thread each, on a two-core machine
+torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+
+
+@pytest.fixture(autouse=True)
+def quick_bootstraps(monkeypatch):
+    """Fewer bootstrap replications in every test: the statistics are the same libraries'
+    code (SciPy's and rliable's), the intervals coarser, the suite quicker. rliable's
+    probability of improvement runs a Mann-Whitney test per replication (~5 ms each)."""
+    from ace_torchrl.metrics import aggregate
+
+    monkeypatch.setattr(aggregate, "RESAMPLES", 2_000)
+    monkeypatch.setattr(aggregate, "RLIABLE_RESAMPLES", 25)
 
 
 def vmas_positions(env) -> dict[str, torch.Tensor]:

@@ -47,6 +47,21 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         ],
         capsys,
     )
+    for key in (  # the whole-loop and update figures the README quotes
+        "ours_env_steps_per_s",
+        "reference_env_steps_per_s",
+        "speedup",
+        "ours_update_ms",
+        "reference_update_ms",
+        "update_speedup",
+        "flop_floor_update_ms",
+        "num_envs",
+        "update_every",
+        "batch",
+        "paper_scale_projected_s",
+        "peak_rss_mb",
+    ):
+        assert result[key] > 0, key
     assert result["paper_scale_episodes"] == 60
     assert result["paper_scale_env_steps"] == 60 * 25
     assert result["paper_scale_updates"] > 0

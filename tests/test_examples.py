@@ -82,39 +82,3 @@ def test_sampler_benchmark_runs_and_prints_its_json(capsys):
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for state in ("not_screening", "screening_run", "screening_wrapped", "screening_scattered"):
         assert result[f"sampler_{state}_ratio"] > 0 and result[f"buffer_{state}_ratio"] > 0
-
-
-def test_train_benchmark_runs_and_prints_its_json(capsys):
-    bench = runpy.run_path(str(EXAMPLES.parent / "benchmarks" / "bench_train.py"), run_name="bench")
-    bench["main"](
-        [
-            "--json",
-            "--num-envs",
-            "20",
-            "--steps",
-            "1000",
-            "--buffer",
-            "5000",
-            "--batch",
-            "64",
-            "--rounds",
-            "1",
-            "--no-paper",  # the real paper-scale run: tests/test_benchmarks.py, shrunk
-        ]
-    )
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for key in (
-        "ours_env_steps_per_s",
-        "reference_env_steps_per_s",
-        "speedup",
-        "ours_update_ms",
-        "reference_update_ms",
-        "update_speedup",
-        "flop_floor_update_ms",
-        "num_envs",
-        "update_every",
-        "batch",
-        "paper_scale_projected_s",
-        "peak_rss_mb",
-    ):
-        assert result[key] > 0, key

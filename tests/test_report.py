@@ -18,15 +18,6 @@ EP = np.arange(500, 30_001, 500)
 CHANGE = 10_000
 
 
-@pytest.fixture(autouse=True)
-def quick_bootstraps(monkeypatch):
-    """Fewer bootstrap replications: the statistics are the same code, the suite is quicker."""
-    from ace_torchrl.metrics import aggregate
-
-    monkeypatch.setattr(aggregate, "RESAMPLES", 2_000)
-    monkeypatch.setattr(aggregate, "RLIABLE_RESAMPLES", 200)
-
-
 PROTOCOL = {"reward": "shaped", "eval_every": 500, "eval_episodes": 500, "episodes": 30_000}
 
 

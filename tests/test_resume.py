@@ -32,7 +32,7 @@ def rows(run_dir: Path) -> list[dict[str, str]]:
 
 
 def comparable(summary: dict) -> dict:
-    out = {k: v for k, v in summary.items() if k != "wall_s"}
+    out = {k: v for k, v in summary.items() if k not in ("wall_s", "peak_rss_mb")}
     out["phases"] = [{k: v for k, v in p.items() if k != "wall_s"} for p in summary["phases"]]
     return out
 

@@ -130,6 +130,9 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
         summary = json.loads((j.run_dir / "summary.json").read_text())
         assert summary["episodes"] == 60 and summary["changes"] == [{"phase": 1, "episode": 20}]
         assert _episodes(j.run_dir) == [10, 20, 30, 40, 50, 60]  # the resume continued the rows
+        assert summary["peak_rss_mb"] > 100
+    # one worker, yet each run had a process of its own (its memory returned when it ended)
+    assert done[0].result["pid"] != done[1].result["pid"]
     again = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
     assert [j.action for j in again] == ["skip", "skip"]
     assert all(j.result == {"ok": True, "skipped": True} for j in run_sweep(again))

@@ -1,7 +1,15 @@
-"""Experience Screening (a change-point-aware TorchRL sampler and buffer) and row packing."""
+"""Experience Screening (a change-point-aware TorchRL sampler and buffer), row packing and a
+compact storage checkpointer."""
 
+from ace_torchrl.data.checkpointing import FilledRowsCheckpointer
 from ace_torchrl.data.packing import PackTransitions
 from ace_torchrl.data.screened_buffer import ScreenedReplayBuffer
 from ace_torchrl.data.screening import ChangePointSampler, WindowTooSmallError
 
-__all__ = ["ChangePointSampler", "PackTransitions", "ScreenedReplayBuffer", "WindowTooSmallError"]
+__all__ = [
+    "ChangePointSampler",
+    "FilledRowsCheckpointer",
+    "PackTransitions",
+    "ScreenedReplayBuffer",
+    "WindowTooSmallError",
+]

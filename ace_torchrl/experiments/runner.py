@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import resource
 import shutil
 import sys
 import time
@@ -32,7 +33,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, RandomSampler
 
 from ace_torchrl.compat import Collector, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
-from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.data import FilledRowsCheckpointer, PackTransitions, ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.config import (
@@ -322,15 +323,20 @@ class Run(Persistence):
         common["transform"] = PackTransitions()  # one gather per minibatch
         if self.method.sampler == "screened":
             # min_window defaults to the *update* batch, not to the chunked request's size
-            return ScreenedReplayBuffer(min_window=cfg.es_min_window or cfg.batch_size, **common)
-        if self.method.sampler == "per":
-            return TensorDictPrioritizedReplayBuffer(
+            buffer = ScreenedReplayBuffer(min_window=cfg.es_min_window or cfg.batch_size, **common)
+        elif self.method.sampler == "per":
+            buffer = TensorDictPrioritizedReplayBuffer(
                 alpha=0.6 if cfg.per_alpha is None else cfg.per_alpha,
                 beta=0.4 if cfg.per_beta is None else cfg.per_beta,
                 priority_key="td_error",
                 **common,
             )
-        return TensorDictReplayBuffer(sampler=RandomSampler(), **common)
+        else:
+            buffer = TensorDictReplayBuffer(sampler=RandomSampler(), **common)
+        # checkpoints write the filled rows only, without memory-mapping the whole capacity
+        # (set on the storage: TensorDictPrioritizedReplayBuffer takes no checkpointer=)
+        buffer.storage.checkpointer = FilledRowsCheckpointer()
+        return buffer
 
     # ------------------------------------------------------------- change actions
     def _on_change(self, phase: int, episodes: int) -> None:
@@ -614,6 +620,9 @@ class Run(Persistence):
             "env_steps": self.env_steps,
             "updates": self.updates,
             "wall_s": round(wall, 3),
+            # the process's peak resident memory so far (a sweep runs each run in its own
+            # process, so there it is the run's; ru_maxrss is in KiB on Linux)
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
             "detections": list(self.detections),
             "scheduled_changes": list(self.schedule.change_episodes),

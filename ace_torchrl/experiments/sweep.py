@@ -2,7 +2,7 @@
 
 A sweep lands in one run-directory tree, ``RUNS_DIR/<preset>/<label>/seed<k>``, where the
 label is the method's name plus the values of any per-method overrides
-(``ace-d:aw_mode=paper`` -> ``ace-d-paper``). Finished runs (``summary.json``) are skipped,
+(``ace-d:aw_mode=one_plus`` -> ``ace-d-one_plus``). Finished runs (``summary.json``) are skipped,
 interrupted ones resumed from their newest checkpoint, ones that died before their first
 checkpoint started again. With ``logger=wandb`` every run of a sweep shares one wandb group
 (the preset), its job type is the method, its seed is in the config.
@@ -55,11 +55,11 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
-    """``"ma-d,ace-d:aw_mode=paper"`` -> ``[(label, method, overrides), ...]``.
+    """``"ma-d,ace-d:aw_mode=one_plus"`` -> ``[(label, method, overrides), ...]``.
 
     Examples:
-        >>> parse_methods("ma-d,ace-d:aw_mode=paper")
-        [('ma-d', 'ma-d', {}), ('ace-d-paper', 'ace-d', {'aw_mode': 'paper'})]
+        >>> parse_methods("ma-d,ace-d:aw_mode=one_plus")
+        [('ma-d', 'ma-d', {}), ('ace-d-one_plus', 'ace-d', {'aw_mode': 'one_plus'})]
     """
     from ace_torchrl.experiments.methods import METHODS
 
@@ -143,7 +143,7 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
             if run_dir.exists():  # died before its first checkpoint: start again
                 shutil.rmtree(run_dir)
             run = Run(TrainConfig.from_dict(config))
-        return {"ok": True, "summary": run.run().summary}
+        return {"ok": True, "summary": run.run().summary, "pid": os.getpid()}
     except Exception as err:  # one failed run never stops a sweep
         return {
             "ok": False,
@@ -181,7 +181,11 @@ def run_sweep(
     if not todo:
         return list(jobs)
     if executor == "local":
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        # one process per run (max_tasks_per_child=1): a run's memory is returned when it
+        # ends, and each run's peak RSS (summary.json's peak_rss_mb) is its own
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+        ) as pool:
             futures = {
                 pool.submit(_execute, j.action, j.config.to_dict(), threads): j for j in todo
             }

@@ -1,0 +1,113 @@
+"""FilledRowsCheckpointer: a TorchRL storage checkpointer that writes only the filled rows."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+from ace_torchrl.data import FilledRowsCheckpointer, PackTransitions
+
+
+def _buffer(capacity: int = 1000, compact: bool = True, **kwargs) -> TensorDictReplayBuffer:
+    if compact:
+        kwargs["checkpointer"] = FilledRowsCheckpointer()
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(capacity), sampler=RandomSampler(), **kwargs
+    )
+
+
+def _data(n: int, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "obs": torch.randn(n, 3, 2, generator=g),
+            "next": {
+                "done": torch.rand(n, 1, generator=g) > 0.5,
+                "reward": torch.randn(n, 1, generator=g),
+            },
+            "step": torch.randint(0, 100, (n,), generator=g),
+        },
+        [n],
+    )
+
+
+def test_round_trip_restores_the_rows_and_the_length(tmp_path):
+    rb = _buffer()
+    rb.extend(_data(37))
+    rb.dumps(tmp_path)
+    rb2 = _buffer()
+    rb2.loads(tmp_path)
+    assert len(rb2) == 37
+    assert (rb2.storage[:37] == rb.storage[:37]).all()
+    # the writer's cursor came back too: the next extend lands at row 37 in both
+    rb.extend(_data(5, seed=1))
+    rb2.extend(_data(5, seed=1))
+    assert (rb2.storage[:42] == rb.storage[:42]).all()
+
+
+def test_only_the_filled_rows_are_written(tmp_path):
+    rb = _buffer(capacity=100_000)
+    rb.extend(_data(10))
+    rb.dumps(tmp_path / "compact")
+    compact = sum(f.stat().st_size for f in (tmp_path / "compact").rglob("*") if f.is_file())
+    full = _buffer(capacity=100_000, compact=False)
+    full.extend(_data(10))
+    full.dumps(tmp_path / "torchrl")
+    torchrl = sum(f.stat().st_size for f in (tmp_path / "torchrl").rglob("*") if f.is_file())
+    assert compact < 20_000 < torchrl  # TorchRL's dump holds all 100,000 rows
+
+
+def test_a_full_ring_round_trips(tmp_path):
+    rb = _buffer(capacity=16)
+    rb.extend(_data(40))  # wrapped twice: every row filled, cursor mid-way
+    rb.dumps(tmp_path)
+    rb2 = _buffer(capacity=16)
+    rb2.loads(tmp_path)
+    assert len(rb2) == 16
+    assert (rb2.storage[:16] == rb.storage[:16]).all()
+    assert rb2._writer._cursor == rb._writer._cursor
+
+
+def test_torchrl_format_still_loads(tmp_path):
+    """A checkpoint written by TorchRL's own checkpointer (an older run) resumes."""
+    old = _buffer(compact=False)
+    old.extend(_data(12))
+    old.dumps(tmp_path)
+    rb = _buffer()
+    rb.loads(tmp_path)
+    assert len(rb) == 12
+    assert (rb.storage[:12] == old.storage[:12]).all()
+
+
+def test_an_empty_initialised_buffer_and_packed_rows(tmp_path):
+    rb = _buffer(transform=PackTransitions())
+    rb.extend(_data(8))
+    rb.dumps(tmp_path / "a")
+    rb2 = _buffer(transform=PackTransitions())
+    rb2.loads(tmp_path / "a")
+    torch.manual_seed(0)
+    s1 = rb.sample(4)
+    torch.manual_seed(0)
+    s2 = rb2.sample(4)
+    assert (s1 == s2).all()
+    rb.empty()
+    rb.dumps(tmp_path / "b")
+    rb3 = _buffer(transform=PackTransitions())
+    rb3.loads(tmp_path / "b")
+    assert len(rb3) == 0
+
+
+def test_other_storages_go_through_torchrl(tmp_path):
+    """A two-dimensional storage is TorchRL's checkpointer's job; the round trip still holds."""
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(20, ndim=2), checkpointer=FilledRowsCheckpointer()
+    )
+    rb.extend(_data(12).reshape(3, 4))
+    rb.dumps(tmp_path)
+    assert not (tmp_path / "storage" / "filled_rows.json").exists()
+    rb2 = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(20, ndim=2), checkpointer=FilledRowsCheckpointer()
+    )
+    rb2.loads(tmp_path)
+    assert len(rb2) == len(rb)
