@@ -17,11 +17,8 @@ AW-wrapped and what happens at a change; the loop itself never branches on the m
 from __future__ import annotations
 
 import json
-import math
 import os
-import resource
 import shutil
-import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -36,6 +33,7 @@ from ace_torchrl.compat import Collector, TensorDictPrioritizedReplayBuffer, Ten
 from ace_torchrl.data import FilledRowsCheckpointer, PackTransitions, ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
+from ace_torchrl.experiments.change_actions import ChangeActions
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
@@ -52,6 +50,12 @@ from ace_torchrl.experiments.persistence import (
     restore_signal_handlers,
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger
+from ace_torchrl.experiments.run_records import (
+    METRIC_COLUMNS,
+    Records,
+    _finite,
+    _progress,
+)
 from ace_torchrl.metrics import OnlineSteadyState, PageHinkley
 from ace_torchrl.modules import JOINT
 from ace_torchrl.objectives import (
@@ -73,40 +77,6 @@ __all__ = [
     "evaluate",
     "train",
 ]
-
-
-AW_STAT_KEYS: tuple[str, ...] = ("q05", "q50", "q95", "low_frac", "high_frac")
-
-METRIC_COLUMNS: tuple[str, ...] = (
-    "episodes",
-    "env_steps",
-    "phase",
-    "episodes_in_row",
-    "hunters_return",
-    "prey_return",
-    "updates",
-    "updates_skipped",
-    "loss_actor",
-    "loss_value",
-    "aw_active",
-    "aw_weight_mean",
-    "aw_weight_abs_mean",
-    "aw_redrawn_frac",
-    # per team: the AW weights' 5/50/95% quantiles and the fractions at the mode's bounds
-    *(f"aw_weight_{k}_{team}" for team in ("hunters", "prey") for k in AW_STAT_KEYS),
-    "aw_benchmark_hunters",
-    "aw_benchmark_prey",
-    "es_screening",
-    "es_window",
-    "buffer_len",
-    "noise_sigma",
-    "env_steps_per_s",
-    "wall_s",
-    # the deterministic evaluation curve (both teams trained, no noise), every eval_every
-    # episodes in the phase just played: what the metrics read (DESIGN.md section 4)
-    "eval_TT_hunters",
-    "eval_TT_prey",
-)
 
 
 @dataclass
@@ -157,7 +127,7 @@ def minibatches(buffer, n: int, batch_size: int, chunk: int = SAMPLE_CHUNK):
         left -= k
 
 
-class Run(Persistence):
+class Run(Persistence, ChangeActions, Records):
     """One training run: builds everything from a :class:`TrainConfig`, then :meth:`run`.
 
     Attributes worth knowing: ``env``, ``agent`` (:class:`MADDPG`), ``buffer``, ``collector``,
@@ -338,61 +308,6 @@ class Run(Persistence):
         buffer.storage.checkpointer = FilledRowsCheckpointer()
         return buffer
 
-    # ------------------------------------------------------------- change actions
-    def _on_change(self, phase: int, episodes: int) -> None:
-        """Run the method's change actions, in its declared order."""
-        for action in self.method.on_change:
-            getattr(self, f"_action_{action}")()
-
-    def _detect_change(self, finished: dict[str, Any]) -> None:
-        """Feed the change detectors; on an alarm, the method's change actions run now."""
-        alarms = [d.update(finished[team]) for team, d in self._change_detectors.items()]
-        if any(alarms):
-            self.detections.append(self.episodes)
-            for detector in self._change_detectors.values():
-                detector.reset()
-            self._on_change(self.hook.phase, self.episodes)
-
-    def _action_mark_change(self) -> None:
-        self.buffer.mark_change()
-
-    def _action_aw_on_change(self) -> None:
-        self.agent.aw.on_change()
-        for detector in self._aw_detectors.values():
-            detector.reset(self.episodes)
-
-    def _aw_converged(self) -> bool:
-        return all(d.converged for d in self._aw_detectors.values())
-
-    def _action_reset_buffer(self) -> None:
-        self.buffer.empty()
-
-    def _action_reset_networks(self) -> None:
-        self.agent.reset_networks()
-
-    def _action_reset_optimizers(self) -> None:
-        self.agent.make_optimizers()
-
-    def _action_reset_noise(self) -> None:
-        self._noise_frames = 0
-        self._anneal_noise(0)
-
-    def _anneal_noise(self, frames: int) -> None:
-        """Linear annealing of the noise scale over ``noise_anneal_fraction`` of the run.
-
-        (TorchRL's ``module.step(frames)`` loops once per frame; this sets the value directly.)
-        """
-        cfg = self.config
-        self._noise_frames += frames
-        horizon = max(
-            1, int(cfg.noise_anneal_fraction * self.schedule.num_episodes * cfg.max_steps)
-        )
-        frac = min(1.0, self._noise_frames / horizon)
-        value = cfg.noise_sigma_init + frac * (cfg.noise_sigma_end - cfg.noise_sigma_init)
-        for module in self.noise:
-            scale = module.sigma if hasattr(module, "sigma") else module.eps  # Gaussian / OU
-            scale.data.fill_(value)
-
     # ------------------------------------------------------------------ the loop
     def run(self) -> RunResult:
         """Train to the end of the schedule (from a checkpoint when resuming); returns the result.
@@ -544,120 +459,3 @@ class Run(Persistence):
         self.updates += done
         means = {k: (v / done).item() for k, v in sums.items()} if done else {}
         return means, due - done, done
-
-    def _row(self, phase, finished, losses, n_updates, skipped, start) -> dict[str, Any]:
-        nan = float("nan")
-        aw = self.agent.aw
-        row: dict[str, Any] = {
-            "episodes": self.episodes,
-            "env_steps": self.env_steps,
-            "phase": phase,
-            "episodes_in_row": finished["count"],
-            "hunters_return": finished.get("hunters", nan),
-            "prey_return": finished.get("prey", nan),
-            "updates": self.updates,
-            "updates_skipped": skipped,
-            "loss_actor": losses.get("loss_actor", nan),
-            "loss_value": losses.get("loss_value", nan),
-            "aw_active": int(aw.active) if aw is not None else "",
-            "aw_weight_mean": losses.get("weight_mean", nan) if aw is not None else nan,
-            "aw_weight_abs_mean": losses.get("weight_abs_mean", nan) if aw is not None else nan,
-            "aw_redrawn_frac": losses.get("weight_redrawn_frac", nan) if aw is not None else nan,
-            "buffer_len": len(self.buffer),
-            "wall_s": time.perf_counter() - start,
-        }
-        if aw is not None:
-            for group, team in TEAMS.items():
-                value = aw.benchmark.benchmarks[group].value
-                row[f"aw_benchmark_{team}"] = nan if value is None else value
-                for k in AW_STAT_KEYS:
-                    row[f"aw_weight_{k}_{team}"] = losses.get(f"weight_{k}_{group}", nan)
-        if isinstance(self.buffer, ScreenedReplayBuffer):
-            row["es_screening"] = int(self.buffer.screening)
-            row["es_window"] = self.buffer.window_size
-        module = self.noise[0]
-        row["noise_sigma"] = float(module.sigma if hasattr(module, "sigma") else module.eps)
-        return row
-
-    # ---------------------------------------------------------------- evaluation
-    def _maybe_evaluate(self, phase: int) -> dict[str, float]:
-        """The evaluation curve's point when one is due: both teams trained, no noise."""
-        if self._next_eval is None or self.episodes < self._next_eval:
-            return {}
-        while self._next_eval <= self.episodes:
-            self._next_eval += self.config.eval_every
-        result = self.evaluate(PAIRINGS[0][1], phase=phase)
-        return {f"eval_TT_{team}": value for team, value in result.items()}
-
-    def evaluate(self, trained: tuple[str, ...], *, phase: int | None = None) -> dict[str, float]:
-        """Deterministic evaluation in ``phase`` (default: the current one); see :func:`evaluate`."""
-        if self._eval_env is None:
-            cfg = self.config
-            self._eval_env = self._make_env(num_envs=cfg.eval_episodes, seed=cfg.seed + 10_000)
-        phase = self.hook.phase if phase is None else phase
-        return evaluate(self._eval_env, self.agent, phase=phase, trained=trained)
-
-    # ------------------------------------------------------------------- summary
-    def _summary(self, wall: float) -> dict[str, Any]:
-        phases = []
-        for p in range(len(self.preset.phases)):
-            returns = self._returns.get(p, {})
-            n = len(returns.get("hunters", []))
-            tail = max(1, math.ceil(0.1 * n)) if n else 0
-            entry: dict[str, Any] = {"phase": p, "name": self.preset.phases[p].name, "episodes": n}
-            for team in ("hunters", "prey"):
-                values = returns.get(team, [])[-tail:] if n else []
-                entry[f"{team}_return_last10pct"] = sum(values) / len(values) if values else None
-            entry["wall_s"] = round(self._phase_wall.get(p, 0.0), 3)
-            phases.append(entry)
-        final_eval = {label: self.evaluate(trained) for label, trained in PAIRINGS}
-        return {
-            "preset": self.config.preset,
-            "method": self.config.method,
-            "backend": self.config.backend,
-            "seed": self.config.seed,
-            "episodes": self.episodes,
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "wall_s": round(wall, 3),
-            # the process's peak resident memory so far (a sweep runs each run in its own
-            # process, so there it is the run's; ru_maxrss is in KiB on Linux)
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
-            "detections": list(self.detections),
-            "scheduled_changes": list(self.schedule.change_episodes),
-            "phases": phases,
-            "final_eval": final_eval,
-        }
-
-
-def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-class _NoProgress:
-    def update(self, n: int) -> None:
-        pass
-
-    def set_postfix(self, **kwargs: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress(total: int, *, enabled: bool, initial: int = 0):
-    if not enabled:
-        return _NoProgress()
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return _NoProgress()
-    return tqdm(
-        total=total,
-        initial=initial,
-        unit="ep",
-        file=sys.stderr,
-        dynamic_ncols=True,
-        mininterval=1.0,
-    )
