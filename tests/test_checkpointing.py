@@ -32,14 +32,20 @@ def _data(n: int, seed: int = 0) -> TensorDict:
     )
 
 
+def _restored(rb, path, rows: int, **kwargs) -> TensorDictReplayBuffer:
+    """``rb`` dumped to ``path`` and loaded into a new buffer; its ``rows`` rows must match."""
+    rb.dumps(path)
+    restored = _buffer(**kwargs)
+    restored.loads(path)
+    assert len(restored) == rows
+    assert (restored.storage[:rows] == rb.storage[:rows]).all()
+    return restored
+
+
 def test_round_trip_restores_the_rows_and_the_length(tmp_path):
     rb = _buffer()
     rb.extend(_data(37))
-    rb.dumps(tmp_path)
-    rb2 = _buffer()
-    rb2.loads(tmp_path)
-    assert len(rb2) == 37
-    assert (rb2.storage[:37] == rb.storage[:37]).all()
+    rb2 = _restored(rb, tmp_path, 37)
     # the writer's cursor came back too: the next extend lands at row 37 in both
     rb.extend(_data(5, seed=1))
     rb2.extend(_data(5, seed=1))
@@ -61,11 +67,7 @@ def test_only_the_filled_rows_are_written(tmp_path):
 def test_a_full_ring_round_trips(tmp_path):
     rb = _buffer(capacity=16)
     rb.extend(_data(40))  # wrapped twice: every row filled, cursor mid-way
-    rb.dumps(tmp_path)
-    rb2 = _buffer(capacity=16)
-    rb2.loads(tmp_path)
-    assert len(rb2) == 16
-    assert (rb2.storage[:16] == rb.storage[:16]).all()
+    rb2 = _restored(rb, tmp_path, 16, capacity=16)
     assert rb2._writer._cursor == rb._writer._cursor
 
 
@@ -73,11 +75,7 @@ def test_torchrl_format_still_loads(tmp_path):
     """A checkpoint written by TorchRL's own checkpointer (an older run) resumes."""
     old = _buffer(compact=False)
     old.extend(_data(12))
-    old.dumps(tmp_path)
-    rb = _buffer()
-    rb.loads(tmp_path)
-    assert len(rb) == 12
-    assert (rb.storage[:12] == old.storage[:12]).all()
+    _restored(old, tmp_path, 12)  # loaded by FilledRowsCheckpointer
 
 
 def test_an_empty_initialised_buffer_and_packed_rows(tmp_path):
