@@ -16,39 +16,64 @@ LOW_STAMP := $(LOW_VENV)/.installed
 LOW_LOCK := constraints/low.txt
 LOW_EXTRAS := dev,benchmarl
 
-# $(call install,VENV,LOCK,EXTRAS): an editable install at exactly the lock's versions.
-define install
+DEPS := $(VENV)/.deps
+LOW_DEPS := $(LOW_VENV)/.deps
+
+# $(call deps,VENV,LOCK): the venv with exactly the lock's packages, not yet this one. It builds
+# nothing from the source tree, so the two venvs' can be installed side by side.
+define deps
 	test -x $(1)/bin/python || $(PYTHON) -m venv $(1)
 	$(1)/bin/python -m pip install --quiet -c $(2) pip
+	$(1)/bin/python -m pip install --quiet -r $(2)
+	touch $(1)/.deps
+endef
+
+# $(call install,VENV,LOCK,EXTRAS): then the editable install, at exactly the lock's versions.
+# It writes ace_torchrl.egg-info into the source tree: one at a time.
+define install
 	$(1)/bin/python -m pip install --quiet -c $(2) -e ".[$(3)]"
 	touch $(1)/.installed
 endef
 
 .PHONY: docs test test-high test-low test-dist dist lock test-slow demo env-demo lint format bench clean
 
-$(STAMP): pyproject.toml $(LOCK)
+$(DEPS): $(LOCK)
+	$(call deps,$(VENV),$(LOCK))
+
+$(LOW_DEPS): $(LOW_LOCK)
+	$(call deps,$(LOW_VENV),$(LOW_LOCK))
+
+$(STAMP): pyproject.toml $(DEPS)
 	$(call install,$(VENV),$(LOCK),$(EXTRAS))
 
-$(LOW_STAMP): pyproject.toml $(LOW_LOCK)
+$(LOW_STAMP): pyproject.toml $(LOW_DEPS)
 	$(call install,$(LOW_VENV),$(LOW_LOCK),$(LOW_EXTRAS))
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# Two jobs at a time (one per core, one torch thread each): the two suites, each in its own
-# venv, then the packaging and the docs on whichever core frees first.
-test: lint
+# Two jobs at a time (one per core, one torch thread each): the two venvs' packages side by
+# side, this package into each, then the two suites, each in its own venv, then the packaging
+# and the docs on whichever core frees first.
+test:
+	$(MAKE) -j2 --output-sync=target $(DEPS) $(LOW_DEPS)
+	$(MAKE) $(STAMP) $(LOW_STAMP) lint
 	OMP_NUM_THREADS=1 $(MAKE) -j2 --output-sync=target test-high test-low test-dist docs
 
 # The fast suite at the newest supported torchrl (the lock every other target uses).
 test-high: $(STAMP)
 	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow"
 
-# The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed.
+# The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed. The two
+# locks differ only in torch, torchrl, tensordict and BenchMARL, so the report's statistics
+# tests (synthetic run trees through numpy, SciPy, rliable, lifelines and matplotlib, at the same
+# versions in both locks) and the paper-scale benchmark's smoke test run once, in test-high.
+LOW_RUN_ONCE := --ignore=tests/test_report.py \
+	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor
 test-low: $(LOW_STAMP)
 	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" \
-		-p no:cacheprovider -p torchrl_low
+		-p no:cacheprovider -p torchrl_low $(LOW_RUN_ONCE)
 
 # sdist + wheel, checked by twine; then the wheel installed into a fresh venv (see the test).
 dist: $(STAMP)

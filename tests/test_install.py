@@ -55,6 +55,17 @@ def test_the_two_locks_are_the_two_ends_of_the_range():
         assert compat._release(lock["tensordict"])[:2] == compat._release(lock["torchrl"])[:2]
 
 
+def test_the_locks_share_every_pin_but_torch_torchrl_and_tensordict():
+    """`make test-low` runs the report's statistics tests only once, in test-high (see the
+    Makefile's LOW_RUN_ONCE): that holds while numpy, SciPy, rliable, lifelines, matplotlib and
+    everything else both locks pin are pinned alike."""
+    high, low = (_read_lock(ROOT / "constraints" / f"{end}.txt") for end in ("high", "low"))
+    differ = {name for name in high.keys() & low.keys() if high[name] != low[name]}
+    assert differ == {"torch", "torchrl", "tensordict"}
+    for name in ("numpy", "scipy", "rliable", "lifelines", "matplotlib"):
+        assert name in high and name in low, name
+
+
 def test_installed_versions_are_the_locks():
     lock = _read_lock(_lock_in_use())
     wrong = {}

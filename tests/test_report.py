@@ -3,6 +3,7 @@ figures, the protocol check, exclusions."""
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 
@@ -72,17 +73,28 @@ def write_run(root, label, seed, hunters, *, summary=True, final_eval=None, conf
 TREE = {"ma-s": (30.0, 3000.0), "ma-d": (22.0, 3000.0), "ace-d": (29.0, 1000.0)}
 
 
-@pytest.fixture
-def tree(tmp_path):
-    root = tmp_path / "ablation"
+def write_tree(root):
     for label, (level, tau) in TREE.items():
         for seed in range(4):
             write_run(root, label, seed, curve(level, tau, seed), aw=label == "ace-d")
     return root
 
 
-def test_per_run_metrics_are_the_metrics_on_the_evaluation_curve(tree):
-    report = build_report(tree)
+@pytest.fixture
+def tree(tmp_path):
+    """A fresh copy of the tree, for the tests that add runs to it."""
+    return write_tree(tmp_path / "ablation")
+
+
+@pytest.fixture(scope="module")
+def tree_report(tmp_path_factory):
+    """``build_report`` of the tree, built once for the tests that only read it."""
+    root = write_tree(tmp_path_factory.mktemp("shared") / "ablation")
+    return build_report(root)
+
+
+def test_per_run_metrics_are_the_metrics_on_the_evaluation_curve(tree_report):
+    report = tree_report
     seg = report["per_run"]["ace-d"][0]["segments"][1]["hunters"]
     direct = steady_state(EP, curve(29.0, 1000.0, 0), change=CHANGE, end=30_000)
     assert seg["k"] == direct.k and seg["final_level"] == pytest.approx(direct.final_level)
@@ -92,8 +104,8 @@ def test_per_run_metrics_are_the_metrics_on_the_evaluation_curve(tree):
     )  # labelled apart
 
 
-def test_comparisons_are_paired_over_seeds(tree):
-    row = build_report(tree)["tables"][0]["teams"]["hunters"]["ace-d"]
+def test_comparisons_are_paired_over_seeds(tree_report):
+    row = tree_report["tables"][0]["teams"]["hunters"]["ace-d"]
     diff = row["vs_ma-d"]["final_level_diff"]
     # the seed offset cancels in the pairs: 29 - 22 = 7 exactly, a tight interval
     assert diff["mean"] == pytest.approx(7.0, abs=0.05) and diff["n"] == 4
@@ -104,8 +116,8 @@ def test_comparisons_are_paired_over_seeds(tree):
     assert row["k_km"]["censored"] == 0 and row["k_km"]["median"] is not None
 
 
-def test_claims_get_verdicts_from_the_paired_intervals(tree):
-    claims = {c["key"]: c for c in build_report(tree)["claims"]}
+def test_claims_get_verdicts_from_the_paired_intervals(tree_report):
+    claims = {c["key"]: c for c in tree_report["claims"]}
     assert claims["trapped"]["verdict"] == "supported"  # (22 - 30) / 30 = -0.27
     assert claims["reward"]["verdict"] == "supported"  # (29 - 22) / 22 = 0.32
     assert claims["speed"]["verdict"] == "supported"  # tau 1000 vs 3000
@@ -144,13 +156,13 @@ def test_one_seed_cannot_be_judged(tmp_path):
     assert "1 paired seed(s)" in claims[0]["reason"]
 
 
-def test_the_premise_is_checked_per_run(tree):
-    premise = build_report(tree)["premise"]["ma-d"]["before_change_1_hunters"]
+def test_the_premise_is_checked_per_run(tree_report):
+    premise = tree_report["premise"]["ma-d"]["before_change_1_hunters"]
     assert premise["settled"] == "4/4" and premise["level"]["mean"] == pytest.approx(11.5, abs=0.05)
 
 
-def test_files_written_pngs_and_markdown(tree, tmp_path):
-    out = write_report(build_report(tree), tmp_path / "out")
+def test_files_written_pngs_and_markdown(tree_report, tmp_path):
+    out = write_report(tree_report, tmp_path / "out")
     names = {p.name for p in out.iterdir()}
     assert {
         "summary.json",
@@ -164,11 +176,9 @@ def test_files_written_pngs_and_markdown(tree, tmp_path):
     assert json.loads((out / "summary.json").read_text())["reward"] == "shaped"
 
 
-def test_beside_tree_is_reported_beside(tree, tmp_path):
-    report = build_report(tree)
-    beside = build_report(tree)
-    beside["label"] = "MPE"
-    out = write_report(report, tmp_path / "out", beside=beside)
+def test_beside_tree_is_reported_beside(tree_report, tmp_path):
+    beside = {**copy.deepcopy(tree_report), "label": "MPE"}
+    out = write_report(tree_report, tmp_path / "out", beside=beside)
     assert "## Beside: MPE" in (out / "summary.md").read_text()
     assert (out / "curves_hunters_beside.png").exists()
 
@@ -243,6 +253,10 @@ def test_final_cross_play_and_aw_variants(tmp_path):
         rows["ace-d"]["hunters_vs_ma-d"]["mean"]
         > rows["ace-d-paper_signed"]["hunters_vs_ma-d"]["mean"]
     )
+    # paired over seeds against the default: 25 - 29 exactly, the seed offset cancelling
+    vs = rows["ace-d-paper_signed"]["hunters_vs_default"]
+    assert vs["mean"] == pytest.approx(-4.0, abs=0.1) and vs["n"] == 2
+    assert rows["ace-d"]["hunters_vs_default"] is None
 
 
 def test_the_papers_numbers_are_transcribed_consistently():

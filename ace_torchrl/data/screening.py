@@ -25,35 +25,29 @@ window. A window that is not shared refuses writes from another process rather t
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-from collections import OrderedDict
-from multiprocessing.context import get_spawning_popen
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
+from ace_torchrl.data._window_state import (
+    _CHANGES,
+    _RUN,
+    _SCREENING,
+    _SIZE,
+    WindowState,
+    _new_meta,
+)
+
 __all__ = ["ChangePointSampler", "WindowTooSmallError"]
 
 _EMPTY_STORAGE_ERROR = "Cannot sample from an empty storage."
-# the state vector: screening flag, window size, changes so far, first slot of a run (-1: none)
-_SCREENING, _SIZE, _CHANGES, _RUN = range(4)
 # window arrays of an unbounded storage (ListStorage() has max_size 2**63 - 1) grow from here
 _EAGER_ALLOC_LIMIT = 2**22
-
-
-def _new_meta(values: list[int] | tuple[int, ...] = (0, 0, 0, -1)) -> Any:
-    """The state vector, in memory that forked and spawned processes share (as TorchRL's
-    storages keep their length in a ``multiprocessing.Value``)."""
-    meta = multiprocessing.RawArray("q", 4)
-    np.frombuffer(meta, dtype=np.int64)[:] = values
-    return meta
 
 
 class WindowTooSmallError(RuntimeError):
@@ -72,7 +66,7 @@ def _storage_name(storage: Storage) -> str:
     return f"{type(storage).__name__}(max_size={storage.max_size}, ndim={storage.ndim})"
 
 
-class ChangePointSampler(Sampler):
+class ChangePointSampler(WindowState, Sampler):
     """Uniform sampling that, after :meth:`mark_change`, draws only post-change transitions.
 
     * Before any change, and after screening ends: uniform with replacement over the storage
@@ -242,50 +236,7 @@ class ChangePointSampler(Sampler):
         m[_SCREENING], m[_SIZE], m[_RUN] = 1, 0, -1
         m[_CHANGES] += 1
 
-    def share_memory_(self) -> ChangePointSampler:
-        """Move the window into shared memory, so that other processes' writes extend it.
-
-        Call it before the processes start (``ScreenedReplayBuffer.share()`` does). The window
-        is allocated at its full size, so the capacity must be known.
-
-        Raises:
-            ValueError: the capacity is not known yet, or the storage is unbounded.
-        """
-        if self._shared:
-            return self
-        if os.getpid() != self._owner_pid:
-            raise RuntimeError(
-                "ChangePointSampler.share_memory_() must be called in the process that owns the "
-                "window, before the other processes start"
-            )
-        if self._capacity is None or self._capacity >= 2**31:
-            raise ValueError(
-                f"ChangePointSampler.share_memory_() needs a bounded capacity to allocate the "
-                f"shared window, got capacity={self._capacity}: pass capacity= to the sampler or "
-                "give the storage a max_size"
-            )
-        window = torch.empty(self._capacity, dtype=torch.long)
-        member = torch.zeros(self._capacity, dtype=torch.bool)
-        n, k = self.window_size, min(self._member.numel(), self._capacity)
-        window[:n] = self._window[:n]
-        member[:k] = self._member[:k]
-        self._window, self._member = window.share_memory_(), member.share_memory_()
-        self._shared = True
-        return self
-
     # ------------------------------------------------------------------- write path
-    def _check_process(self, action: str = "write") -> None:
-        """While screening, refuse a write (or draw) that this process's window copy would get
-        wrong."""
-        if not self._shared and os.getpid() != self._owner_pid:
-            raise RuntimeError(
-                f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
-                "the window lives in the owner process's private memory, so this process cannot "
-                "follow it. Share the buffer before starting the processes ("
-                "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
-                "for a plain buffer)."
-            )
-
     def add(self, index: int | torch.Tensor | None) -> None:
         if index is None or not self._m[_SCREENING]:
             return  # None: the writer rejected the item; not screening: nothing to track
@@ -480,90 +431,8 @@ class ChangePointSampler(Sampler):
     def _empty(self) -> None:
         self._end_screening()
 
-    def state_dict(self) -> dict[str, Any]:
-        n = self.window_size
-        return OrderedDict(
-            screening=self.screening,
-            since_change=n,
-            window=self._window[:n].clone(),
-            num_changes=self.num_changes,
-            capacity=-1 if self._capacity is None else self._capacity,
-            min_window=-1 if self._min_window is None else self._min_window,
-        )
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`; an empty dict (a ``RandomSampler``'s) means no change yet.
-
-        Raises:
-            ValueError: the saved capacity differs from this sampler's.
-        """
-        capacity = int(state_dict.get("capacity", -1))
-        if capacity > 0 and self._capacity is not None and capacity != self._capacity:
-            raise ValueError(
-                f"ChangePointSampler.load_state_dict: the state was saved with capacity="
-                f"{capacity}, this sampler has capacity={self._capacity}"
-            )
-        min_window = int(state_dict.get("min_window", -1))
-        if min_window > 0:
-            self._min_window = min_window
-        window = torch.as_tensor(state_dict.get("window", ()), dtype=torch.long).reshape(-1)
-        window = _first_occurrences(window[window >= 0])
-        self._end_screening()
-        if capacity > 0 and self._capacity is None:
-            self._capacity = capacity
-        self._m[_CHANGES] = int(state_dict.get("num_changes", 0))
-        if bool(state_dict.get("screening", False)):
-            changes = self.num_changes
-            self.mark_change()
-            self._m[_CHANGES] = changes
-            if window.numel():
-                self._add_slots(window, int(window.max()))
-
-    def dumps(self, path: str | Path) -> None:
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        state = {k: torch.as_tensor(v) for k, v in self.state_dict().items()}
-        TensorDict(state, batch_size=[]).memmap(path)
-
-    def loads(self, path: str | Path) -> None:
-        path = Path(path)
-        if not (path / "meta.json").exists():  # e.g. RandomSampler.dumps writes nothing
-            self.load_state_dict({})
-            return
-        self.load_state_dict(TensorDict.load_memmap(path).to_dict())
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = super().__getstate__()
-        del state["_m"]  # a numpy view: rebuilt from _meta
-        if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector
-            state["_meta"] = self._m.tolist()
-        elif not self._shared:
-            state["_owner_pid"] = -1  # a copy for another process: it must not take writes
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        if isinstance(state["_meta"], list):
-            state["_meta"] = _new_meta(state["_meta"])
-        if get_spawning_popen() is None and state["_owner_pid"] != -1 and not state["_shared"]:
-            state["_owner_pid"] = os.getpid()  # an unpickled copy (deepcopy, checkpoint)
-        state["_seen_storage"] = 0
-        self.__dict__.update(state)
-        self._views()
-
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(screening={self.screening}, window_size={self.window_size}, "
             f"capacity={self._capacity}, min_window={self._min_window})"
         )
-
-
-def _first_occurrences(index: torch.Tensor) -> torch.Tensor:
-    """``index`` without repeats, each slot at its first position."""
-    if index.numel() < 2:
-        return index
-    uniq, inverse = torch.unique(index, return_inverse=True)
-    if uniq.numel() == index.numel():
-        return index
-    first = torch.full((uniq.numel(),), index.numel(), dtype=torch.long)
-    first.scatter_reduce_(0, inverse, torch.arange(index.numel()), reduce="amin")
-    return index[first.sort().values]

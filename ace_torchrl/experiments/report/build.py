@@ -222,9 +222,21 @@ def _final_eval(by_label: dict[str, list[RunRecord]]) -> dict[str, Any]:
     return out
 
 
-def _aw_variants(by_label: dict[str, list[RunRecord]], tables: list, final_eval: dict) -> dict:
-    """ACE-D's AW variants (mode, rew_i) side by side, after change 1."""
+def _aw_variants(
+    by_label: dict[str, list[RunRecord]],
+    per_run: dict[str, list[dict]],
+    tables: list,
+    final_eval: dict,
+) -> dict:
+    """ACE-D's AW variants (mode, rew_i) side by side, after change 1, each paired over seeds
+    against the ``ace-d`` runs (the package default) on both teams' final levels."""
     from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
+
+    def versus_default(label: str, team: str) -> dict | None:
+        if label == "ace-d" or "ace-d" not in per_run:
+            return None
+        level = _by_seed(per_run[label], 1, team, "final_level")
+        return paired_difference(level, _by_seed(per_run["ace-d"], 1, team, "final_level"))
 
     rows = {}
     for label, runs in sorted(by_label.items()):
@@ -241,6 +253,8 @@ def _aw_variants(by_label: dict[str, list[RunRecord]], tables: list, final_eval:
             "hunters_level": t["hunters"][label]["final_level"],
             "prey_level": t["prey"][label]["final_level"],
             "hunters_vs_ma-d": t["hunters"][label].get("vs_ma-d", {}).get("final_level_rel"),
+            "hunters_vs_default": versus_default(label, "hunters"),
+            "prey_vs_default": versus_default(label, "prey"),
             "TR": ev.get("TR", mean_ci([])),
             "RT": ev.get("RT", mean_ci([])),
         }
@@ -297,6 +311,6 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "premise": _premise(per_run, n_changes),
         "shape": _shape(usable) if usable else {},
         "final_eval": final_eval,
-        "aw_variants": _aw_variants(by_label, tables, final_eval),
+        "aw_variants": _aw_variants(by_label, per_run, tables, final_eval),
         "paper": PAPER.get(preset, {}),
     }

@@ -168,16 +168,20 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         lines += [
             "## Adaptive Weighting variants (ACE-D)",
             "",
-            f"After change 1. The package default is mode `{d['mode']}`, rew_i `{d['rew_i']}`.",
+            f"After change 1. The package default is mode `{d['mode']}`, rew_i `{d['rew_i']}`"
+            " (the `ace-d` runs); each variant's final levels are paired over seeds against"
+            " them.",
             "",
-            "| label | mode | rew_i | n | hunters level | vs MA-D rel. | prey level | TR | RT |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            "| label | mode | rew_i | n | hunters level | vs MA-D rel. | hunters vs default"
+            " | prey level | prey vs default | TR | RT |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for label, row in aw["rows"].items():
             lines.append(
                 f"| {label} | {row['mode']} | {row['rew_i']} | {row['n']} | "
                 f"{cell(row['hunters_level'])} | {cell(row['hunters_vs_ma-d'], pct=True)} | "
-                f"{cell(row['prey_level'])} | {cell(row['TR'])} | {cell(row['RT'])} |"
+                f"{cell(row.get('hunters_vs_default'))} | {cell(row['prey_level'])} | "
+                f"{cell(row.get('prey_vs_default'))} | {cell(row['TR'])} | {cell(row['RT'])} |"
             )
         lines.append("")
     if "beside" in report:

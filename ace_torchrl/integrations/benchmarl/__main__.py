@@ -33,8 +33,11 @@ def main(cfg: DictConfig) -> None:
     experiment.run()
     seconds = time.perf_counter() - start
     fired = callbacks[0].hook.fired if callbacks else []
+    config, on_policy = experiment.config, experiment.on_policy
+    minibatches = -(-config.train_batch_size(on_policy) // config.train_minibatch_size(on_policy))
+    updates = experiment.n_iters_performed * config.n_optimizer_steps(on_policy) * minibatches
     print(
-        f"frames={experiment.total_frames} seconds={seconds:.1f} "
+        f"frames={experiment.total_frames} updates_per_group={updates} seconds={seconds:.1f} "
         f"env_steps_per_s={experiment.total_frames / seconds:.0f} changes_fired={fired}"
     )
 

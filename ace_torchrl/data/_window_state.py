@@ -1,0 +1,166 @@
+"""The window's state, between processes and across checkpoints: a mixin of
+:class:`~ace_torchrl.data.ChangePointSampler`.
+
+The sampler's write and sample paths live in :mod:`ace_torchrl.data.screening`; this module
+holds what moves the window elsewhere: TorchRL's ``state_dict``/``dumps``/``loads``, pickling
+(a copy gets its own state vector; a copy handed to another process refuses writes unless the
+window is shared) and :meth:`share_memory_`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections import OrderedDict
+from multiprocessing.context import get_spawning_popen
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+if TYPE_CHECKING:
+    from ace_torchrl.data.screening import ChangePointSampler
+
+# the state vector: screening flag, window size, changes so far, first slot of a run (-1: none)
+_SCREENING, _SIZE, _CHANGES, _RUN = range(4)
+
+
+def _new_meta(values: list[int] | tuple[int, ...] = (0, 0, 0, -1)) -> Any:
+    """The state vector, in memory that forked and spawned processes share (as TorchRL's
+    storages keep their length in a ``multiprocessing.Value``)."""
+    meta = multiprocessing.RawArray("q", 4)
+    np.frombuffer(meta, dtype=np.int64)[:] = values
+    return meta
+
+
+class WindowState:
+    """State, pickling and sharing of a :class:`~ace_torchrl.data.ChangePointSampler`'s window
+    (the attributes ``_window``, ``_member``, ``_m``, ``_meta``, ``_capacity``, ``_min_window``,
+    ``_shared`` and ``_owner_pid`` it sets up)."""
+
+    def share_memory_(self) -> ChangePointSampler:
+        """Move the window into shared memory, so that other processes' writes extend it.
+
+        Call it before the processes start (``ScreenedReplayBuffer.share()`` does). The window
+        is allocated at its full size, so the capacity must be known.
+
+        Raises:
+            ValueError: the capacity is not known yet, or the storage is unbounded.
+        """
+        if self._shared:
+            return self
+        if os.getpid() != self._owner_pid:
+            raise RuntimeError(
+                "ChangePointSampler.share_memory_() must be called in the process that owns the "
+                "window, before the other processes start"
+            )
+        if self._capacity is None or self._capacity >= 2**31:
+            raise ValueError(
+                f"ChangePointSampler.share_memory_() needs a bounded capacity to allocate the "
+                f"shared window, got capacity={self._capacity}: pass capacity= to the sampler or "
+                "give the storage a max_size"
+            )
+        window = torch.empty(self._capacity, dtype=torch.long)
+        member = torch.zeros(self._capacity, dtype=torch.bool)
+        n, k = self.window_size, min(self._member.numel(), self._capacity)
+        window[:n] = self._window[:n]
+        member[:k] = self._member[:k]
+        self._window, self._member = window.share_memory_(), member.share_memory_()
+        self._shared = True
+        return self
+
+    def _check_process(self, action: str = "write") -> None:
+        """While screening, refuse a write (or draw) that this process's window copy would get
+        wrong."""
+        if not self._shared and os.getpid() != self._owner_pid:
+            raise RuntimeError(
+                f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
+                "the window lives in the owner process's private memory, so this process cannot "
+                "follow it. Share the buffer before starting the processes ("
+                "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
+                "for a plain buffer)."
+            )
+
+    def state_dict(self) -> dict[str, Any]:
+        n = self.window_size
+        return OrderedDict(
+            screening=self.screening,
+            since_change=n,
+            window=self._window[:n].clone(),
+            num_changes=self.num_changes,
+            capacity=-1 if self._capacity is None else self._capacity,
+            min_window=-1 if self._min_window is None else self._min_window,
+        )
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; an empty dict (a ``RandomSampler``'s) means no change yet.
+
+        Raises:
+            ValueError: the saved capacity differs from this sampler's.
+        """
+        capacity = int(state_dict.get("capacity", -1))
+        if capacity > 0 and self._capacity is not None and capacity != self._capacity:
+            raise ValueError(
+                f"ChangePointSampler.load_state_dict: the state was saved with capacity="
+                f"{capacity}, this sampler has capacity={self._capacity}"
+            )
+        min_window = int(state_dict.get("min_window", -1))
+        if min_window > 0:
+            self._min_window = min_window
+        window = torch.as_tensor(state_dict.get("window", ()), dtype=torch.long).reshape(-1)
+        window = _first_occurrences(window[window >= 0])
+        self._end_screening()
+        if capacity > 0 and self._capacity is None:
+            self._capacity = capacity
+        self._m[_CHANGES] = int(state_dict.get("num_changes", 0))
+        if bool(state_dict.get("screening", False)):
+            changes = self.num_changes
+            self.mark_change()
+            self._m[_CHANGES] = changes
+            if window.numel():
+                self._add_slots(window, int(window.max()))
+
+    def dumps(self, path: str | Path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = {k: torch.as_tensor(v) for k, v in self.state_dict().items()}
+        TensorDict(state, batch_size=[]).memmap(path)
+
+    def loads(self, path: str | Path) -> None:
+        path = Path(path)
+        if not (path / "meta.json").exists():  # e.g. RandomSampler.dumps writes nothing
+            self.load_state_dict({})
+            return
+        self.load_state_dict(TensorDict.load_memmap(path).to_dict())
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        del state["_m"]  # a numpy view: rebuilt from _meta
+        if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector
+            state["_meta"] = self._m.tolist()
+        elif not self._shared:
+            state["_owner_pid"] = -1  # a copy for another process: it must not take writes
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if isinstance(state["_meta"], list):
+            state["_meta"] = _new_meta(state["_meta"])
+        if get_spawning_popen() is None and state["_owner_pid"] != -1 and not state["_shared"]:
+            state["_owner_pid"] = os.getpid()  # an unpickled copy (deepcopy, checkpoint)
+        state["_seen_storage"] = 0
+        self.__dict__.update(state)
+        self._views()
+
+
+def _first_occurrences(index: torch.Tensor) -> torch.Tensor:
+    """``index`` without repeats, each slot at its first position."""
+    if index.numel() < 2:
+        return index
+    uniq, inverse = torch.unique(index, return_inverse=True)
+    if uniq.numel() == index.numel():
+        return index
+    first = torch.full((uniq.numel(),), index.numel(), dtype=torch.long)
+    first.scatter_reduce_(0, inverse, torch.arange(index.numel()), reduce="amin")
+    return index[first.sort().values]
