@@ -43,7 +43,10 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
 
     The format is one raw file per leaf (``<key path>.bin``) and ``filled_rows.json``
     (keys, dtypes, trailing shapes, the storage's length). A resumed buffer samples exactly
-    what the dumped one held (``tests/test_checkpointing.py``).
+    what the dumped one held (``tests/test_checkpointing.py``). Such a directory loads only
+    through this checkpointer: a buffer with TorchRL's default one stops at the missing
+    ``storage_metadata.json`` (``FileNotFoundError``); give it ``checkpointer=
+    FilledRowsCheckpointer()`` (or set ``rb.storage.checkpointer``) before ``rb.loads``.
 
     Examples:
         >>> import tempfile, torch
