@@ -68,8 +68,9 @@ test-high: $(STAMP)
 # The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed. The two
 # locks differ only in torch, torchrl, tensordict and BenchMARL, so the report's statistics
 # tests (synthetic run trees through numpy, SciPy, rliable, lifelines and matplotlib, at the same
-# versions in both locks) and the paper-scale benchmark's smoke test run once, in test-high.
-LOW_RUN_ONCE := --ignore=tests/test_report.py \
+# versions in both locks) and the paper-scale benchmark's smoke test run once, in test-high; so
+# does the TorchRL test/rb harness's test (it targets the TorchRL whose test/rb it runs).
+LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor
 test-low: $(LOW_STAMP)
 	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" \

@@ -234,18 +234,27 @@ def test_final_cross_play_and_aw_variants(tmp_path):
         p: {"hunters": v, "prey": 0.0}
         for p, v in (("TT", 5.0), ("TR", 30.0), ("RT", 3.0), ("RR", 12.0))
     }
+
+    def shifted(seed: int, tr: float, rt_prey: float) -> dict:  # cross-play differing by seed
+        return {
+            **ev,
+            "TR": {"hunters": tr + 5 * seed, "prey": 0.0},
+            "RT": {"hunters": 3.0, "prey": rt_prey + seed},
+        }
+
     for seed in range(2):
         write_run(root, "ma-d", seed, curve(22.0, 3000.0, seed), final_eval=ev)
-        write_run(root, "ace-d", seed, curve(29.0, 1000.0, seed), final_eval=ev)
+        write_run(root, "ace-d", seed, curve(29.0, 1000.0, seed), final_eval=shifted(seed, 30, 1))
         write_run(
             root,
             "ace-d-paper_signed",
             seed,
             curve(25.0, 1000.0, seed),
             config={"aw_mode": "paper_signed"},
+            final_eval=shifted(seed, 32, 0.5),
         )
     report = build_report(root)
-    assert report["final_eval"]["ace-d"]["TR"]["mean"] == 30.0
+    assert report["final_eval"]["ace-d"]["TR"]["mean"] == 32.5
     rows = report["aw_variants"]["rows"]
     assert rows["ace-d-paper_signed"]["mode"] == "paper_signed"
     assert rows["ace-d"]["mode"] == report["aw_variants"]["default"]["mode"]
@@ -257,6 +266,11 @@ def test_final_cross_play_and_aw_variants(tmp_path):
     vs = rows["ace-d-paper_signed"]["hunters_vs_default"]
     assert vs["mean"] == pytest.approx(-4.0, abs=0.1) and vs["n"] == 2
     assert rows["ace-d"]["hunters_vs_default"] is None
+    # cross-play against the random opponent, paired: exactly +2 (TR) and -0.5 (RT, the prey)
+    assert rows["ace-d-paper_signed"]["TR_vs_default"]["mean"] == pytest.approx(2.0)
+    assert rows["ace-d-paper_signed"]["RT_vs_default"]["mean"] == pytest.approx(-0.5)
+    assert rows["ace-d-paper_signed"]["RT_vs_default"]["n"] == 2
+    assert rows["ace-d"]["TR_vs_default"] is None
 
 
 def test_the_papers_numbers_are_transcribed_consistently():

@@ -57,11 +57,10 @@ MODE_BOUNDS: dict[str, tuple[float, float]] = {
 #: or its episode's return; the benchmark is always computed on the same scale.
 AW_REWARDS: tuple[str, ...] = ("step", "return_to_go", "episode_return")
 #: The defaults of :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss` and the runner.
-#: Measured at 5 seeds (``reports/ablation/``, docs "Results"): ``one_plus`` and
-#: ``rew_i="step"`` lift ACE-D's hunters above these defaults (paired, intervals excluding 0)
-#: with weaker prey. They stay the defaults until fresh seeds confirm a variant: they were the
-#: defaults the ablation was planned with, and ``robust`` is the mode whose weight means the
-#: same thing for any sign and scale of reward.
+#: Chosen by measurement at 5 seeds (``reports/ablation/``, docs "Results"): ``one_plus`` and
+#: ``rew_i="step"`` lift ACE-D's hunters' final level above these defaults only with weaker
+#: prey, and in the cross-play against random opponents no variant beats them for either team;
+#: ``robust`` is also the only mode whose weight means the same thing for any sign of reward.
 DEFAULT_AW_MODE: AWMode = "robust"
 DEFAULT_AW_REWARD: AWReward = "return_to_go"
 

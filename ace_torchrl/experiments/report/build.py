@@ -229,7 +229,11 @@ def _aw_variants(
     final_eval: dict,
 ) -> dict:
     """ACE-D's AW variants (mode, rew_i) side by side, after change 1, each paired over seeds
-    against the ``ace-d`` runs (the package default) on both teams' final levels."""
+    against the ``ace-d`` runs (the package default): on both teams' final levels, and in the
+    final cross-play against a fixed (random) opponent, where a gain of one team cannot come
+    from a loss of the other: ``TR_vs_default`` (the hunters' return, trained hunters against
+    random prey) and ``RT_vs_default`` (the prey's return, random hunters against trained prey).
+    """
     from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
 
     def versus_default(label: str, team: str) -> dict | None:
@@ -237,6 +241,18 @@ def _aw_variants(
             return None
         level = _by_seed(per_run[label], 1, team, "final_level")
         return paired_difference(level, _by_seed(per_run["ace-d"], 1, team, "final_level"))
+
+    def cross_play(label: str, pair: str, team: str) -> dict[int, float]:
+        return {
+            r.seed: r.summary["final_eval"][pair][team]
+            for r in by_label.get(label, [])
+            if r.summary and pair in r.summary.get("final_eval", {})
+        }
+
+    def cross_play_versus_default(label: str, pair: str, team: str) -> dict | None:
+        if label == "ace-d" or "ace-d" not in by_label:
+            return None
+        return paired_difference(cross_play(label, pair, team), cross_play("ace-d", pair, team))
 
     rows = {}
     for label, runs in sorted(by_label.items()):
@@ -257,6 +273,8 @@ def _aw_variants(
             "prey_vs_default": versus_default(label, "prey"),
             "TR": ev.get("TR", mean_ci([])),
             "RT": ev.get("RT", mean_ci([])),
+            "TR_vs_default": cross_play_versus_default(label, "TR", "hunters"),
+            "RT_vs_default": cross_play_versus_default(label, "RT", "prey"),
         }
     return {"default": {"mode": DEFAULT_AW_MODE, "rew_i": DEFAULT_AW_REWARD}, "rows": rows}
 

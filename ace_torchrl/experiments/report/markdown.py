@@ -170,18 +170,22 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
             "",
             f"After change 1. The package default is mode `{d['mode']}`, rew_i `{d['rew_i']}`"
             " (the `ace-d` runs); each variant's final levels are paired over seeds against"
-            " them.",
+            " them, and so is the final cross-play against a random opponent: the hunters'"
+            " return in TR (trained hunters, random prey) and the prey's in RT (random"
+            " hunters, trained prey). TR and RT columns: the hunters' return.",
             "",
             "| label | mode | rew_i | n | hunters level | vs MA-D rel. | hunters vs default"
-            " | prey level | prey vs default | TR | RT |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            " | prey level | prey vs default | TR | RT | TR hunters vs default"
+            " | RT prey vs default |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for label, row in aw["rows"].items():
             lines.append(
                 f"| {label} | {row['mode']} | {row['rew_i']} | {row['n']} | "
                 f"{cell(row['hunters_level'])} | {cell(row['hunters_vs_ma-d'], pct=True)} | "
                 f"{cell(row.get('hunters_vs_default'))} | {cell(row['prey_level'])} | "
-                f"{cell(row.get('prey_vs_default'))} | {cell(row['TR'])} | {cell(row['RT'])} |"
+                f"{cell(row.get('prey_vs_default'))} | {cell(row['TR'])} | {cell(row['RT'])} | "
+                f"{cell(row.get('TR_vs_default'))} | {cell(row.get('RT_vs_default'))} |"
             )
         lines.append("")
     if "beside" in report:

@@ -1,0 +1,164 @@
+"""A pytest plugin that runs TorchRL's own replay-buffer tests with our components substituted.
+
+Loaded with ``-p ace_rb_substitute`` (this folder on ``PYTHONPATH``) and configured by the
+environment, it replaces, before the test modules are imported, the names the tests and the
+buffers' defaults use:
+
+``ACE_RB_SUBSTITUTE``
+    ``random`` (nothing replaced: the baseline), ``cps`` (``RandomSampler`` is a
+    ``ChangePointSampler`` that never screens), ``cps-screening`` (a ``ChangePointSampler``
+    that is screening from its construction: ``mark_change()`` before anything is written),
+    ``cps-screening-min1`` (the same with ``min_window=1``), ``srb`` (``TensorDictReplayBuffer``
+    is a ``ScreenedReplayBuffer`` wherever the test gives no sampler or a ``RandomSampler``),
+    ``srb-screening`` (the same, ``mark_change()`` right after construction).
+``ACE_RB_REPORT``
+    a JSON file written at the end of the session: per test node id, its outcome (``failed``
+    if any phase failed or errored, else ``skipped`` or ``passed``), whether it built the
+    substitute (in the baseline: a ``RandomSampler``), and the first line of its error.
+
+``RandomSampler(replacement=False)`` keeps RandomSampler's own dispatch to
+``SamplerWithoutReplacement``. Nothing of TorchRL is copied here; ``benchmarks/torchrl_rb_suite.py``
+runs the suite once per configuration and compares the outcomes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Any
+
+import pytest
+
+MODES = ("random", "cps", "cps-screening", "cps-screening-min1", "srb", "srb-screening")
+_BUILT = [False]
+_REPORT: dict[str, dict[str, Any]] = {}
+
+
+def _mode() -> str:
+    mode = os.environ.get("ACE_RB_SUBSTITUTE", "random")
+    if mode not in MODES:
+        raise pytest.UsageError(f"ACE_RB_SUBSTITUTE={mode!r} is not one of {', '.join(MODES)}")
+    return mode
+
+
+def _replace(original: type, substitute: type, *, internal: bool) -> None:
+    """Rebind ``original`` to ``substitute`` in torchrl's public namespaces (and internals)."""
+    for name, module in list(sys.modules.items()):
+        if module is None or not name.startswith("torchrl"):
+            continue
+        public = name in ("torchrl.data", "torchrl.data.replay_buffers") or name.endswith(
+            ("samplers", "replay_buffers.replay_buffers")
+        )
+        if not (public or internal):
+            continue
+        if getattr(module, original.__name__, None) is original:
+            setattr(module, original.__name__, substitute)
+
+
+def _sampler_substitute(mode: str) -> type:
+    from torchrl.data import SamplerWithoutReplacement
+    from torchrl.data.replay_buffers.samplers import base as sampler_base
+
+    from ace_torchrl.data import ChangePointSampler
+
+    screening = mode != "cps"
+    min_window = 1 if mode == "cps-screening-min1" else None
+
+    class RandomSampler(ChangePointSampler):  # the name the tests' messages and reprs expect
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            kwargs.setdefault("min_window", min_window)
+            super().__init__(*args, **kwargs)
+            _BUILT[0] = True
+            if screening:
+                self.mark_change()
+
+    dispatch = getattr(sampler_base, "_REPLACEMENT_DISPATCH", None)
+    if dispatch is not None:  # RandomSampler(replacement=False): TorchRL's own dispatch
+        dispatch[RandomSampler] = SamplerWithoutReplacement
+    return RandomSampler
+
+
+def _buffer_substitute(mode: str) -> type:
+    from torchrl.data import RandomSampler as TorchRLRandomSampler
+    from torchrl.data import TensorDictReplayBuffer as Original
+
+    from ace_torchrl.data import ScreenedReplayBuffer
+
+    screening = mode == "srb-screening"
+
+    class TensorDictReplayBuffer(ScreenedReplayBuffer):
+        def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+            sampler = kwargs.get("sampler")
+            foreign = args or not (sampler is None or type(sampler) is TorchRLRandomSampler)
+            if foreign and cls is TensorDictReplayBuffer:
+                return Original(*args, **kwargs)  # another sampler: not ours to replace
+            return super().__new__(cls)
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            if type(kwargs.get("sampler")) is TorchRLRandomSampler:
+                kwargs.pop("sampler")
+            super().__init__(*args, **kwargs)
+            _BUILT[0] = True
+            if screening:
+                self.mark_change()
+
+    return TensorDictReplayBuffer
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    mode = _mode()
+    config.stash[_MODE_KEY] = mode
+    if mode == "random":
+        _track_original()
+        return
+    import torchrl.data  # noqa: F401  (every torchrl.data module is imported now)
+    from torchrl.data import RandomSampler, TensorDictReplayBuffer
+
+    if mode.startswith("cps"):
+        _replace(RandomSampler, _sampler_substitute(mode), internal=True)  # defaults too
+    else:
+        _replace(TensorDictReplayBuffer, _buffer_substitute(mode), internal=False)
+
+
+def _track_original() -> None:
+    """In the baseline, record which tests build a RandomSampler (for the same counts)."""
+    from torchrl.data import RandomSampler
+
+    init = RandomSampler.__init__
+
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        _BUILT[0] = True
+
+    RandomSampler.__init__ = __init__
+
+
+_MODE_KEY = pytest.StashKey[str]()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    _BUILT[0] = False
+    yield
+    _REPORT.setdefault(item.nodeid, {"outcome": "passed", "error": None})["built"] = _BUILT[0]
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    entry = _REPORT.setdefault(report.nodeid, {"outcome": "passed", "error": None})
+    if report.failed:
+        if entry["outcome"] != "failed":
+            crash = getattr(report.longrepr, "reprcrash", None)
+            entry["error"] = (
+                crash.message.splitlines()[0][:300] if crash else str(report.longrepr)[:300]
+            )
+        entry["outcome"] = "failed"
+    elif report.skipped and entry["outcome"] == "passed":
+        entry["outcome"] = "skipped"
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    out = os.environ.get("ACE_RB_REPORT")
+    if out:
+        with open(out, "w") as f:
+            json.dump(_REPORT, f, indent=0, sort_keys=True)
