@@ -26,6 +26,10 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent / "torchrl_rb"
+# Ray and RPC tests build their buffers in processes of their own, which the plugin's
+# substitution does not reach: they would measure TorchRL's classes only (and take most of the
+# suite's time). ``--with-distributed`` runs them too.
+DISTRIBUTED = "test_rb_distributed.py"
 MODES = ("random", "cps", "cps-screening", "cps-screening-min1", "srb", "srb-screening")
 
 
@@ -83,10 +87,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--modes", default=",".join(MODES))
     p.add_argument("--out", type=Path, default=None, help="keep logs, reports, failure lists")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--with-distributed", action="store_true", help=f"also run {DISTRIBUTED}")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)  # after --: pytest's own arguments
     args = p.parse_args(argv[:cut])
     args.pytest_args = argv[cut + 1 :]
+    if not args.with_distributed:
+        args.pytest_args.append(f"--ignore={args.tests / DISTRIBUTED}")
     modes = [m for m in args.modes.split(",") if m]
     unknown = [m for m in modes if m not in MODES]
     if unknown:

@@ -111,6 +111,9 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
     # ---------------------------------------------------------------- specs and phases
     def _make_specs(self, env) -> None:
         super()._make_specs(env)
+        # ``self.scenario`` goes through EnvBase.__getattr__, which lists the env's dir() on
+        # every access (~1 ms): the step reads the scenario directly.
+        self._scenario = env.scenario
         if list(self.group_map) != [HUNTER_GROUP, PREY_GROUP]:
             raise ValueError(
                 f"group_map must be the default {{{HUNTER_GROUP!r}: hunters, {PREY_GROUP!r}: "
@@ -138,7 +141,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         return self._env.world.agents, self._env.world.landmarks
 
     def _active_phase_tensor(self) -> torch.Tensor:
-        return self.scenario.active_phases
+        return self._scenario.active_phases
 
     def _set_seed(self, seed: int | None) -> None:
         super()._set_seed(seed)
@@ -163,7 +166,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
 
     # ------------------------------------------------------------------- reset/step
     def _observations(self) -> dict[str, torch.Tensor]:
-        teams = self.scenario.observe_teams()
+        teams = self._scenario.observe_teams()
         return {HUNTER_GROUP: teams[True], PREY_GROUP: teams[False]}
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -175,9 +178,9 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         if mask is None:
             self._env.reset(return_observations=False)
         elif mask.any():
-            self.scenario.env_reset_world_at(mask)  # one vectorised call, not a loop
+            self._scenario.env_reset_world_at(mask)  # one vectorised call, not a loop
         self._book.reset(mask)
-        return self._book.reset_output(self._observations(), self.scenario.active_phases)
+        return self._book.reset_output(self._observations(), self._scenario.active_phases)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = [
@@ -195,7 +198,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
             PREY_GROUP: rewards[:, n_hunters:].unsqueeze(-1),
         }
         return self._book.step_output(
-            self._observations(), per_group, terminated, self.scenario.active_phases
+            self._observations(), per_group, terminated, self._scenario.active_phases
         )
 
     def _simulate(self, actions: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,7 +209,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         (``simple_tag``) the world ends in exactly the same state without that (the tests
         compare both step for step). Returns rewards ``[B, N]`` and terminated ``[B, 1]``.
         """
-        env, world, scenario = self._env, self._env.world, self.scenario
+        env, world, scenario = self._env, self._env.world, self._scenario
         for agent, action in zip(env.agents, actions, strict=True):
             r = agent.action.u_range_tensor
             agent.action.u = (
