@@ -12,6 +12,8 @@ substituted, the same run otherwise)::
 The last line is one JSON object: per configuration the tests run, failed (failures and
 errors), failed and not failed in the baseline, the tests that built the substitute and how
 many of those failed. ``--out`` keeps each run's log, per-test report and failure list.
+``test_rb_distributed.py`` (Ray, RPC) is left out unless ``--with-distributed``: its buffers
+live in other processes, which the substitution does not reach.
 """
 
 from __future__ import annotations
