@@ -58,8 +58,11 @@ def _replace(original: type, substitute: type, *, internal: bool) -> None:
 
 def _sampler_substitute(mode: str) -> type:
     from torchrl.data import SamplerWithoutReplacement
-    from torchrl.data.replay_buffers.samplers import base as sampler_base
 
+    try:
+        from torchrl.data.replay_buffers.samplers import base as sampler_base
+    except ImportError:  # torchrl < 0.15: one samplers module, no replacement=False dispatch
+        sampler_base = None
     from ace_torchrl.data import ChangePointSampler
 
     screening = mode != "cps"
