@@ -76,6 +76,10 @@ def _parser() -> argparse.ArgumentParser:
         "--beside", default=None, help="another tree reported beside (e.g. MPE runs)"
     )
     report.add_argument("--beside-label", default="beside")
+    index = sub.add_parser(
+        "report-index", help="REPORTS_DIR/README.md: the paper's claims by setting and change"
+    )
+    index.add_argument("reports_dir", help="holding <preset>/summary.json (ace-torchrl report)")
     return parser
 
 
@@ -190,6 +194,18 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_index(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.report.index import write_index
+
+    try:
+        readme = write_index(args.reports_dir)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"ace-torchrl: error: {err}", file=sys.stderr)
+        return 2
+    print(f"index written to {readme}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -202,6 +218,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _sweep(args)
         if args.command == "report":
             return _report(args)
+        if args.command == "report-index":
+            return _report_index(args)
         run = Run(_config(args)) if args.command == "train" else Run.resume(args.run_dir)
     except ConfigError as err:
         print(f"ace-torchrl: error: {err}", file=sys.stderr)

@@ -1,0 +1,128 @@
+"""``reports/README.md``: each of the paper's claims by setting and change, in one table.
+
+Reads the ``summary.json`` that ``ace-torchrl report`` wrote into ``REPORTS_DIR/<preset>/``
+for every setting of the paper (:data:`~ace_torchrl.experiments.report.paper.PAPER`), and
+puts the paper's value beside ours (the paired estimate with its 95% interval and n) and the
+verdict. A setting without a report, or a change its report does not have, is listed as not
+run: nothing is filled in.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ace_torchrl.experiments.report.build import CLAIMS
+from ace_torchrl.experiments.report.markdown import cell
+from ace_torchrl.experiments.report.paper import PAPER
+
+__all__ = ["SENTENCES", "build_index", "index_markdown", "write_index"]
+
+#: The paper's sentence each claim tests (the abstract's figures; section 4's definition).
+SENTENCES = {
+    "trapped": "If σ ≤ τ, it is considered to be trapped in local optimum (section 4; τ = -0.2)",
+    "reward": "with more than 25% improvement in stable reward (abstract)",
+    "speed": "and more than 23% improvement in training efficiency (abstract)",
+}
+
+#: What each setting is, in the paper's words (the tables the reports sit beside).
+SETTINGS = {
+    "ablation": "Table 3: the ablation (one change)",
+    "obstacles": "Table 4, scenario 1: obstacles appear",
+    "agents_bunker": "Table 4, scenario 2: a bunker hides agents",
+    "compound": "Table 4, scenario 3: a compound change",
+    "continuous_1": "Table 5: two successive changes",
+    "continuous_2": "Table 6: two successive changes",
+}
+
+
+def _paper_value(preset: str, change: int, key: str) -> float | None:
+    rows = PAPER.get(preset, {}).get(change, {})
+    if key == "trapped":
+        return rows.get("ma-d", {}).get("sigma")
+    if key == "reward":
+        rgr = rows.get("ace-d", {}).get("rgr")
+        return None if rgr is None else rgr / 100
+    k_mas, k_aced = rows.get("ma-s", {}).get("k"), rows.get("ace-d", {}).get("k")
+    return None if not k_mas or k_aced is None else (k_mas - k_aced) / k_mas
+
+
+def build_index(reports_dir: str | Path) -> dict[str, Any]:
+    """One row per (setting, change, claim): the paper's value, ours, the verdict.
+
+    Examples:
+        >>> import tempfile
+        >>> rows = build_index(tempfile.mkdtemp())["rows"]
+        >>> rows[0]["preset"], rows[0]["claim"], rows[0]["verdict"]
+        ('ablation', 'trapped', 'not run')
+        >>> round(rows[0]["paper"], 3)
+        -0.244
+    """
+    root = Path(reports_dir)
+    out: list[dict[str, Any]] = []
+    for preset, changes in PAPER.items():
+        path = root / preset / "summary.json"
+        report = json.loads(path.read_text()) if path.exists() else None
+        if report is not None and report.get("preset") != preset:
+            raise ValueError(
+                f"{path} is a report of preset {report.get('preset')!r}, not {preset!r}"
+            )
+        claims = {(c["change"], c["key"]): c for c in (report or {}).get("claims", [])}
+        for change in changes:
+            for key in CLAIMS:
+                row = {
+                    "preset": preset,
+                    "change": change,
+                    "claim": key,
+                    "paper": _paper_value(preset, change, key),
+                }
+                found = claims.get((change, key))
+                if found is None:
+                    why = "no report" if report is None else "this change is not in the report"
+                    row.update(verdict="not run", reason=why, ours=None)
+                else:
+                    row.update(verdict=found["verdict"], reason=found["reason"], ours=found["stat"])
+                out.append(row)
+    return {"reports_dir": str(root), "claims": CLAIMS, "sentences": SENTENCES, "rows": out}
+
+
+def index_markdown(index: dict[str, Any]) -> str:
+    """The table, then the paper's sentence each claim tests."""
+    lines = [
+        "# The paper's claims, setting by setting",
+        "",
+        "Written by `ace-torchrl report-index` from each setting's `summary.json` (see each"
+        " setting's `summary.md` for its tables and figures). Ours: the paired difference over"
+        " seeds on the evaluation curves, with its 95% bootstrap interval and the number of"
+        " paired seeds; *not run*: no runs yet, nothing filled in.",
+        "",
+        "| setting | change | claim | paper | ours [95%] | n | verdict |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in index["rows"]:
+        pct = row["claim"] != "trapped"
+        paper = "n/a" if row["paper"] is None else cell({"mean": row["paper"]}, 3, pct=pct)
+        ours = row["ours"]
+        verdict = row["verdict"] + (f" ({row['reason']})" if row["reason"] else "")
+        lines.append(
+            f"| {SETTINGS.get(row['preset'], row['preset'])} (`{row['preset']}`) | "
+            f"{row['change']} | {CLAIMS[row['claim']]} | {paper} | "
+            f"{cell(ours, 3, pct=pct)} | {(ours or {}).get('n', 0)} | {verdict} |"
+        )
+    lines += ["", "## What each claim tests", ""]
+    lines += [f'- {CLAIMS[k]}: "{s}"' for k, s in SENTENCES.items()]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_index(reports_dir: str | Path) -> Path:
+    """``REPORTS_DIR/README.md`` and ``REPORTS_DIR/index.json``; returns the README's path."""
+    root = Path(reports_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"reports_dir: {root} is not a directory")
+    index = build_index(root)
+    (root / "index.json").write_text(json.dumps(index, indent=2))
+    readme = root / "README.md"
+    readme.write_text(index_markdown(index))
+    return readme
