@@ -78,7 +78,7 @@ def summarize(runs: dict[str, dict]) -> dict:
             "failed_not_in_baseline": len(failed - base_failed),
             "built": len(built),
             "failed_among_built": len(failed & built),
-            "seconds": round(run["seconds"], 1),
+            "seconds": None if run["seconds"] is None else round(run["seconds"], 1),
         }
     return summary
 
@@ -90,6 +90,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=None, help="keep logs, reports, failure lists")
     p.add_argument("--json", action="store_true")
     p.add_argument("--with-distributed", action="store_true", help=f"also run {DISTRIBUTED}")
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="a mode whose report is already in --out is read, not rerun (split a long run)",
+    )
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)  # after --: pytest's own arguments
     args = p.parse_args(argv[:cut])
@@ -104,7 +109,13 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"tests: {args.tests} holds no test_*.py (TorchRL's test/rb folder?)")
     out = args.out or Path(tempfile.mkdtemp(prefix="torchrl_rb_"))
     out.mkdir(parents=True, exist_ok=True)
-    runs = {m: run_mode(args.tests.resolve(), m, out, args.pytest_args) for m in modes}
+    runs = {}
+    for m in modes:
+        done = out / f"{m}.json"
+        if args.reuse and done.exists():
+            runs[m] = {"tests": json.loads(done.read_text()), "seconds": None}
+        else:
+            runs[m] = run_mode(args.tests.resolve(), m, out, args.pytest_args)
     base = runs.get("random", {"tests": {}})["tests"]
     for mode, run in runs.items():  # one line per failure: id, then its error's first line
         lines = [
