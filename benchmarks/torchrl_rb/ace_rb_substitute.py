@@ -29,6 +29,11 @@ import sys
 from typing import Any
 
 import pytest
+from torchrl.data import RandomSampler as _TorchRLRandomSampler
+from torchrl.data import SamplerWithoutReplacement
+from torchrl.data import TensorDictReplayBuffer as _TorchRLBuffer
+
+from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer
 
 MODES = ("random", "cps", "cps-screening", "cps-screening-min1", "srb", "srb-screening")
 _BUILT = [False]
@@ -56,57 +61,50 @@ def _replace(original: type, substitute: type, *, internal: bool) -> None:
             setattr(module, original.__name__, substitute)
 
 
-def _sampler_substitute(mode: str) -> type:
-    from torchrl.data import SamplerWithoutReplacement
-
-    try:
-        from torchrl.data.replay_buffers.samplers import base as sampler_base
-    except ImportError:  # torchrl < 0.15: one samplers module, no replacement=False dispatch
-        sampler_base = None
-    from ace_torchrl.data import ChangePointSampler
-
-    screening = mode != "cps"
-    min_window = 1 if mode == "cps-screening-min1" else None
-
-    class RandomSampler(ChangePointSampler):  # the name the tests' messages and reprs expect
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            kwargs.setdefault("min_window", min_window)
-            super().__init__(*args, **kwargs)
-            _BUILT[0] = True
-            if screening:
-                self.mark_change()
-
-    dispatch = getattr(sampler_base, "_REPLACEMENT_DISPATCH", None)
-    if dispatch is not None:  # RandomSampler(replacement=False): TorchRL's own dispatch
-        dispatch[RandomSampler] = SamplerWithoutReplacement
-    return RandomSampler
+_MODE = os.environ.get("ACE_RB_SUBSTITUTE", "random")
+_SCREENING = _MODE in ("cps-screening", "cps-screening-min1", "srb-screening")
+_MIN_WINDOW = 1 if _MODE == "cps-screening-min1" else None
 
 
-def _buffer_substitute(mode: str) -> type:
-    from torchrl.data import RandomSampler as TorchRLRandomSampler
-    from torchrl.data import TensorDictReplayBuffer as Original
+# Module-level classes, so that the tests that pickle a buffer (into another process, or a
+# checkpoint) find them: the plugin's folder is on the children's PYTHONPATH too. Named as
+# the classes they stand in for, for the tests' messages and reprs.
+class RandomSampler(ChangePointSampler):
+    """A ``ChangePointSampler`` under TorchRL's name; screening from construction if asked."""
 
-    from ace_torchrl.data import ScreenedReplayBuffer
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("min_window", _MIN_WINDOW)
+        super().__init__(*args, **kwargs)
+        _BUILT[0] = True
+        if _SCREENING:
+            self.mark_change()
 
-    screening = mode == "srb-screening"
 
-    class TensorDictReplayBuffer(ScreenedReplayBuffer):
-        def __new__(cls, *args: Any, **kwargs: Any) -> Any:
-            sampler = kwargs.get("sampler")
-            foreign = args or not (sampler is None or type(sampler) is TorchRLRandomSampler)
-            if foreign and cls is TensorDictReplayBuffer:
-                return Original(*args, **kwargs)  # another sampler: not ours to replace
-            return super().__new__(cls)
+class TensorDictReplayBuffer(ScreenedReplayBuffer):
+    """A ``ScreenedReplayBuffer`` wherever TorchRL's would get no sampler or a RandomSampler."""
 
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            if type(kwargs.get("sampler")) is TorchRLRandomSampler:
-                kwargs.pop("sampler")
-            super().__init__(*args, **kwargs)
-            _BUILT[0] = True
-            if screening:
-                self.mark_change()
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        sampler = kwargs.get("sampler")
+        foreign = args or not (sampler is None or type(sampler) is _TorchRLRandomSampler)
+        if foreign and cls is TensorDictReplayBuffer:
+            return _TorchRLBuffer(*args, **kwargs)  # another sampler: not ours to replace
+        return super().__new__(cls)
 
-    return TensorDictReplayBuffer
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        if type(kwargs.get("sampler")) is _TorchRLRandomSampler:
+            kwargs.pop("sampler")
+        super().__init__(*args, **kwargs)
+        _BUILT[0] = True
+        if _SCREENING:
+            self.mark_change()
+
+
+try:  # RandomSampler(replacement=False): TorchRL's own dispatch (torchrl >= 0.15)
+    from torchrl.data.replay_buffers.samplers import base as _sampler_base
+
+    _sampler_base._REPLACEMENT_DISPATCH[RandomSampler] = SamplerWithoutReplacement
+except (ImportError, AttributeError):  # torchrl < 0.15: one samplers module, no dispatch
+    pass
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -115,26 +113,21 @@ def pytest_configure(config: pytest.Config) -> None:
     if mode == "random":
         _track_original()
         return
-    import torchrl.data  # noqa: F401  (every torchrl.data module is imported now)
-    from torchrl.data import RandomSampler, TensorDictReplayBuffer
-
     if mode.startswith("cps"):
-        _replace(RandomSampler, _sampler_substitute(mode), internal=True)  # defaults too
+        _replace(_TorchRLRandomSampler, RandomSampler, internal=True)  # the defaults too
     else:
-        _replace(TensorDictReplayBuffer, _buffer_substitute(mode), internal=False)
+        _replace(_TorchRLBuffer, TensorDictReplayBuffer, internal=False)
 
 
 def _track_original() -> None:
     """In the baseline, record which tests build a RandomSampler (for the same counts)."""
-    from torchrl.data import RandomSampler
-
-    init = RandomSampler.__init__
+    init = _TorchRLRandomSampler.__init__
 
     def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
         init(self, *args, **kwargs)
         _BUILT[0] = True
 
-    RandomSampler.__init__ = __init__
+    _TorchRLRandomSampler.__init__ = __init__
 
 
 _MODE_KEY = pytest.StashKey[str]()
