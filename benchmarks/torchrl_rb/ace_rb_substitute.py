@@ -55,8 +55,8 @@ def _replace(original: type, substitute: type, *, internal: bool) -> None:
         public = name in ("torchrl.data", "torchrl.data.replay_buffers") or name.endswith(
             ("samplers", "replay_buffers.replay_buffers")
         )
-        if not (public or internal):
-            continue
+        if not (public or internal) or (not internal and name == original.__module__):
+            continue  # the defining module keeps its class: TorchRL's own instances pickle
         if getattr(module, original.__name__, None) is original:
             setattr(module, original.__name__, substitute)
 
@@ -80,8 +80,22 @@ class RandomSampler(ChangePointSampler):
             self.mark_change()
 
 
-class TensorDictReplayBuffer(ScreenedReplayBuffer):
-    """A ``ScreenedReplayBuffer`` wherever TorchRL's would get no sampler or a RandomSampler."""
+class _CoversTorchRLs(type(ScreenedReplayBuffer)):
+    """``isinstance(TorchRL's buffer, the stand-in)`` is True, as it is for the name it takes."""
+
+    def __instancecheck__(cls, obj: Any) -> bool:
+        return isinstance(obj, _TorchRLBuffer) or super().__instancecheck__(obj)
+
+    def __subclasscheck__(cls, sub: type) -> bool:
+        return issubclass(sub, _TorchRLBuffer) or super().__subclasscheck__(sub)
+
+
+class TensorDictReplayBuffer(ScreenedReplayBuffer, metaclass=_CoversTorchRLs):
+    """A ``ScreenedReplayBuffer`` wherever TorchRL's would get no sampler or a RandomSampler.
+
+    With another sampler the test gets TorchRL's own buffer, which ``isinstance`` counts as
+    this class, as the test expects of the name.
+    """
 
     def __new__(cls, *args: Any, **kwargs: Any) -> Any:
         sampler = kwargs.get("sampler")
