@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from typing import Any
 
@@ -167,8 +168,21 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
         entry["outcome"] = "skipped"
 
 
-def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+def _dump() -> None:
     out = os.environ.get("ACE_RB_REPORT")
     if out:
         with open(out, "w") as f:
             json.dump(_REPORT, f, indent=0, sort_keys=True)
+
+
+def _dump_and_exit(signum: int, frame: Any) -> None:  # a test that hangs, killed: keep the rest
+    _dump()
+    sys.exit(128 + signum)
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    signal.signal(signal.SIGTERM, _dump_and_exit)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    _dump()
