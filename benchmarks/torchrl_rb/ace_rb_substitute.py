@@ -41,13 +41,6 @@ _BUILT = [False]
 _REPORT: dict[str, dict[str, Any]] = {}
 
 
-def _mode() -> str:
-    mode = os.environ.get("ACE_RB_SUBSTITUTE", "random")
-    if mode not in MODES:
-        raise pytest.UsageError(f"ACE_RB_SUBSTITUTE={mode!r} is not one of {', '.join(MODES)}")
-    return mode
-
-
 def _replace(original: type, substitute: type, *, internal: bool) -> None:
     """Rebind ``original`` to ``substitute`` in torchrl's public namespaces (and internals)."""
     for name, module in list(sys.modules.items()):
@@ -123,8 +116,9 @@ except (ImportError, AttributeError):  # torchrl < 0.15: one samplers module, no
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    mode = _mode()
-    config.stash[_MODE_KEY] = mode
+    mode = _MODE
+    if mode not in MODES:
+        raise pytest.UsageError(f"ACE_RB_SUBSTITUTE={mode!r} is not one of {', '.join(MODES)}")
     if mode == "random":
         _track_original()
         return
@@ -143,9 +137,6 @@ def _track_original() -> None:
         _BUILT[0] = True
 
     _TorchRLRandomSampler.__init__ = __init__
-
-
-_MODE_KEY = pytest.StashKey[str]()
 
 
 @pytest.hookimpl(hookwrapper=True)
