@@ -13,7 +13,10 @@ The last line is one JSON object: per configuration the tests run, failed (failu
 errors), failed and not failed in the baseline, the tests that built the substitute and how
 many of those failed. ``--out`` keeps each run's log, per-test report and failure list.
 ``test_rb_distributed.py`` (Ray, RPC) is left out unless ``--with-distributed``: its buffers
-live in other processes, which the substitution does not reach.
+live in other processes, which the substitution does not reach. Each test runs under
+pytest-timeout (``--timeout``, default 300 s): a test that waits forever on a worker process
+the substitute refused (e.g. a queue the worker never fills) is a counted failure, not a
+hung suite.
 """
 
 from __future__ import annotations
@@ -91,6 +94,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--json", action="store_true")
     p.add_argument("--with-distributed", action="store_true", help=f"also run {DISTRIBUTED}")
     p.add_argument(
+        "--timeout",
+        type=float,
+        default=300.0,
+        help="seconds per test (pytest-timeout) before it fails as hung; 0: no limit",
+    )
+    p.add_argument(
         "--reuse",
         action="store_true",
         help="a mode whose report is already in --out is read, not rerun (split a long run)",
@@ -101,6 +110,14 @@ def main(argv: list[str] | None = None) -> dict:
     args.pytest_args = argv[cut + 1 :]
     if not args.with_distributed:
         args.pytest_args.append(f"--ignore={args.tests / DISTRIBUTED}")
+    if args.timeout < 0:
+        p.error(f"--timeout must be >= 0 seconds, got {args.timeout}")
+    if args.timeout:
+        try:
+            import pytest_timeout  # noqa: F401  (pytest loads it by its entry point)
+        except ImportError:
+            p.error("--timeout needs pytest-timeout (the dev extra); pass --timeout 0 without")
+        args.pytest_args.append(f"--timeout={args.timeout:g}")
     modes = [m for m in args.modes.split(",") if m]
     unknown = [m for m in modes if m not in MODES]
     if unknown:

@@ -30,6 +30,7 @@ from torchrl.data import (
     RandomSampler,
     ReplayBuffer,
     ReplayBufferEnsemble,
+    RoundRobinWriter,
     TensorDictMaxValueWriter,
 )
 
@@ -533,3 +534,39 @@ class TestRefusals:
         other = ScreenedReplayBuffer(storage=LazyTensorStorage(200))
         with pytest.raises(ValueError, match=r"capacity=100.*capacity=200"):
             other.sampler.load_state_dict(small.sampler.state_dict())
+
+
+class TestCompile:
+    """TorchRL's compilable buffer: ``extend`` + ``sample`` under ``torch.compile``, no recompiles.
+
+    The window's size changes at every write; it must stay host-side bookkeeping, not a value
+    torch.compile guards on (which recompiled at each call, 48 times in TorchRL's own test).
+    """
+
+    def test_extend_and_sample_do_not_recompile(self, screening):
+        from torch._dynamo import config as dynamo_config
+
+        torch._dynamo.reset()
+        sampler = ChangePointSampler()
+        if screening:
+            sampler.mark_change()
+        rb = ReplayBuffer(
+            storage=LazyTensorStorage(1100, compilable=True),
+            sampler=sampler,
+            writer=RoundRobinWriter(compilable=True),
+            batch_size=3,
+            compilable=True,
+        )
+        data = torch.randn(100, 1)
+
+        @torch.compile(backend="eager")  # dynamo's guards are the same on every backend
+        def extend_and_sample(x):
+            rb.extend(x)
+            return rb.sample()
+
+        for _ in range(3):  # TorchRL's test lets the first three calls compile
+            extend_and_sample(data)
+        with dynamo_config.patch(error_on_recompile=True):
+            for _ in range(7):
+                out = extend_and_sample(data)
+        assert out.shape == (3, 1) and sampler.window_size == (1000 if screening else 0)

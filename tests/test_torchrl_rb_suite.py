@@ -50,6 +50,14 @@ def test_a_small_window_still_samples():
     assert rb.sample()["x"].eq(1).all()
 
 
+def test_waits_forever_on_a_refused_screening_sampler():
+    import time
+
+    if RandomSampler().__class__.__module__ != "torchrl.data.replay_buffers.samplers":
+        if getattr(RandomSampler(), "screening", False):
+            time.sleep(600)  # as a test whose worker process died waits on its queue
+
+
 def test_touches_nothing():
     pass
 
@@ -66,7 +74,8 @@ def results(tmp_path_factory):
     out = tests.parent / "out"
     suite = runpy.run_path(str(BENCH / "torchrl_rb_suite.py"), run_name="bench")
     modes = "random,cps-screening,srb-screening"  # each a pytest session of its own
-    return suite["main"]([str(tests), "--modes", modes, "--out", str(out)]), out
+    args = [str(tests), "--modes", modes, "--out", str(out), "--timeout", "5"]
+    return suite["main"](args), out
 
 
 def _failed(out: Path, mode: str) -> dict[str, str]:
@@ -76,11 +85,11 @@ def _failed(out: Path, mode: str) -> dict[str, str]:
 
 def test_the_baseline_substitutes_nothing(results):
     summary, out = results
-    assert summary["random"]["tests"] == 8
+    assert summary["random"]["tests"] == 9
     assert _failed(out, "random") == {"test_fails_everywhere": "baseline"}
     assert summary["random"]["failed_not_in_baseline"] == 0
     # RandomSampler is built by the sampler tests and the buffers' defaults (not Prioritized)
-    assert summary["random"]["built"] == 4
+    assert summary["random"]["built"] == 5
 
 
 def test_the_sampler_substitution_reaches_the_tests_and_the_defaults(results):
@@ -89,11 +98,19 @@ def test_the_sampler_substitution_reaches_the_tests_and_the_defaults(results):
         "test_sampler_is_torchrls": "new",
         "test_default_sampler_is_torchrls": "new",
         "test_a_small_window_still_samples": "new",  # min_window defaults to the batch size
+        "test_waits_forever_on_a_refused_screening_sampler": "new",  # pytest-timeout's limit
         "test_fails_everywhere": "baseline",
     }
-    assert summary["cps-screening"]["failed_not_in_baseline"] == 3
-    assert summary["cps-screening"]["built"] == 4  # replacement=False: TorchRL's own dispatch
-    assert summary["cps-screening"]["failed_among_built"] == 3
+    assert summary["cps-screening"]["failed_not_in_baseline"] == 4
+    assert summary["cps-screening"]["built"] == 5  # replacement=False: TorchRL's own dispatch
+    assert summary["cps-screening"]["failed_among_built"] == 4
+
+
+def test_a_hung_test_fails_by_timeout_and_the_suite_goes_on(results):
+    _, out = results
+    rows = [r.split("\t") for r in (out / "cps-screening.failed").read_text().splitlines()]
+    errors = {node.split("::")[-1]: error for node, _, error in rows}
+    assert "Timeout" in errors["test_waits_forever_on_a_refused_screening_sampler"]
 
 
 def test_the_buffer_substitution_keeps_other_samplers_on_torchrls_buffer(results):

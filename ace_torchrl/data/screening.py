@@ -245,6 +245,12 @@ class ChangePointSampler(WindowState, Sampler):
     def extend(self, index: torch.Tensor | tuple | None) -> None:
         if index is None or not self._m[_SCREENING]:
             return  # the screening flag is shared with other processes, even unshared
+        self._extend_window(index)
+
+    # Host-side bookkeeping whose sizes change with every write: kept out of torch.compile's
+    # graphs, which would otherwise guard on the window's size and recompile at each call.
+    @torch.compiler.disable
+    def _extend_window(self, index: torch.Tensor | tuple) -> None:
         self._check_process()
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
             raise ValueError(
@@ -398,11 +404,15 @@ class ChangePointSampler(WindowState, Sampler):
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         self._see(storage)
-        screening, n, _, start = self._m.tolist()
-        if not screening:
+        if not self._m[_SCREENING]:
             if len(storage) == 0:
                 raise RuntimeError(_EMPTY_STORAGE_ERROR)
             return storage._rand_given_ndim(batch_size), self._info(False, batch_size)
+        return self._sample_window(batch_size)
+
+    @torch.compiler.disable  # as _extend_window: the window's size is not a graph constant
+    def _sample_window(self, batch_size: int) -> tuple[torch.Tensor, dict]:
+        _, n, _, start = self._m.tolist()
         self._check_process("draw")
         if n < self._required(batch_size):
             raise WindowTooSmallError(
