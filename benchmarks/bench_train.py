@@ -28,7 +28,8 @@ buffer, every default) in a fresh process:
 * ``paper_scale_measured_s``: its wall time end to end (process start to exit, imports
   included), ``paper_scale_train_s`` the run's own ``wall_s``, ``paper_scale_peak_rss_mb``
   its peak resident memory, ``paper_scale_updates`` / ``paper_scale_env_steps`` its counts;
-* ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps at raw
+* ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps (training,
+  and ``paper_scale_eval_env_steps``: its evaluation curve and final cross-play) at raw
   VMAS speed (``vmas_raw_env_steps_per_s``: ``vmas.make_env`` stepping our scenario with
   random actions, ``num_envs`` worlds), both measured in this process;
 * ``floor_ratio``: ``paper_scale_measured_s / paper_scale_floor_s``.
@@ -193,6 +194,7 @@ def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> 
         if info["code"] != 0:
             raise RuntimeError(f"the paper-scale run failed: {out.stderr[-2000:]}")
         summary = json.loads((run_dir / "summary.json").read_text())
+        eval_steps = _eval_env_steps(run_dir)
     return {
         "wall_s": wall,
         "train_s": summary["wall_s"],
@@ -200,7 +202,21 @@ def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> 
         "updates": summary["updates"],
         "env_steps": summary["env_steps"],
         "episodes": summary["episodes"],
+        "eval_env_steps": eval_steps,
     }
+
+
+def _eval_env_steps(run_dir: Path) -> int:
+    """Env steps the run's evaluations made: each curve point and the final cross-play
+    (every pairing) is one episode in each of ``eval_episodes`` worlds."""
+    import csv
+
+    from ace_torchrl.experiments.evaluation import PAIRINGS
+
+    config = json.loads((run_dir / "config.json").read_text())
+    with open(run_dir / "metrics.csv", newline="") as f:
+        points = sum(1 for row in csv.DictReader(f) if row.get("eval_TT_hunters"))
+    return (points + len(PAIRINGS)) * config["eval_episodes"] * config["max_steps"]
 
 
 def vmas_raw_rate(num_envs: int, steps: int = 200, repeats: int = 3) -> float:
@@ -283,7 +299,8 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.no_paper:
         paper = paper_scale_run(shlex.split(args.paper_args), args.threads, args.paper_run_dir)
         raw_rate = vmas_raw_rate(args.num_envs)
-        floor_s = paper["updates"] * floor_ms / 1e3 + paper["env_steps"] / raw_rate
+        env_steps = paper["env_steps"] + paper["eval_env_steps"]  # training and evaluation
+        floor_s = paper["updates"] * floor_ms / 1e3 + env_steps / raw_rate
     result = {
         "ours_env_steps_per_s": round(ours_rate, 1),
         "reference_env_steps_per_s": round(ref_rate, 1),
@@ -313,6 +330,7 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_peak_rss_mb=round(paper["peak_rss_mb"], 1),
             paper_scale_updates=paper["updates"],
             paper_scale_env_steps=paper["env_steps"],
+            paper_scale_eval_env_steps=paper["eval_env_steps"],
             paper_scale_episodes=paper["episodes"],
             vmas_raw_env_steps_per_s=round(raw_rate, 1),
             paper_scale_floor_s=round(floor_s, 3),

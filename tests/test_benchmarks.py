@@ -69,8 +69,11 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["paper_scale_measured_s"] >= result["paper_scale_train_s"] > 0
     floor = (
         result["paper_scale_updates"] * result["flop_floor_update_ms"] / 1e3
-        + result["paper_scale_env_steps"] / result["vmas_raw_env_steps_per_s"]
+        + (result["paper_scale_env_steps"] + result["paper_scale_eval_env_steps"])
+        / result["vmas_raw_env_steps_per_s"]
     )
+    # 3 curve points (every 20 of 60 episodes) and 4 cross-play pairings, 8 worlds x 25 steps
+    assert result["paper_scale_eval_env_steps"] == (3 + 4) * 8 * 25
     assert result["paper_scale_floor_s"] == pytest.approx(floor, rel=0.05, abs=0.05)
     assert result["floor_ratio"] == pytest.approx(
         result["paper_scale_measured_s"] / result["paper_scale_floor_s"], rel=0.05
