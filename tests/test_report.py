@@ -13,6 +13,7 @@ import pytest
 from ace_torchrl.experiments import ConfigError
 from ace_torchrl.experiments.cli import main
 from ace_torchrl.experiments.report import PAPER, build_report, write_report
+from ace_torchrl.experiments.report.markdown import markdown
 from ace_torchrl.metrics import steady_state
 
 EP = np.arange(500, 30_001, 500)
@@ -271,6 +272,39 @@ def test_final_cross_play_and_aw_variants(tmp_path):
     assert rows["ace-d-paper_signed"]["RT_vs_default"]["mean"] == pytest.approx(-0.5)
     assert rows["ace-d-paper_signed"]["RT_vs_default"]["n"] == 2
     assert rows["ace-d"]["TR_vs_default"] is None
+
+
+def test_ace_d_against_the_non_paper_baselines(tmp_path):
+    """``per`` / ``reset-buffer``: paired per change on both teams, plus the final cross-play."""
+    root = tmp_path / "ablation"
+    ev = {p: {"hunters": 10.0, "prey": -1.0} for p in ("TT", "TR", "RT", "RR")}
+    for seed in range(4):
+        write_run(root, "ma-d", seed, curve(22.0, 3000.0, seed), final_eval=ev)
+        write_run(root, "ace-d", seed, curve(29.0, 1000.0, seed), final_eval=ev)
+        # emptying the buffer lands as high as ACE-D: no clear effect either way
+        write_run(
+            root,
+            "reset-buffer",
+            seed,
+            curve(29.0 + (-1) ** seed * 0.2, 1000.0, seed),
+            final_eval={**ev, "TR": {"hunters": 10.0 + seed, "prey": 0.0}},
+        )
+    report = build_report(root)
+    base = report["baselines"]
+    assert base["present"] == ["reset-buffer"]
+    rows = {(r["method"], r["against"]): r for r in base["rows"]}
+    assert set(rows) == {("ace-d", "ma-d"), ("ace-d", "reset-buffer")}
+    vs_mad, vs_reset = rows["ace-d", "ma-d"], rows["ace-d", "reset-buffer"]
+    assert vs_mad["hunters_level"]["mean"] == pytest.approx(7.0, abs=0.1)
+    assert vs_mad["hunters_level_effect"] == "helps" and vs_mad["prey_level_effect"] == "hurts"
+    assert vs_reset["hunters_level_effect"] == "no clear effect" and vs_reset["hunters_level"]["n"] == 4
+    # the final cross-play, paired: ACE-D's TR is 10 against 10 + seed, its RT the same
+    assert vs_reset["TR_hunters"]["mean"] == pytest.approx(-1.5)
+    assert vs_reset["TR_hunters_effect"] == "hurts"
+    assert vs_reset["RT_prey"]["mean"] == 0 and vs_reset["RT_prey_effect"] == "no clear effect"
+    text = markdown(report, [])
+    assert "## ES, AW and ACE-D against MA-D and the non-paper baselines" in text
+    assert "| 1 | ace-d | reset-buffer |" in text
 
 
 def test_the_papers_numbers_are_transcribed_consistently():

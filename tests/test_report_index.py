@@ -63,3 +63,37 @@ def test_cli_writes_the_readme_and_refuses_a_missing_directory(tmp_path, capsys)
     assert json.loads((tmp_path / "index.json").read_text())["rows"][2]["verdict"] == "contradicted"
     assert main(["report-index", str(tmp_path / "nope")]) == 2
     assert "reports_dir:" in capsys.readouterr().err
+
+
+def test_the_baselines_table_and_its_plain_words_come_from_the_reports(tmp_path):
+    stat = {"mean": 1.5, "low": 0.5, "high": 2.5, "n": 5}
+    flat = {"mean": 0.1, "low": -0.4, "high": 0.6, "n": 5}
+    row = {
+        "change": 1,
+        "method": "ace-d",
+        "against": "reset-buffer",
+        "hunters_level": stat,
+        "hunters_level_effect": "helps",
+        "prey_level": flat,
+        "prey_level_effect": "no clear effect",
+        "TR_hunters": flat,
+        "TR_hunters_effect": "no clear effect",
+        "RT_prey": flat,
+        "RT_prey_effect": "no clear effect",
+    }
+    _report(tmp_path, "ablation", [])
+    summary = json.loads((tmp_path / "ablation" / "summary.json").read_text())
+    summary["baselines"] = {"present": ["reset-buffer"], "rows": [row]}
+    (tmp_path / "ablation" / "summary.json").write_text(json.dumps(summary))
+    (tmp_path / "ablation" / "curves_hunters.png").write_bytes(b"png")
+    index = build_index(tmp_path)
+    assert index["versus"][0]["preset"] == "ablation"
+    text = index_markdown(index)
+    assert "| `ablation` | 1 | ace-d | reset-buffer | 1.50 [0.50, 2.50] (helps) |" in text
+    assert (
+        "- `ablation`, change 1: ACE-D against `reset-buffer`: hunters helps, prey no clear"
+        " effect; against a random opponent: hunters no clear effect, prey no clear effect."
+    ) in text
+    assert "| `ablation` | Figure 4: comparison of effects of ablation experiments |" in text
+    assert "![ablation/curves_hunters.png](ablation/curves_hunters.png)" in text
+    assert "| `obstacles` | Figure 6a: the reward curve of Scenario 1 | not run |" in text

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ace_torchrl.experiments.report.baselines import baselines
 from ace_torchrl.experiments.report.paper import PAPER
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
 from ace_torchrl.metrics import (
@@ -330,5 +331,6 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "shape": _shape(usable) if usable else {},
         "final_eval": final_eval,
         "aw_variants": _aw_variants(by_label, per_run, tables, final_eval),
+        "baselines": baselines(by_label, per_run, n_changes),
         "paper": PAPER.get(preset, {}),
     }

@@ -37,6 +37,17 @@ SETTINGS = {
 }
 
 
+#: The paper's figure of each setting's reward curves, and its caption's subject.
+FIGURES = {
+    "ablation": ("Figure 4", "comparison of effects of ablation experiments"),
+    "obstacles": ("Figure 6a", "the reward curve of Scenario 1"),
+    "agents_bunker": ("Figure 6b", "the reward curve of Scenario 2"),
+    "compound": ("Figure 6c", "the reward curve of Scenario 3"),
+    "continuous_1": ("Figure 8", "continuous change scenario 1 reward curves"),
+    "continuous_2": ("Figure 9", "continuous change scenario 2 reward curves"),
+}
+
+
 def _paper_value(preset: str, change: int, key: str) -> float | None:
     rows = PAPER.get(preset, {}).get(change, {})
     if key == "trapped":
@@ -61,6 +72,8 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
     """
     root = Path(reports_dir)
     out: list[dict[str, Any]] = []
+    versus: list[dict[str, Any]] = []
+    figures: dict[str, list[str]] = {}
     for preset, changes in PAPER.items():
         path = root / preset / "summary.json"
         report = json.loads(path.read_text()) if path.exists() else None
@@ -68,6 +81,12 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
             raise ValueError(
                 f"{path} is a report of preset {report.get('preset')!r}, not {preset!r}"
             )
+        versus += [
+            {"preset": preset, **row} for row in (report or {}).get("baselines", {}).get("rows", [])
+        ]
+        figures[preset] = sorted(
+            f"{preset}/{f.name}" for f in (root / preset).glob("curves_*.png") if report
+        )
         claims = {(c["change"], c["key"]): c for c in (report or {}).get("claims", [])}
         for change in changes:
             for key in CLAIMS:
@@ -84,7 +103,72 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
                 else:
                     row.update(verdict=found["verdict"], reason=found["reason"], ours=found["stat"])
                 out.append(row)
-    return {"reports_dir": str(root), "claims": CLAIMS, "sentences": SENTENCES, "rows": out}
+    return {
+        "reports_dir": str(root),
+        "claims": CLAIMS,
+        "sentences": SENTENCES,
+        "rows": out,
+        "versus": versus,
+        "figures": figures,
+    }
+
+
+def _versus_markdown(index: dict[str, Any]) -> list[str]:
+    """The table of ES, AW and ACE-D against MA-D and the baselines, then its plain words."""
+    rows = index.get("versus", [])
+    lines = [
+        "## Where ES and AW help, and ACE-D against the non-paper baselines",
+        "",
+        "From each setting's report (its section *ES, AW and ACE-D against MA-D and the non-paper"
+        " baselines*): paired over seeds, `method - against`, both teams' final levels after"
+        " each change and, after the last change, the final cross-play against a random"
+        " opponent (TR: the hunters' return, RT: the prey's). Higher is better for the team"
+        " named; *helps* / *hurts*: the 95% interval excludes 0.",
+        "",
+    ]
+    if not rows:
+        return [*lines, "No setting has these runs yet.", ""]
+    lines += [
+        "| setting | change | method | against | hunters level | prey level | TR hunters | RT prey |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+
+    def both(row: dict, key: str) -> str:
+        return f"{cell(row[key])} ({row[f'{key}_effect']})" if key in row else ""
+
+    for r in rows:
+        lines.append(
+            f"| `{r['preset']}` | {r['change']} | {r['method']} | {r['against']} | "
+            f"{both(r, 'hunters_level')} | {both(r, 'prey_level')} | {both(r, 'TR_hunters')} | "
+            f"{both(r, 'RT_prey')} |"
+        )
+    lines += ["", "In short (written from the intervals above, not by hand):", ""]
+    for preset in dict.fromkeys(r["preset"] for r in rows):
+        for change in sorted({r["change"] for r in rows if r["preset"] == preset}):
+            said = []
+            for r in rows:
+                if r["preset"] != preset or r["change"] != change:
+                    continue
+                name = {"es": "ES", "aw": "AW", "ace-d": "ACE-D"}.get(r["method"], r["method"])
+                against = "MA-D" if r["against"] == "ma-d" else f"`{r['against']}`"
+                words = f"hunters {r['hunters_level_effect']}, prey {r['prey_level_effect']}"
+                if "TR_hunters" in r:
+                    words += (
+                        f"; against a random opponent: hunters {r['TR_hunters_effect']},"
+                        f" prey {r['RT_prey_effect']}"
+                    )
+                said.append(f"{name} against {against}: {words}")
+            lines.append(f"- `{preset}`, change {change}: " + "; ".join(said) + ".")
+    return [*lines, ""]
+
+
+def _figures_markdown(index: dict[str, Any]) -> list[str]:
+    lines = ["## Figures", "", "| setting | the paper's | ours |", "| --- | --- | --- |"]
+    for preset, (figure, subject) in FIGURES.items():
+        ours = index.get("figures", {}).get(preset) or []
+        shown = " ".join(f"![{p}]({p})" for p in ours) if ours else "not run"
+        lines.append(f"| `{preset}` | {figure}: {subject} | {shown} |")
+    return [*lines, ""]
 
 
 def index_markdown(index: dict[str, Any]) -> str:
@@ -113,6 +197,8 @@ def index_markdown(index: dict[str, Any]) -> str:
     lines += ["", "## What each claim tests", ""]
     lines += [f'- {CLAIMS[k]}: "{s}"' for k, s in SENTENCES.items()]
     lines.append("")
+    lines += _versus_markdown(index)
+    lines += _figures_markdown(index)
     return "\n".join(lines)
 
 

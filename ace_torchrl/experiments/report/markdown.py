@@ -68,6 +68,38 @@ def _paper_rows(paper: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _baseline_rows(base: dict[str, Any]) -> list[str]:
+    """ES, AW and ACE-D against MA-D and the non-paper baselines (``report["baselines"]``)."""
+    if not base.get("rows"):
+        return []
+    lines = [
+        "## ES, AW and ACE-D against MA-D and the non-paper baselines",
+        "",
+        "Paired over seeds, `method - against`: both teams' final levels after each change, and"
+        " after the last change the final cross-play against a random opponent (the hunters'"
+        " return in TR, the prey's in RT). Higher is better for the team named. *helps* /"
+        " *hurts*: the 95% interval excludes 0. Baselines run: "
+        + (", ".join(f"`{b}`" for b in base["present"]) or "none")
+        + ".",
+        "",
+        "| change | method | against | hunters level | prey level | TR hunters | RT prey |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in base["rows"]:
+
+        def both(key: str, row: dict = row) -> str:
+            if key not in row:
+                return ""
+            return f"{cell(row[key])} ({row[f'{key}_effect']})"
+
+        h, p = both("hunters_level"), both("prey_level")
+        lines.append(
+            f"| {row['change']} | {row['method']} | {row['against']} | {h} | {p} | "
+            f"{both('TR_hunters')} | {both('RT_prey')} |"
+        )
+    return [*lines, ""]
+
+
 def markdown(report: dict[str, Any], figures: list[Path]) -> str:
     """The report's ``summary.md``."""
     runs = ", ".join(f"{k} x{v}" for k, v in sorted(report["runs"].items()))
@@ -188,6 +220,7 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
                 f"{cell(row.get('TR_vs_default'))} | {cell(row.get('RT_vs_default'))} |"
             )
         lines.append("")
+    lines += _baseline_rows(report.get("baselines", {}))
     if "beside" in report:
         b = report["beside"]
         lines += [f"## Beside: {b['label']} (`{b['runs_dir']}`)", ""]
