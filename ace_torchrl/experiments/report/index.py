@@ -129,8 +129,9 @@ def _versus_markdown(index: dict[str, Any]) -> list[str]:
     if not rows:
         return [*lines, "No setting has these runs yet.", ""]
     lines += [
-        "| setting | change | method | against | hunters level | prey level | TR hunters | RT prey |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| setting | change | method | against | hunters level | prey level | TR hunters | RT prey"
+        " | n |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def both(row: dict, key: str) -> str:
@@ -140,7 +141,7 @@ def _versus_markdown(index: dict[str, Any]) -> list[str]:
         lines.append(
             f"| `{r['preset']}` | {r['change']} | {r['method']} | {r['against']} | "
             f"{both(r, 'hunters_level')} | {both(r, 'prey_level')} | {both(r, 'TR_hunters')} | "
-            f"{both(r, 'RT_prey')} |"
+            f"{both(r, 'RT_prey')} | {r['hunters_level'].get('n', 0)} |"
         )
     lines += ["", "In short (written from the intervals above, not by hand):", ""]
     for preset in dict.fromkeys(r["preset"] for r in rows):

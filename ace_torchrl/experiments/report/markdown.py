@@ -82,8 +82,8 @@ def _baseline_rows(base: dict[str, Any]) -> list[str]:
         + (", ".join(f"`{b}`" for b in base["present"]) or "none")
         + ".",
         "",
-        "| change | method | against | hunters level | prey level | TR hunters | RT prey |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| change | method | against | hunters level | prey level | TR hunters | RT prey | n |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in base["rows"]:
 
@@ -95,7 +95,7 @@ def _baseline_rows(base: dict[str, Any]) -> list[str]:
         h, p = both("hunters_level"), both("prey_level")
         lines.append(
             f"| {row['change']} | {row['method']} | {row['against']} | {h} | {p} | "
-            f"{both('TR_hunters')} | {both('RT_prey')} |"
+            f"{both('TR_hunters')} | {both('RT_prey')} | {row['hunters_level'].get('n', 0)} |"
         )
     return [*lines, ""]
 
