@@ -297,7 +297,10 @@ def test_ace_d_against_the_non_paper_baselines(tmp_path):
     vs_mad, vs_reset = rows["ace-d", "ma-d"], rows["ace-d", "reset-buffer"]
     assert vs_mad["hunters_level"]["mean"] == pytest.approx(7.0, abs=0.1)
     assert vs_mad["hunters_level_effect"] == "helps" and vs_mad["prey_level_effect"] == "hurts"
-    assert vs_reset["hunters_level_effect"] == "no clear effect" and vs_reset["hunters_level"]["n"] == 4
+    assert (
+        vs_reset["hunters_level_effect"] == "no clear effect"
+        and vs_reset["hunters_level"]["n"] == 4
+    )
     # the final cross-play, paired: ACE-D's TR is 10 against 10 + seed, its RT the same
     assert vs_reset["TR_hunters"]["mean"] == pytest.approx(-1.5)
     assert vs_reset["TR_hunters_effect"] == "hurts"
