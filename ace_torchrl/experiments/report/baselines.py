@@ -16,7 +16,7 @@ from typing import Any
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord
 from ace_torchrl.metrics import paired_difference
 
-__all__ = ["BASELINES", "COMPARED", "baselines", "effect"]
+__all__ = ["BASELINES", "COMPARED", "baselines", "cross_play", "effect"]
 
 #: The non-paper baselines, in the order the reports list them.
 BASELINES = ("reset-buffer", "reset-nets", "per")
@@ -55,7 +55,8 @@ def _levels(entries: list[dict], seg: int, team: str) -> dict[int, float]:
     }
 
 
-def _cross_play(runs: list[RunRecord], pair: str, team: str) -> dict[int, float]:
+def cross_play(runs: list[RunRecord], pair: str, team: str) -> dict[int, float]:
+    """Seed -> ``team``'s return in the final cross-play ``pair`` (TT, TR, RT, RR)."""
     return {
         r.seed: r.summary["final_eval"][pair][team]
         for r in runs
@@ -87,8 +88,8 @@ def baselines(
                 if change == n_changes:
                     for pair, team in (("TR", "hunters"), ("RT", "prey")):
                         stat = paired_difference(
-                            _cross_play(by_label[method], pair, team),
-                            _cross_play(by_label[base], pair, team),
+                            cross_play(by_label[method], pair, team),
+                            cross_play(by_label[base], pair, team),
                         )
                         row[f"{pair}_{team}"] = stat
                         row[f"{pair}_{team}_effect"] = effect(stat)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ace_torchrl.experiments.report.baselines import baselines
+from ace_torchrl.experiments.report.baselines import baselines, cross_play
 from ace_torchrl.experiments.report.paper import PAPER
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
 from ace_torchrl.metrics import (
@@ -243,17 +243,12 @@ def _aw_variants(
         level = _by_seed(per_run[label], 1, team, "final_level")
         return paired_difference(level, _by_seed(per_run["ace-d"], 1, team, "final_level"))
 
-    def cross_play(label: str, pair: str, team: str) -> dict[int, float]:
-        return {
-            r.seed: r.summary["final_eval"][pair][team]
-            for r in by_label.get(label, [])
-            if r.summary and pair in r.summary.get("final_eval", {})
-        }
-
     def cross_play_versus_default(label: str, pair: str, team: str) -> dict | None:
         if label == "ace-d" or "ace-d" not in by_label:
             return None
-        return paired_difference(cross_play(label, pair, team), cross_play("ace-d", pair, team))
+        return paired_difference(
+            cross_play(by_label[label], pair, team), cross_play(by_label["ace-d"], pair, team)
+        )
 
     rows = {}
     for label, runs in sorted(by_label.items()):

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.report.build import CLAIMS
-from ace_torchrl.experiments.report.markdown import cell
+from ace_torchrl.experiments.report.markdown import cell, effect_cell
 from ace_torchrl.experiments.report.paper import PAPER
 
 __all__ = ["SENTENCES", "build_index", "index_markdown", "write_index"]
@@ -134,14 +134,11 @@ def _versus_markdown(index: dict[str, Any]) -> list[str]:
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
-    def both(row: dict, key: str) -> str:
-        return f"{cell(row[key])} ({row[f'{key}_effect']})" if key in row else ""
-
     for r in rows:
         lines.append(
             f"| `{r['preset']}` | {r['change']} | {r['method']} | {r['against']} | "
-            f"{both(r, 'hunters_level')} | {both(r, 'prey_level')} | {both(r, 'TR_hunters')} | "
-            f"{both(r, 'RT_prey')} | {r['hunters_level'].get('n', 0)} |"
+            f"{effect_cell(r, 'hunters_level')} | {effect_cell(r, 'prey_level')} | {effect_cell(r, 'TR_hunters')} | "
+            f"{effect_cell(r, 'RT_prey')} | {r['hunters_level'].get('n', 0)} |"
         )
     lines += ["", "In short (written from the intervals above, not by hand):", ""]
     for preset in dict.fromkeys(r["preset"] for r in rows):

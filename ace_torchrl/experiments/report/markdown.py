@@ -7,7 +7,7 @@ from typing import Any
 
 from ace_torchrl.experiments.report.runs import TEAMS
 
-__all__ = ["markdown"]
+__all__ = ["cell", "effect_cell", "markdown"]
 
 
 def _num(v: float | None, digits: int = 2, pct: bool = False) -> str:
@@ -68,6 +68,11 @@ def _paper_rows(paper: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def effect_cell(row: dict[str, Any], key: str) -> str:
+    """A baselines row's ``key`` as ``mean [low, high] (effect)``; empty when absent."""
+    return f"{cell(row[key])} ({row[f'{key}_effect']})" if key in row else ""
+
+
 def _baseline_rows(base: dict[str, Any]) -> list[str]:
     """ES, AW and ACE-D against MA-D and the non-paper baselines (``report["baselines"]``)."""
     if not base.get("rows"):
@@ -86,16 +91,11 @@ def _baseline_rows(base: dict[str, Any]) -> list[str]:
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in base["rows"]:
-
-        def both(key: str, row: dict = row) -> str:
-            if key not in row:
-                return ""
-            return f"{cell(row[key])} ({row[f'{key}_effect']})"
-
-        h, p = both("hunters_level"), both("prey_level")
+        h, p = effect_cell(row, "hunters_level"), effect_cell(row, "prey_level")
         lines.append(
             f"| {row['change']} | {row['method']} | {row['against']} | {h} | {p} | "
-            f"{both('TR_hunters')} | {both('RT_prey')} | {row['hunters_level'].get('n', 0)} |"
+            f"{effect_cell(row, 'TR_hunters')} | {effect_cell(row, 'RT_prey')} | "
+            f"{row['hunters_level'].get('n', 0)} |"
         )
     return [*lines, ""]
 
