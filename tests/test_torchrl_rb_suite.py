@@ -128,3 +128,11 @@ def test_an_unknown_mode_is_refused_by_name(tmp_path, capsys):
     with pytest.raises(SystemExit):
         suite["main"]([str(tmp_path), "--modes", "random,cpz"])
     assert "--modes: unknown cpz" in capsys.readouterr().err
+
+
+def test_a_negative_timeout_is_refused_by_name(tmp_path, capsys):
+    suite = runpy.run_path(str(BENCH / "torchrl_rb_suite.py"), run_name="bench")
+    (tmp_path / "test_x.py").write_text("def test_x():\n    pass\n")
+    with pytest.raises(SystemExit):
+        suite["main"]([str(tmp_path), "--modes", "random", "--timeout", "-1"])
+    assert "--timeout must be >= 0 seconds, got -1" in capsys.readouterr().err
