@@ -366,8 +366,8 @@ def _shared_writer(rb, queue, action: str = "extend") -> None:
         queue.put(f"{type(err).__name__}: {err}")
 
 
-def _run_writers(rb, n: int = 2, action: str = "extend") -> list[str]:
-    ctx = multiprocessing.get_context("fork")
+def _run_writers(rb, n: int = 2, action: str = "extend", method: str = "fork") -> list[str]:
+    ctx = multiprocessing.get_context(method)
     queue = ctx.Queue()
     procs = [ctx.Process(target=_shared_writer, args=(rb, queue, action)) for _ in range(n)]
     for p in procs:
@@ -418,7 +418,36 @@ class TestMultiprocessWrites:
         sampler.mark_change()  # never saw the storage; a plain share() does not reach it
         answers = _run_writers(rb, n=1)
         assert answers[0].startswith("RuntimeError") and "share" in answers[0]
+        assert not sampler.is_shared  # it had seen no storage when the process started
         assert sampler.window_size == 0 and not rb.can_sample()  # no wrong data served
+
+    @pytest.mark.parametrize("method", ["fork", "spawn"])
+    def test_a_plain_buffer_shares_the_window_when_processes_start(self, method, tmp_path):
+        """TorchRL's own ``ReplayBuffer(...).share(True)`` never reaches the sampler: the window
+        moves into shared memory when the processes start, once the sampler has seen a storage
+        whose content they share (a memmap storage, unlike a ``shared_init`` one, does not make
+        the sampler share at first sight)."""
+        sampler = ChangePointSampler(min_window=1)
+        storage = LazyMemmapStorage(200, scratch_dir=tmp_path)
+        rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=8).share(True)
+        rb.extend(items(100, 0))
+        rb.sample()  # the sampler sees the storage it draws from
+        sampler.mark_change()
+        assert not sampler.is_shared
+        assert _run_writers(rb, method=method) == ["ok", "ok"]
+        assert sampler.is_shared and len(rb) == 140 and sampler.window_size == 40
+        assert (torch.cat([rb.sample()["tag"] for _ in range(5)]) == 1).all()
+
+    def test_a_window_over_a_private_storage_stays_private_at_fork(self):
+        """A forked child's writes to a private storage never reach this process: the window
+        must not record them (post-change slots holding old data), so it refuses them."""
+        sampler = ChangePointSampler(200, min_window=1)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), sampler=sampler, batch_size=8)
+        rb.extend(items(100, 0))
+        sampler.mark_change(storage=rb.storage)
+        answers = _run_writers(rb, n=1)
+        assert answers[0].startswith("RuntimeError") and "shared_init" in answers[0]
+        assert not sampler.is_shared and sampler.window_size == 0
 
     def test_an_unshared_window_refuses_draws_in_other_processes(self):
         sampler = ChangePointSampler(min_window=1)

@@ -5,12 +5,21 @@ The sampler's write and sample paths live in :mod:`ace_torchrl.data.screening`; 
 holds what moves the window elsewhere: TorchRL's ``state_dict``/``dumps``/``loads``, pickling
 (a copy gets its own state vector; a copy handed to another process refuses writes unless the
 window is shared) and :meth:`share_memory_`.
+
+A window moves into shared memory by itself when a process is started from this one (a fork,
+or a spawn that pickles the sampler), if the sampler has seen its storage and that storage's
+content is shared too (TorchRL's ``_fork_safe()``: memory-mapped, or in shared memory).
+TorchRL's ``ReplayBuffer.share()`` never reaches the sampler, so this is the only moment a plain
+buffer's window can be shared; a window over a private storage stays private, and the other
+process's writes are refused rather than recorded for data this process never gets.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import weakref
 from collections import OrderedDict
 from multiprocessing.context import get_spawning_popen
 from pathlib import Path
@@ -33,6 +42,20 @@ def _new_meta(values: list[int] | tuple[int, ...] = (0, 0, 0, -1)) -> Any:
     meta = multiprocessing.RawArray("q", 4)
     np.frombuffer(meta, dtype=np.int64)[:] = values
     return meta
+
+
+# every live sampler of this process, so that a fork can share their windows first
+_LIVE: weakref.WeakSet[WindowState] = weakref.WeakSet()
+
+
+def _share_before_fork() -> None:
+    """``os.register_at_fork(before=...)``: share each window that a child could write to."""
+    for sampler in list(_LIVE):
+        with contextlib.suppress(Exception):  # a fork must go on; the child then refuses writes
+            sampler._share_for_child()
+
+
+os.register_at_fork(before=_share_before_fork)
 
 
 class WindowState:
@@ -71,6 +94,20 @@ class WindowState:
         self._shared = True
         return self
 
+    def _share_for_child(self, *, spawn: bool = False) -> None:
+        """Share the window before another process gets a copy, if this process owns it and
+        the storage it last saw is one whose content the other process shares (a spawn's
+        pickling puts an initialized tensor storage into shared memory by itself). Otherwise
+        the copy refuses writes while screening."""
+        if self._shared or os.getpid() != self._owner_pid or self._capacity is None:
+            return
+        storage = self._storage_ref() if self._storage_ref is not None else None
+        fork_safe = getattr(storage, "_fork_safe", None)
+        if fork_safe is None or not getattr(storage, "initialized", False):
+            return
+        if (spawn or fork_safe()) and self._capacity < 2**31:
+            self.share_memory_()
+
     def _check_process(self, action: str = "write") -> None:
         """While screening, refuse a write (or draw) that this process's window copy would get
         wrong."""
@@ -78,9 +115,11 @@ class WindowState:
             raise RuntimeError(
                 f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
                 "the window lives in the owner process's private memory, so this process cannot "
-                "follow it. Share the buffer before starting the processes ("
+                "follow it (the sampler had not seen a storage whose content is shared when the "
+                "process started). Share the buffer before starting the processes ("
                 "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
-                "for a plain buffer)."
+                "for a plain buffer, whose storage must be shared too: shared_init=True or a "
+                "memory-mapped storage)."
             )
 
     def state_dict(self) -> dict[str, Any]:
@@ -136,7 +175,10 @@ class WindowState:
         self.load_state_dict(TensorDict.load_memmap(path).to_dict())
 
     def __getstate__(self) -> dict[str, Any]:
+        if get_spawning_popen() is not None:  # pickled for a process being started
+            self._share_for_child(spawn=True)
         state = super().__getstate__()
+        state["_storage_ref"] = None  # a weak reference: not picklable
         del state["_m"]  # a numpy view: rebuilt from _meta
         if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector
             state["_meta"] = self._m.tolist()
@@ -149,9 +191,10 @@ class WindowState:
             state["_meta"] = _new_meta(state["_meta"])
         if get_spawning_popen() is None and state["_owner_pid"] != -1 and not state["_shared"]:
             state["_owner_pid"] = os.getpid()  # an unpickled copy (deepcopy, checkpoint)
-        state["_seen_storage"] = 0
+        state["_seen_storage"], state["_storage_ref"] = 0, None
         self.__dict__.update(state)
         self._views()
+        _LIVE.add(self)
 
 
 def _first_occurrences(index: torch.Tensor) -> torch.Tensor:

@@ -20,12 +20,15 @@ ends once every slot of the storage has been written since the change (for the c
 
 The whole state is a handful of tensors, so it can be moved into shared memory
 (:meth:`ChangePointSampler.share_memory_`): then writers in other processes extend the same
-window. A window that is not shared refuses writes from another process rather than miss them.
+window. A window is shared by itself when a process is forked or spawned from its owner, once
+the sampler has seen a storage whose content that process shares. A window that is not shared
+refuses writes from another process rather than miss them.
 """
 
 from __future__ import annotations
 
 import os
+import weakref
 from typing import Any
 
 import numpy as np
@@ -36,6 +39,7 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from ace_torchrl.data._window_state import (
     _CHANGES,
+    _LIVE,
     _RUN,
     _SCREENING,
     _SIZE,
@@ -156,9 +160,11 @@ class ChangePointSampler(WindowState, Sampler):
         self._shared = False
         self._owner_pid = os.getpid()
         self._seen_storage = 0  # id() of the last storage checked by _see
+        self._storage_ref: weakref.ref | None = None  # that storage, to share alongside it
         self._ndim = 1
         self._device = torch.device("cpu")
         self._views()
+        _LIVE.add(self)
 
     def _views(self) -> None:
         self._m = np.frombuffer(self._meta, dtype=np.int64)  # a view, read and written in place
@@ -358,6 +364,7 @@ class ChangePointSampler(WindowState, Sampler):
             if shared and not self._shared and os.getpid() == self._owner_pid:
                 self.share_memory_()  # the storage is shared: so must the window be
         self._seen_storage = id(storage)
+        self._storage_ref = weakref.ref(storage)
 
     def _learn_capacity(self, capacity: int) -> None:
         self._capacity = capacity
