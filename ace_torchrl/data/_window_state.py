@@ -8,7 +8,7 @@ window is shared) and :meth:`share_memory_`.
 
 A window moves into shared memory by itself when a process is started from this one (a fork,
 or a spawn that pickles the sampler), if the sampler has seen its storage and that storage's
-content is shared too (TorchRL's ``_fork_safe()``: memory-mapped, or in shared memory).
+content is shared too (memory-mapped, or in shared memory: TorchRL's ``_fork_safe()``).
 TorchRL's ``ReplayBuffer.share()`` never reaches the sampler, so this is the only moment a plain
 buffer's window can be shared; a window over a private storage stays private, and the other
 process's writes are refused rather than recorded for data this process never gets.
@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import MemoryMappedTensor, TensorDict, is_tensor_collection
+from torch.utils._pytree import tree_leaves
 
 if TYPE_CHECKING:
     from ace_torchrl.data.screening import ChangePointSampler
@@ -56,6 +57,23 @@ def _share_before_fork() -> None:
 
 
 os.register_at_fork(before=_share_before_fork)
+
+
+def _content_shared(storage: Any) -> bool:
+    """Whether another process sees this tensor storage's writes: TorchRL's ``_fork_safe()``
+    where it has one (0.15), else the same test: every CPU leaf memory-mapped or shared."""
+    fork_safe = getattr(storage, "_fork_safe", None)
+    if fork_safe is not None:
+        return bool(fork_safe())
+    content = storage._storage
+    leaves = content.values(True, True) if is_tensor_collection(content) else tree_leaves(content)
+    return all(
+        not isinstance(x, torch.Tensor)
+        or x.device.type != "cpu"
+        or x.is_shared()
+        or isinstance(x, MemoryMappedTensor)
+        for x in leaves
+    )
 
 
 class WindowState:
@@ -102,10 +120,11 @@ class WindowState:
         if self._shared or os.getpid() != self._owner_pid or self._capacity is None:
             return
         storage = self._storage_ref() if self._storage_ref is not None else None
-        fork_safe = getattr(storage, "_fork_safe", None)
-        if fork_safe is None or not getattr(storage, "initialized", False):
+        if storage is None or not getattr(storage, "initialized", False):
             return
-        if (spawn or fork_safe()) and self._capacity < 2**31:
+        if getattr(storage, "_storage", None) is None or self._capacity >= 2**31:
+            return  # not a tensor storage (a ListStorage cannot be shared)
+        if spawn or _content_shared(storage):
             self.share_memory_()
 
     def _check_process(self, action: str = "write") -> None:
