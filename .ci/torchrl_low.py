@@ -40,7 +40,7 @@ SKIPS: dict[str, tuple[bool, str]] = {
         not compat.HAS_BUFFER_CAN_SAMPLE,
         _CAN_SAMPLE,
     ),
-    "tests/test_conformance_screening.py::TestMultiprocessWrites::test_an_unshared_window_refuses_other_processes": (
+    "tests/test_conformance_multiprocess.py::TestMultiprocessWrites::test_an_unshared_window_refuses_other_processes": (
         not compat.HAS_BUFFER_CAN_SAMPLE,
         _CAN_SAMPLE,
     ),
