@@ -70,8 +70,26 @@ test-high: $(STAMP)
 # tests (synthetic run trees through numpy, SciPy, rliable, lifelines and matplotlib, at the same
 # versions in both locks) and the paper-scale benchmark's smoke test run once, in test-high; so
 # does the TorchRL test/rb harness's test (it targets the TorchRL whose test/rb it runs).
+# The same holds for the tests of this package's own orchestration around a run: the sweep
+# driver, the CLI's sweep, SIGTERM handling, resume's refusals and the hook's once-only firing,
+# the metrics' columns, wandb's offline default, ACE-D-auto's detector and AW's switch-off and
+# reward choice. The TorchRL pieces those runs go through (collector, DDPGLoss, the buffer and
+# its state_dict, every method on both backends, an exact SIGKILL resume) are tested at both ends.
 LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_torchrl_rb_suite.py \
-	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor
+	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
+	--ignore=tests/test_sweep.py \
+	--deselect tests/test_resume.py::test_the_hook_never_fires_twice_or_skips_across_a_resume \
+	--deselect tests/test_resume.py::test_finished_runs_can_drop_their_checkpoints \
+	--deselect tests/test_resume.py::test_resuming_a_finished_run_changes_nothing \
+	--deselect tests/test_resume.py::test_resume_refuses_a_changed_config_or_schema \
+	--deselect tests/test_resume.py::test_sigterm_writes_a_checkpoint_and_says_how_to_resume \
+	--deselect tests/test_resume.py::test_a_real_sigterm_is_caught \
+	--deselect tests/test_runner.py::test_method_actions_are_visible_in_the_metrics \
+	--deselect tests/test_runner.py::test_wandb_goes_offline_by_itself \
+	--deselect tests/test_runner.py::test_ace_d_auto_acts_on_its_detector_not_on_the_schedule \
+	--deselect tests/test_runner.py::test_ace_d_auto_with_its_real_detector_on_a_quiet_stream \
+	--deselect tests/test_runner.py::test_aw_switches_off_once_both_teams_settle \
+	--deselect tests/test_runner.py::test_aw_weighs_by_the_chosen_rew_i_and_logs_its_weights
 test-low: $(LOW_STAMP)
 	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" \
 		-p no:cacheprovider -p torchrl_low $(LOW_RUN_ONCE)
