@@ -18,15 +18,20 @@ from ace_torchrl.experiments import TrainConfig, get_method
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
 
 
-@pytest.fixture(autouse=True)
-def quick_bootstraps(monkeypatch):
+@pytest.fixture(scope="session", autouse=True)
+def quick_bootstraps():
     """Fewer bootstrap replications in every test: the statistics are the same libraries'
     code (SciPy's and rliable's), the intervals coarser, the suite quicker. rliable's
-    probability of improvement runs a Mann-Whitney test per replication (~5 ms each)."""
+    probability of improvement runs a Mann-Whitney test per replication (~5 ms each).
+
+    Session-scoped, so that it is in place before any module-scoped fixture builds a report
+    (a function-scoped patch would come after them)."""
     from ace_torchrl.metrics import aggregate
 
-    monkeypatch.setattr(aggregate, "RESAMPLES", 2_000)
-    monkeypatch.setattr(aggregate, "RLIABLE_RESAMPLES", 25)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(aggregate, "RESAMPLES", 2_000)
+        patch.setattr(aggregate, "RLIABLE_RESAMPLES", 25)
+        yield
 
 
 def vmas_positions(env) -> dict[str, torch.Tensor]:
