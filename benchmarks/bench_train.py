@@ -19,7 +19,12 @@ critics over all agents as ours). Reported:
   step, one update per 100 steps, the loop's other overhead per step);
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
   writes no checkpoint; the paper-scale run below keeps the defaults and does);
-* ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``.
+* ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``;
+* ``update_matmuls_ms``: our update's own matrix products alone (``update_matmuls``: every
+  ``mm``/``bmm``/``baddbmm`` of one update, forward and backward, ``update_matmuls`` of them,
+  recorded and replayed on operands of the same shapes and strides), in the same alternating
+  rounds; ``matmuls_over_floor`` is it over the floor. The rest of ``ours_update_ms`` is
+  everything but the products (elementwise kernels, autograd, dispatch, Adam, the soft update).
 
 And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation
 --method ma-d --seed 0 --no-progress keep_checkpoints=false`` (30,000 episodes, the 1e6
@@ -85,11 +90,14 @@ def update_flops(
     return 4 * a + 6 * c
 
 
-def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, float]:
-    """Median ms of one update, ours and the reference's, measured in alternating rounds."""
+def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, float, float, int]:
+    """Median ms of one update, ours and the reference's, and of our update's matrix products
+    alone (recorded, then replayed: ``update_matmuls``), measured in alternating rounds; and
+    how many products one update runs."""
     sys.path.insert(0, str(HERE))
     from torchrl.data import LazyTensorStorage
     from torchrl_reference import ReferenceMADDPG
+    from update_matmuls import record_matmuls, replay
 
     from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
     from ace_torchrl.envs import make_tag_env
@@ -113,16 +121,27 @@ def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, floa
         for sample in minibatches(rb, SAMPLE_CHUNK, batch):
             agent.update(sample)
 
-    times: dict[str, list[float]] = {"ours": [], "reference": []}
+    times: dict[str, list[float]] = {"ours": [], "reference": [], "matmuls": []}
     ours()  # warm-up
     for _ in range(3):
         ref.update()
+    sample = next(iter(minibatches(rb, 1, batch)))
+    calls = record_matmuls(lambda: agent.update(sample))
+    products = replay(calls)
+    products()
+    runs = (
+        ("ours", ours, SAMPLE_CHUNK, 1),
+        ("reference", ref.update, 2, 2),
+        ("matmuls", products, SAMPLE_CHUNK, SAMPLE_CHUNK),
+    )
     for _ in range(rounds):
-        for name, fn, n in (("ours", ours, SAMPLE_CHUNK), ("reference", ref.update, 2)):
+        for name, fn, n, calls_n in runs:
             start = time.perf_counter()
-            fn() if name == "ours" else [fn() for _ in range(n)]
+            for _ in range(calls_n):
+                fn()
             times[name].append((time.perf_counter() - start) / n * 1e3)
-    return statistics.median(times["ours"]), statistics.median(times["reference"])
+    median = {k: statistics.median(v) for k, v in times.items()}
+    return median["ours"], median["reference"], median["matmuls"], len(calls)
 
 
 # The whole loops run in fresh processes so that their memory and caches are their own.
@@ -262,7 +281,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     gflops = matmul_gflops(args.batch)
     floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
-    ours_ms, ref_ms = update_times_ms(args.num_envs, args.batch, args.rounds)
+    ours_ms, ref_ms, matmuls_ms, n_matmuls = update_times_ms(args.num_envs, args.batch, args.rounds)
 
     with tempfile.TemporaryDirectory() as tmp:
         ours = _subprocess(
@@ -322,6 +341,9 @@ def main(argv: list[str] | None = None) -> dict:
         "buffer": args.buffer,
         "threads": args.threads,
         "update_over_floor": round(ours_ms / floor_ms, 2),
+        "update_matmuls_ms": round(matmuls_ms, 2),
+        "update_matmuls": n_matmuls,
+        "matmuls_over_floor": round(matmuls_ms / floor_ms, 2),
     }
     if paper is not None:
         result.update(

@@ -11,6 +11,7 @@ import runpy
 from pathlib import Path
 
 import pytest
+import torch
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -81,3 +82,22 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["update_over_floor"] == pytest.approx(
         result["ours_update_ms"] / result["flop_floor_update_ms"], rel=0.02
     )
+    # the update's products alone: fewer ms than the whole update, the ratio from its parts
+    assert 0 < result["update_matmuls_ms"] < result["ours_update_ms"]
+    assert result["update_matmuls"] >= 20
+    assert result["matmuls_over_floor"] == pytest.approx(
+        result["update_matmuls_ms"] / result["flop_floor_update_ms"], rel=0.02
+    )
+
+
+def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts():
+    update_matmuls = runpy.run_path(str(BENCH / "update_matmuls.py"))
+    linear = torch.nn.Linear(5, 3)
+    x = torch.randn(4, 5, requires_grad=True)
+    calls = update_matmuls["record_matmuls"](lambda: linear(x).sum().backward())
+    # forward addmm; backward: the input's gradient and the weight's gradient
+    names = [func.__name__ for func, _, _ in calls]
+    assert names[0] == "addmm.default" and names[1:].count("mm.default") == 2
+    seen = [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in calls]
+    recorded = update_matmuls["record_matmuls"](update_matmuls["replay"](calls))
+    assert [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in recorded] == seen
