@@ -101,3 +101,36 @@ def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts(
     seen = [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in calls]
     recorded = update_matmuls["record_matmuls"](update_matmuls["replay"](calls))
     assert [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in recorded] == seen
+
+
+def _learning_tree(root, level: float, tr: float):
+    from test_report import curve, write_run
+
+    for seed in range(3):
+        ev = {p: {"hunters": 5.0, "prey": 1.0} for p in ("TT", "RR")}
+        ev["TR"] = {"hunters": tr + seed, "prey": 0.0}
+        ev["RT"] = {"hunters": 3.0, "prey": 1.0 + 0.1 * seed}
+        write_run(root, "ma-d", seed, curve(level, 3000.0, seed), final_eval=ev)
+    return root
+
+
+def test_learning_check_passes_the_same_outcome_and_fails_a_shifted_one(tmp_path, capsys):
+    from ace_torchrl.experiments.report import build_report, write_report
+
+    reference = _learning_tree(tmp_path / "old" / "ablation", 22.0, 30.0)
+    summary = write_report(build_report(reference), tmp_path / "report") / "summary.json"
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["main"]
+    same = check([str(reference), "--reference", str(summary), "--json"])
+    assert same["all_within"] and set(same["figures"]) == {
+        "hunters_final_level",
+        "prey_final_level",
+        "TR",
+        "RT",
+    }
+    # the hunters learn less (level 18 instead of 22) and are worse against random prey
+    shifted = _learning_tree(tmp_path / "new" / "ablation", 18.0, 20.0)
+    worse = check([str(shifted), "--reference", str(summary), "--json"])
+    assert not worse["all_within"]
+    assert not worse["figures"]["hunters_final_level"]["within"]
+    assert not worse["figures"]["TR"]["within"] and worse["figures"]["RT"]["within"]
+    capsys.readouterr()
