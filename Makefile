@@ -75,7 +75,8 @@ test-high: $(STAMP)
 # the metrics' columns, wandb's offline default, ACE-D-auto's detector and AW's switch-off and
 # reward choice. The TorchRL pieces those runs go through (collector, DDPGLoss, the buffer and
 # its state_dict, every method on both backends, an exact SIGKILL resume) are tested at both ends.
-LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_torchrl_rb_suite.py \
+LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
+	--ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
 	--deselect tests/test_benchmarks.py::test_learning_check_passes_the_same_outcome_and_fails \
 	--ignore=tests/test_sweep.py \
