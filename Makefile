@@ -78,7 +78,7 @@ test-high: $(STAMP)
 LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
 	--ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
-	--deselect tests/test_benchmarks.py::test_learning_check_passes_the_same_outcome_and_fails \
+	--deselect tests/test_benchmarks.py::test_learning_check \
 	--ignore=tests/test_sweep.py \
 	--deselect tests/test_resume.py::test_the_hook_never_fires_twice_or_skips_across_a_resume \
 	--deselect tests/test_resume.py::test_finished_runs_can_drop_their_checkpoints \

@@ -134,3 +134,19 @@ def test_learning_check_passes_the_same_outcome_and_fails_a_shifted_one(tmp_path
     assert not worse["figures"]["hunters_final_level"]["within"]
     assert not worse["figures"]["TR"]["within"] and worse["figures"]["RT"]["within"]
     capsys.readouterr()
+
+
+def test_learning_check_refuses_another_preset_or_a_missing_method(tmp_path, capsys):
+    from ace_torchrl.experiments.report import build_report, write_report
+
+    runs = _learning_tree(tmp_path / "runs" / "ablation", 22.0, 30.0)
+    summary = write_report(build_report(runs), tmp_path / "report") / "summary.json"
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["main"]
+    with pytest.raises(SystemExit, match="no 'es' runs"):
+        check([str(runs), "--reference", str(summary), "--method", "es", "--json"])
+    other = json.loads(summary.read_text())
+    other["preset"] = "obstacles"
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="preset 'ablation', the reference 'obstacles'"):
+        check([str(runs), "--reference", str(tmp_path / "other.json"), "--json"])
+    capsys.readouterr()
