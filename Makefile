@@ -75,10 +75,15 @@ test-high: $(STAMP)
 # the metrics' columns, wandb's offline default, ACE-D-auto's detector and AW's switch-off and
 # reward choice. The TorchRL pieces those runs go through (collector, DDPGLoss, the buffer and
 # its state_dict, every method on both backends, an exact SIGKILL resume) are tested at both ends.
+# The compiled update's equivalence test (and inductor_relu.py's) runs once too: inductor compiles for 50-75 s cold,
+# and what it tests is torch's (the same torch.compile path passed at 0.11 on 2026-12-17);
+# the compiled path's fallbacks run at both ends.
 LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
 	--ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
 	--deselect tests/test_benchmarks.py::test_learning_check \
+	--deselect tests/test_equivalence.py::test_the_compiled_update_matches_the_generic_update \
+	--deselect tests/test_benchmarks.py::test_inductor_relu_benchmark_times_both_patterns \
 	--ignore=tests/test_sweep.py \
 	--deselect tests/test_resume.py::test_the_hook_never_fires_twice_or_skips_across_a_resume \
 	--deselect tests/test_resume.py::test_finished_runs_can_drop_their_checkpoints \

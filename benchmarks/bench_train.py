@@ -20,6 +20,10 @@ critics over all agents as ours). Reported:
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
   writes no checkpoint; the paper-scale run below keeps the defaults and does);
 * ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``;
+* ``ours_compiled_update_ms``: the same update with ``compile=True`` (the losses under
+  ``torch.compile``, ``ace_torchrl.modules.joint_fused``), in the same alternating rounds,
+  after its compile (``compile_s``, in this process: a warm inductor cache makes it
+  shorter); ``compiled_update_over_floor`` is it over the floor;
 * ``update_matmuls_ms``: our update's own matrix products alone (``update_matmuls``: every
   ``mm``/``bmm``/``baddbmm`` of one update, forward and backward, ``update_matmuls`` of them,
   recorded and replayed on operands of the same shapes and strides), in the same alternating
@@ -38,6 +42,9 @@ buffer, every default) in a fresh process:
   VMAS speed (``vmas_raw_env_steps_per_s``: ``vmas.make_env`` stepping our scenario with
   random actions, ``num_envs`` worlds), both measured in this process;
 * ``floor_ratio``: ``paper_scale_measured_s / paper_scale_floor_s``.
+
+And the same run with ``compile=true`` (``--no-compiled`` skips it): ``paper_scale_compiled_*``
+(its compile included) and ``compiled_floor_ratio`` against the same floor.
 
     python benchmarks/bench_train.py --json      # last line: one JSON object
 """
@@ -90,10 +97,11 @@ def update_flops(
     return 4 * a + 6 * c
 
 
-def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, float, float, int]:
-    """Median ms of one update, ours and the reference's, and of our update's matrix products
-    alone (recorded, then replayed: ``update_matmuls``), measured in alternating rounds; and
-    how many products one update runs."""
+def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = True) -> dict:
+    """Median ms of one update: ours, ours compiled (``compile=True``), the reference's, and
+    our update's matrix products alone (recorded, then replayed: ``update_matmuls``),
+    measured in alternating rounds; how many products one update runs, and the compile's
+    seconds."""
     sys.path.insert(0, str(HERE))
     from torchrl.data import LazyTensorStorage
     from torchrl_reference import ReferenceMADDPG
@@ -110,6 +118,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, floa
         storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
     )
     ref = ReferenceMADDPG(env, batch_size=batch, buffer_size=200_000)
+    fused = MADDPG(env, compile=True) if compiled else None
     with torch.no_grad():
         ours_data = agent.layout.joint_transitions(env.rollout(25, agent.policy)).reshape(-1)
         ref_data = env.rollout(25, ref.policy).reshape(-1)
@@ -121,27 +130,39 @@ def update_times_ms(num_envs: int, batch: int, rounds: int) -> tuple[float, floa
         for sample in minibatches(rb, SAMPLE_CHUNK, batch):
             agent.update(sample)
 
-    times: dict[str, list[float]] = {"ours": [], "reference": [], "matmuls": []}
+    def ours_compiled() -> None:
+        for sample in minibatches(rb, SAMPLE_CHUNK, batch):
+            fused.update(sample)
+
+    times: dict[str, list[float]] = {"ours": [], "reference": [], "matmuls": [], "compiled": []}
     ours()  # warm-up
+    compile_s = 0.0
+    if fused is not None:
+        start = time.perf_counter()
+        fused.update(next(iter(minibatches(rb, 1, batch))))  # compiles
+        compile_s = time.perf_counter() - start
+        ours_compiled()
     for _ in range(3):
         ref.update()
     sample = next(iter(minibatches(rb, 1, batch)))
     calls = record_matmuls(lambda: agent.update(sample))
     products = replay(calls)
     products()
-    runs = (
+    runs = [
         ("ours", ours, SAMPLE_CHUNK, 1),
         ("reference", ref.update, 2, 2),
         ("matmuls", products, SAMPLE_CHUNK, SAMPLE_CHUNK),
-    )
+    ]
+    if fused is not None:
+        runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
     for _ in range(rounds):
         for name, fn, n, calls_n in runs:
             start = time.perf_counter()
             for _ in range(calls_n):
                 fn()
             times[name].append((time.perf_counter() - start) / n * 1e3)
-    median = {k: statistics.median(v) for k, v in times.items()}
-    return median["ours"], median["reference"], median["matmuls"], len(calls)
+    out = {k: statistics.median(v) for k, v in times.items() if v}
+    return {**out, "products": len(calls), "compile_s": compile_s}
 
 
 # The whole loops run in fresh processes so that their memory and caches are their own.
@@ -273,6 +294,9 @@ def main(argv: list[str] | None = None) -> dict:
         "--no-paper", action="store_true", help="skip the real paper-scale run (~4 min)"
     )
     parser.add_argument("--paper-run-dir", default=None, help="keep the paper-scale run here")
+    parser.add_argument(
+        "--no-compiled", action="store_true", help="skip compile=True (update and paper run)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     # whole episodes of every world, in a count whose one-third change lands on a batch
@@ -281,7 +305,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     gflops = matmul_gflops(args.batch)
     floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
-    ours_ms, ref_ms, matmuls_ms, n_matmuls = update_times_ms(args.num_envs, args.batch, args.rounds)
+    times = update_times_ms(args.num_envs, args.batch, args.rounds, not args.no_compiled)
+    ours_ms, ref_ms, matmuls_ms = times["ours"], times["reference"], times["matmuls"]
 
     with tempfile.TemporaryDirectory() as tmp:
         ours = _subprocess(
@@ -314,9 +339,12 @@ def main(argv: list[str] | None = None) -> dict:
     )
     projected = PAPER_STEPS / ours["collect_steps_per_s"] + PAPER_STEPS / 100 * ours_ms / 1e3
     projected += PAPER_STEPS * other_per_step
-    paper = None
+    paper = compiled_paper = None
     if not args.no_paper:
-        paper = paper_scale_run(shlex.split(args.paper_args), args.threads, args.paper_run_dir)
+        extra = shlex.split(args.paper_args)
+        paper = paper_scale_run(extra, args.threads, args.paper_run_dir)
+        if not args.no_compiled:
+            compiled_paper = paper_scale_run([*extra, "compile=true"], args.threads)
         raw_rate = vmas_raw_rate(args.num_envs)
         env_steps = paper["env_steps"] + paper["eval_env_steps"]  # training and evaluation
         floor_s = paper["updates"] * floor_ms / 1e3 + env_steps / raw_rate
@@ -342,9 +370,15 @@ def main(argv: list[str] | None = None) -> dict:
         "threads": args.threads,
         "update_over_floor": round(ours_ms / floor_ms, 2),
         "update_matmuls_ms": round(matmuls_ms, 2),
-        "update_matmuls": n_matmuls,
+        "update_matmuls": times["products"],
         "matmuls_over_floor": round(matmuls_ms / floor_ms, 2),
     }
+    if "compiled" in times:
+        result.update(
+            ours_compiled_update_ms=round(times["compiled"], 2),
+            compiled_update_over_floor=round(times["compiled"] / floor_ms, 2),
+            compile_s=round(times["compile_s"], 1),
+        )
     if paper is not None:
         result.update(
             paper_scale_measured_s=round(paper["wall_s"], 2),
@@ -357,6 +391,14 @@ def main(argv: list[str] | None = None) -> dict:
             vmas_raw_env_steps_per_s=round(raw_rate, 1),
             paper_scale_floor_s=round(floor_s, 3),
             floor_ratio=round(paper["wall_s"] / floor_s, 2),
+        )
+    if compiled_paper is not None:
+        result.update(
+            paper_scale_compiled_measured_s=round(compiled_paper["wall_s"], 2),
+            paper_scale_compiled_train_s=round(compiled_paper["train_s"], 1),
+            paper_scale_compiled_peak_rss_mb=round(compiled_paper["peak_rss_mb"], 1),
+            paper_scale_compiled_updates=compiled_paper["updates"],
+            compiled_floor_ratio=round(compiled_paper["wall_s"] / floor_s, 2),
         )
     if not args.json:
         for k, v in result.items():

@@ -36,6 +36,15 @@ def test_sampler_benchmark_compares_with_torchrls_prioritized_sampler(capsys):
     )
 
 
+def test_inductor_relu_benchmark_times_both_patterns(capsys):
+    result = _run("inductor_relu.py", ["--shape", "2", "8", "64", "--calls", "3"], capsys)
+    for key in ("eager_relu_ms", "compiled_relu_ms", "eager_relu_and_mask_ms"):
+        assert result[key] > 0, key
+    assert result["mask_store_over_relu"] == pytest.approx(
+        result["compiled_relu_and_mask_ms"] / result["eager_relu_ms"], rel=0.1, abs=0.1
+    )
+
+
 def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     result = _run(
         "bench_train.py",
@@ -43,8 +52,10 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
             *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
             *("--rounds", "1"),
             "--paper-args",
+            # the default 2x64 networks and batch 64, as the update timing above: the compiled
+            # run then finds its graph in inductor's on-disk cache instead of compiling again
             "--episodes 60 --num-envs 10 batch_size=64 buffer_size=5000 learning_starts=300"
-            " num_cells=16,16 eval_episodes=8 eval_every=20",
+            " eval_episodes=8 eval_every=20",
         ],
         capsys,
     )
@@ -78,6 +89,15 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["paper_scale_floor_s"] == pytest.approx(floor, rel=0.05, abs=0.05)
     assert result["floor_ratio"] == pytest.approx(
         result["paper_scale_measured_s"] / result["paper_scale_floor_s"], rel=0.05
+    )
+    # compile=True: the update timed in the same rounds, and the same run compiled
+    assert result["ours_compiled_update_ms"] > 0 and result["compile_s"] > 0
+    assert result["compiled_update_over_floor"] == pytest.approx(
+        result["ours_compiled_update_ms"] / result["flop_floor_update_ms"], rel=0.05
+    )
+    assert result["paper_scale_compiled_updates"] == result["paper_scale_updates"]
+    assert result["compiled_floor_ratio"] == pytest.approx(
+        result["paper_scale_compiled_measured_s"] / result["paper_scale_floor_s"], rel=0.05
     )
     assert result["update_over_floor"] == pytest.approx(
         result["ours_update_ms"] / result["flop_floor_update_ms"], rel=0.02

@@ -62,6 +62,7 @@ BAD = [
     (["lr_actr=0.1"], "lr_actr", "did you mean 'lr_actor'?"),
     (["batch_size=ten"], "batch_size", "expected int"),
     (["share_params=maybe"], "share_params", "expected bool"),
+    (["compile=fast"], "compile", "expected bool"),
     (['env_options={"bogus": 1}'], "env_options", "unknown scenario option(s) ['bogus']"),
     (["env_options=[1"], "env_options", "expected dict"),
     (["seed=3"], "seed", "use the --option form"),

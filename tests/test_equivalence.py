@@ -19,6 +19,7 @@ and parameters by orders of magnitude more).
 from __future__ import annotations
 
 import copy
+import pickle
 
 import pytest
 import torch
@@ -116,11 +117,11 @@ def _activate_aw(loss: AdaptiveWeightingLoss) -> None:
     assert loss.benchmark.value is not None
 
 
-def build(*, aw: bool, prioritized: bool, seed: int = 0):
+def build(*, aw: bool, prioritized: bool, seed: int = 0, compile: bool = False):
     torch.manual_seed(seed)
     env = make_tag_env("vmas", num_envs=16, seed=seed)
     options = {"mode": "one_plus", "m": 2, "seed": seed} if aw else None
-    agent = MADDPG(env, adaptive_weighting=options, prioritized=prioritized)
+    agent = MADDPG(env, adaptive_weighting=options, prioritized=prioritized, compile=compile)
     if aw:
         _activate_aw(agent.aw)
     rb = ScreenedReplayBuffer(storage=LazyTensorStorage(2000), transform=PackTransitions())
@@ -185,6 +186,56 @@ def test_losses_gradients_and_parameters_match_the_generic_update(aw, prioritize
                     )
 
 
+def _actor_critic_params(agent) -> list[tuple[str, torch.Tensor]]:
+    return [*agent.actor.named_parameters(), *agent.critic.named_parameters()]
+
+
+def test_the_compiled_update_matches_the_generic_update():
+    """``compile=True`` (``joint_fused.joint_losses`` under inductor) against the same generic
+    update. Its products run in another layout (``W^T x`` for ``x W``), so pre-activations
+    differ by rounding (~1e-7). The first update is held to the tolerances above. Later
+    ones are not bit-close by nature: a ReLU unit within rounding of zero in one sample
+    switches side, which moves that agent's gradient by one sample's share (measured: 3e-3
+    relative for one agent at update 4, every other agent 5e-7), and Adam divides each step
+    by the gradient's running scale. So updates 2-4 check losses to the same tolerance, every
+    gradient to 1% and parameters to half of one lr = 1e-2 step (a wrong target, action or
+    weighting misses all three by far: ``test_a_wrong_update_is_caught``)."""
+    agent, reference, batch = build(aw=False, prioritized=False, compile=True)
+    for step in range(UPDATES):
+        ours = agent.update(batch.clone())
+        theirs = reference.update(batch.clone())
+        first = step == 0
+        for key in ("loss_value", "loss_actor", "actor_reg", "td_error", "target_value"):
+            torch.testing.assert_close(
+                ours[key], theirs[key], **LOSS_TOL, msg=f"{key} at update {step}"
+            )
+        grad_tol = GRAD_TOL if first else {"rtol": 1e-2, "atol": 1e-6}
+        param_tol = PARAM_TOL if first else {"rtol": 0.0, "atol": 5e-3}
+        mine = _actor_critic_params(agent)
+        for (name, p), (_, q) in zip(mine, _actor_critic_params(reference), strict=True):
+            where = f"{name} at update {step}"
+            torch.testing.assert_close(
+                p.grad.norm(dim=tuple(range(1, p.dim()))),
+                q.grad.norm(dim=tuple(range(1, q.dim()))),
+                **grad_tol,
+                msg=f"per-agent gradient norm of {where}",
+            )
+            if first:
+                torch.testing.assert_close(p.grad, q.grad, **grad_tol, msg=f"gradient of {where}")
+            torch.testing.assert_close(p, q, **param_tol, msg=where)
+    assert "_compiled_losses" in agent.ddpg.__dict__  # the compiled path was the one tested
+
+
+def test_the_compiled_path_runs_only_where_it_computes_the_same_losses():
+    agent, _, batch = build(aw=False, prioritized=False, compile=True)
+    agent.ddpg(batch.clone())  # no ("joint", "behaviour_action"): DDPGLoss's own semantics
+    assert "_compiled_losses" not in agent.ddpg.__dict__
+    agent.update(batch.clone())
+    assert "_compiled_losses" in agent.ddpg.__dict__
+    with pytest.raises(TypeError, match="compile must be a bool"):
+        JointDDPGLoss(agent.actor, agent.critic, compile="yes")
+
+
 def test_a_wrong_update_is_caught():
     """The tolerances are tight enough to see a real difference: the same update on a
     batch whose stored actions differ (halved) moves the critics far beyond them."""
@@ -222,3 +273,10 @@ def test_the_first_layer_cache_never_serves_changed_inputs():
     recomputed = loss.loss_actor(batch)[0]
     torch.testing.assert_close(changed, recomputed)
     assert not torch.allclose(changed, fresh)
+
+
+def test_a_compiled_loss_pickles_without_its_compiled_function():
+    agent, _, _ = build(aw=False, prioritized=False, compile=True)
+    agent.ddpg.__dict__["_compiled_losses"] = object()  # stands in for torch.compile's
+    loaded = pickle.loads(pickle.dumps(agent.ddpg))
+    assert loaded.compile and "_compiled_losses" not in loaded.__dict__

@@ -63,6 +63,9 @@ class TrainConfig:
     updates_per_round: int = 1  # updates each time `update_every` steps have been collected
     learning_starts: int = 25_600  # transitions in the buffer before the first update
     max_grad_norm: float = 0.5
+    # torch.compile the update's two losses (ace_torchrl.modules.joint_fused): the same
+    # losses, about 25% less CPU per update at paper scale, after a compile of tens of seconds
+    compile: bool = False
     noise: str = "gaussian"  # or "ou"
     noise_sigma_init: float = 0.9
     noise_sigma_end: float = 0.1
@@ -369,7 +372,7 @@ def validate(cfg: TrainConfig) -> None:
         "'cpu', 'cuda' or 'cuda:N'",
     )
     _check_episode_grid(cfg, PRESETS[cfg.preset])
-    for name in ("progress", "keep_checkpoints", "share_params"):
+    for name in ("progress", "keep_checkpoints", "share_params", "compile"):
         value = getattr(cfg, name)
         _require(isinstance(value, bool), name, value, "true or false")
     _require(

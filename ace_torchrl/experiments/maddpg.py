@@ -76,6 +76,8 @@ class MADDPG:
             (``mode``, ``m``, ``max_duration``) to wrap the loss with.
         prioritized: read TorchRL's ``priority_weight`` (importance weights of a
             prioritized buffer) in the loss.
+        compile: compute the update's losses with ``torch.compile``
+            (:class:`~ace_torchrl.modules.JointDDPGLoss`'s ``compile``); without AW only.
         device: where the networks live.
 
     Examples:
@@ -103,6 +105,7 @@ class MADDPG:
         actor_reg: float = 1e-3,
         adaptive_weighting: dict[str, Any] | None = None,
         prioritized: bool = False,
+        compile: bool = False,
         device: str | torch.device = "cpu",
     ) -> None:
         self.layout = JointLayout.from_env(env)
@@ -125,6 +128,7 @@ class MADDPG:
             delay_actor=True,
             delay_value=True,
             use_prioritized_weights=prioritized,
+            compile=compile,
         )
         self.ddpg.set_keys(
             state_action_value=(JOINT, "state_action_value"),

@@ -170,6 +170,7 @@ class Run(Persistence, ChangeActions, Records):
             max_grad_norm=cfg.max_grad_norm,
             adaptive_weighting=aw_options,
             prioritized=self.method.sampler == "per",
+            compile=cfg.compile,
             device=cfg.device,
         )
         self.layout = self.agent.layout

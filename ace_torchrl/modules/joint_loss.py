@@ -16,23 +16,28 @@ on the joint tensors and the parameter tensors directly. On top:
 * the TD(0) target is computed under ``no_grad`` (the targets have no gradient either way).
 
 Anything else (another value estimator, standardised rewards, other networks) falls back to
-``DDPGLoss``'s own code. :class:`JointSoftUpdate` is TorchRL's ``SoftUpdate`` whose ``step``
+``DDPGLoss``'s own code. With ``compile=True``, ``forward`` computes both losses in one
+``torch.compile``-d function (:func:`~ace_torchrl.modules.joint_fused.joint_losses`: the same
+losses, laid out for fusion) whenever the batch carries its stored actions as
+``("joint", "behaviour_action")``, as ``MADDPG.update`` gives it; other calls stay eager. :class:`JointSoftUpdate` is TorchRL's ``SoftUpdate`` whose ``step``
 applies the same ``lerp_`` to every target parameter in one ``torch._foreach_lerp_`` call.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, dispatch
 from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import TD0Estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
 from ace_torchrl.modules.joint import JOINT, JointActor, JointCritic
+from ace_torchrl.modules.joint_fused import joint_losses
 
 __all__ = ["JointDDPGLoss", "JointSoftUpdate"]
 
@@ -52,6 +57,9 @@ class JointDDPGLoss(DDPGLoss):
         critic: the joint critic.
 
     Keyword Args:
+        compile: compute ``forward``'s two losses with ``torch.compile`` (inductor) when the
+            batch allows it (default ``False``). The first call compiles (tens of seconds on
+            CPU); a change of batch shape compiles again.
         **kwargs: ``DDPGLoss``'s keyword options (``delay_actor``, ``delay_value``,
             ``loss_function``, ``reduction``, ``use_prioritized_weights``, ...).
 
@@ -78,7 +86,11 @@ class JointDDPGLoss(DDPGLoss):
         >>> updater.step()
     """
 
-    def __init__(self, actor: JointActor, critic: JointCritic, **kwargs: Any) -> None:
+    def __init__(
+        self, actor: JointActor, critic: JointCritic, *, compile: bool = False, **kwargs: Any
+    ) -> None:
+        if not isinstance(compile, bool):
+            raise TypeError(f"compile must be a bool, got {compile!r}")
         if not isinstance(actor, JointActor) or not isinstance(critic, JointCritic):
             raise TypeError(
                 "JointDDPGLoss needs a JointActor and a JointCritic, got "
@@ -87,6 +99,7 @@ class JointDDPGLoss(DDPGLoss):
         module = TensorDictModule(actor, in_keys=[_OBS], out_keys=[_ACT])
         super().__init__(module, critic, **kwargs)
         self._first_cache: tuple[tuple, torch.Tensor] | None = None
+        self.compile = compile
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -154,6 +167,99 @@ class JointDDPGLoss(DDPGLoss):
         return td0_return_estimate(
             gamma=gamma, next_state_value=next_value, reward=reward, terminated=terminated
         )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``DDPGLoss.forward``; the compiled path when ``compile`` is on and the batch fits."""
+        if self.compile and self._fusable(tensordict):
+            return self._fused_forward(tensordict)
+        return super().forward(tensordict)
+
+    def _fusable(self, tensordict: TensorDictBase) -> bool:
+        """Whether :func:`joint_losses` computes exactly this batch's ``DDPGLoss`` losses."""
+        act = tensordict.get(_ACT, None)
+        behaviour = tensordict.get(_BEHAVIOUR, None)
+        if act is None or behaviour is None or not torch.is_grad_enabled():
+            return False
+        same = (behaviour.data_ptr(), behaviour.shape, behaviour.stride()) == (
+            act.data_ptr(),
+            act.shape,
+            act.stride(),
+        )
+        masks = self._loss_mask_keys() if hasattr(self, "_loss_mask_keys") else ()
+        return (
+            same
+            and self._direct()
+            and self.loss_function == "l2"
+            and self.reduction == "mean"
+            and self._maybe_get_priority_weight(tensordict) is None
+            and tensordict.get(self.value_estimator.tensor_keys.steps_to_next_obs, None) is None
+            and all(tensordict.get(k, None) is None for k in masks)
+            and self._joint_actor.mlp._relu
+            and self._joint_critic.rest._relu
+        )
+
+    def _compiled(self):
+        fn = self.__dict__.get("_compiled_losses")
+        if fn is None:
+            losses = functools.partial(joint_losses, self._joint_actor, self._joint_critic)
+            fn = self.__dict__["_compiled_losses"] = torch.compile(
+                losses, dynamic=False, fullgraph=True
+            )
+        return fn
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state.pop("_compiled_losses", None)  # compiled again after unpickling
+        return state
+
+    def _fused_forward(self, tensordict: TensorDictBase) -> TensorDict:
+        nxt = tensordict.get("next")
+        reward = nxt.get(self.tensor_keys.reward)
+        done = nxt.get(self.tensor_keys.done)
+        terminated = nxt.get(self.tensor_keys.terminated, default=done)
+        estimator = self.value_estimator
+        gamma = estimator.gamma
+        if gamma.device != reward.device:
+            gamma = estimator.gamma = gamma.to(reward.device)
+        loss_value, loss_actor, pre, pred, target = self._compiled()(
+            gamma,
+            tensordict.get(_OBS).detach(),
+            tensordict.get(_ACT).detach(),
+            nxt.get(_OBS),
+            reward,
+            terminated,
+            self._actor_params(self.actor_network_params),
+            self._critic_params(self.value_network_params),
+            self._actor_params(self.target_actor_network_params),
+            self._critic_params(self.target_value_network_params),
+        )
+        self._joint_actor.last_preactivation = pre  # [N, A, B]: MADDPG's regulariser reads it
+        td_error = (pred - target).pow(2)
+        if tensordict.device is not None:
+            td_error = td_error.to(tensordict.device)
+        tensordict.set(self.tensor_keys.priority, td_error, inplace=True)
+        out = TensorDict(
+            {
+                "loss_actor": loss_actor,
+                "loss_value": loss_value,
+                "td_error": td_error,
+                "pred_value": pred,
+                "target_value": target,
+                "target_value_max": target.max(),
+                "pred_value_max": pred.max(),
+            },
+            batch_size=[],
+        )
+        self._clear_weakrefs(
+            tensordict,
+            out,
+            "value_network_params",
+            "target_value_network_params",
+            "target_actor_network_params",
+            "actor_network_params",
+        )
+        return out
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``DDPGLoss.loss_value``: the critics' TD(0) regression (same outputs and side effects)."""
