@@ -15,9 +15,13 @@ the work is laid out, so that inductor can fuse it:
   (torch 2.14, AVX-512; ``benchmarks/inductor_relu.py``); ``g * sign(y)`` equals
   ``threshold_backward`` up to the sign of zeros.
 
-The float results are the eager path's up to summation order (``tests/test_fused.py``
-compares losses, gradients and parameters after several updates); the learning outcome
-was checked on fresh runs against ``reports/ablation/`` (``benchmarks/learning_check.py``).
+The float results are the eager path's up to summation order
+(``tests/test_equivalence.py`` compares losses, gradients and parameters after several
+updates with TorchRL's generic update). The learning check (``benchmarks/learning_check.py``,
+fresh ``ma-d`` runs against ``reports/ablation/``'s 95% intervals) did not pass on
+2026-12-17: the final levels and TR lay inside, RT (random hunters against the trained
+prey) below, in 3 seeds and in 5 (``docs/performance.md``). So it is opt-in and no
+reported result uses it.
 """
 
 from __future__ import annotations
