@@ -19,9 +19,9 @@ The float results are the eager path's up to summation order
 (``tests/test_equivalence.py`` compares losses, gradients and parameters after several
 updates with TorchRL's generic update). The learning check (``benchmarks/learning_check.py``,
 fresh ``ma-d`` runs against ``reports/ablation/``'s 95% intervals) did not pass on
-2026-12-17: the final levels and TR lay inside, RT (random hunters against the trained
-prey) below, in 3 seeds and in 5 (``docs/performance.md``). So it is opt-in and no
-reported result uses it.
+2026-12-17 (RT outside with 3 seeds, every figure with 5), and neither did the unchanged
+eager path at two torch threads (``docs/performance.md``). So it is opt-in and no reported
+result uses it.
 """
 
 from __future__ import annotations
