@@ -140,6 +140,13 @@ class JointDDPGLoss(DDPGLoss):
         )
 
     # ---------------------------------------------------------------------- losses
+    def _gamma_on(self, device: torch.device) -> torch.Tensor:
+        """The TD(0) estimator's discount, moved (once) to ``device``."""
+        estimator = self.value_estimator
+        if estimator.gamma.device != device:
+            estimator.gamma = estimator.gamma.to(device)
+        return estimator.gamma
+
     def _target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
         """TD(0) targets ``r + gamma * (1 - terminated) * Q'(o', mu'(o'))``, ``[B, N, 1]``."""
         estimator = self.value_estimator
@@ -149,9 +156,7 @@ class JointDDPGLoss(DDPGLoss):
             return self.value_estimator.value_estimate(  # n-step data: TorchRL's own path
                 tensordict, target_params=self._cached_target_params
             )
-        gamma = estimator.gamma
-        if gamma.device != reward.device:
-            gamma = estimator.gamma = gamma.to(reward.device)
+        gamma = self._gamma_on(reward.device)
         actor, critic = self._joint_actor, self._joint_critic
         with torch.no_grad():
             next_obs = nxt.get(_OBS)
@@ -218,10 +223,7 @@ class JointDDPGLoss(DDPGLoss):
         reward = nxt.get(self.tensor_keys.reward)
         done = nxt.get(self.tensor_keys.done)
         terminated = nxt.get(self.tensor_keys.terminated, default=done)
-        estimator = self.value_estimator
-        gamma = estimator.gamma
-        if gamma.device != reward.device:
-            gamma = estimator.gamma = gamma.to(reward.device)
+        gamma = self._gamma_on(reward.device)
         loss_value, loss_actor, pre, pred, target = self._compiled()(
             gamma,
             tensordict.get(_OBS).detach(),
