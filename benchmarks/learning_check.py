@@ -12,6 +12,26 @@ report made with the old code (``reports/ablation/summary.json``).
     python benchmarks/learning_check.py /tmp/check/ablation   # last line: one JSON object
 
 ``all_within`` is the verdict; exit status 1 when a figure falls outside.
+
+That check compares one mean with another sample's interval, and a reference made at one
+floating-point order is narrower than the outcome's spread over orders: the unchanged eager
+update at two torch threads instead of one fails it (docs/performance.md). The two-sample
+mode compares the new runs' seeds with a pooled reference of seeds, one tree per
+floating-point order it spans:
+
+    python benchmarks/learning_check.py NEW/ablation --reference-runs OLD_1T/ablation OLD_2T/ablation
+
+``--save-reference FILE`` writes the pooled reference's per-seed values, and a later check
+takes FILE in place of the trees, so it needs no run tree:
+
+    python benchmarks/learning_check.py NEW/ablation --reference-runs reference.json
+
+Per figure it gives the difference of means, its 95% bootstrap interval, and a two-sided
+permutation test (``scipy.stats``); the four p-values are Holm-adjusted, and
+``no_difference_detected`` (the verdict then, exit status 1 when false) holds when every
+adjusted p is at least 0.05. With 5 seeds a side it detects only large shifts: the output
+says how large (``detectable_shift``: 2.8 standard errors of the difference, the shift a
+two-sided test at 0.05 detects 80% of the time).
 """
 
 from __future__ import annotations
@@ -19,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +83,160 @@ def check(ours: dict[str, dict], reference: dict[str, dict]) -> dict[str, Any]:
     }
 
 
+FIGURES = ("hunters_final_level", "prey_final_level", "TR", "RT")
+
+
+def seed_values(runs: str | Path, method: str) -> tuple[str, dict[str, list[float]]]:
+    """The preset, and each figure's value per seed of ``method`` in one run tree."""
+    from ace_torchrl.experiments.report import build_report
+    from ace_torchrl.experiments.report.runs import load_runs
+
+    report = build_report(runs)
+    if method not in report["per_run"]:
+        raise SystemExit(f"learning_check: no {method!r} runs in {str(runs)!r}")
+    out: dict[str, list[float]] = {name: [] for name in FIGURES}
+    for entry in report["per_run"][method]:  # segment 1: after the (first) change
+        for team in ("hunters", "prey"):
+            out[f"{team}_final_level"].append(entry["segments"][1][team]["final_level"])
+    _, records = load_runs(runs)
+    for r in records:
+        final = (r.summary or {}).get("final_eval") if r.usable and r.label == method else None
+        for pairing in ("TR", "RT"):
+            if final and pairing in final:
+                out[pairing].append(final[pairing]["hunters"])
+    return report["preset"], out
+
+
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm's step-down adjustment (family-wise error over the figures)."""
+    order = sorted(range(len(pvalues)), key=pvalues.__getitem__)
+    adjusted, running = [0.0] * len(pvalues), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(pvalues) - rank) * pvalues[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) -> dict:
+    """Each figure: ours minus the pooled reference, its interval and its permutation p."""
+    import numpy as np
+    from scipy import stats
+
+    def diff(x, y, axis=-1):
+        return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+    rows: dict[str, dict[str, Any]] = {}
+    for name in FIGURES:
+        a, b = np.asarray(ours[name], float), np.asarray(reference[name], float)
+        if len(a) < 2 or len(b) < 2:
+            continue
+        rng = np.random.default_rng(0)
+        perm = stats.permutation_test(
+            (a, b), diff, permutation_type="independent", n_resamples=9999, random_state=rng
+        )
+        boot = stats.bootstrap(
+            (a, b), diff, n_resamples=9999, method="percentile", random_state=rng
+        )
+        se = float(np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b)))
+        rows[name] = {
+            "ours": float(a.mean()),
+            "n": len(a),
+            "reference": float(b.mean()),
+            "reference_n": len(b),
+            "difference": float(diff(a, b)),
+            "difference_low": float(boot.confidence_interval.low),
+            "difference_high": float(boot.confidence_interval.high),
+            "p": float(perm.pvalue),
+            "detectable_shift": 2.8 * se,
+        }
+    for row, p in zip(rows.values(), holm([r["p"] for r in rows.values()]), strict=True):
+        row["p_holm"] = p
+        row["different"] = p < 0.05
+    missing = sorted(set(FIGURES) - set(rows))
+    return {
+        "figures": rows,
+        "missing": missing,
+        "no_difference_detected": bool(rows)
+        and not missing
+        and not any(r["different"] for r in rows.values()),
+    }
+
+
+def reference_values(source: str, method: str) -> tuple[str, dict[str, list[float]]]:
+    """A reference's preset and per-seed values: a run tree, or a JSON file written by
+    ``--save-reference`` (``{"preset", "method", "figures": {figure: [values]}}``)."""
+    if source.endswith(".json"):
+        saved = json.loads(Path(source).read_text())
+        if saved.get("method") != method:
+            raise SystemExit(
+                f"learning_check: {source!r} holds {saved.get('method')!r} seeds, not {method!r}"
+            )
+        return saved["preset"], {name: list(saved["figures"][name]) for name in FIGURES}
+    return seed_values(source, method)
+
+
+def main_two_sample(args: argparse.Namespace) -> dict[str, Any]:
+    pooled: dict[str, list[float]] = {name: [] for name in FIGURES}
+    presets = {}  # the references first: a saved file's refusal comes before any report
+    for source in args.reference_runs:
+        presets[source], values = reference_values(source, args.method)
+        for name in FIGURES:
+            pooled[name] += values[name]
+    preset, ours = seed_values(args.runs, args.method)
+    for source, ref_preset in presets.items():
+        if ref_preset != preset:
+            raise SystemExit(
+                f"learning_check: the runs are preset {preset!r}, the reference "
+                f"{source!r} {ref_preset!r}"
+            )
+    if args.save_reference:
+        saved = {"preset": preset, "method": args.method, "sources": args.reference_runs}
+        Path(args.save_reference).write_text(json.dumps({**saved, "figures": pooled}, indent=1))
+    result = two_sample(ours, pooled)
+    result.update(method=args.method, runs=str(args.runs), reference_runs=args.reference_runs)
+    return _emit(
+        result,
+        args.json,
+        lambda row: (
+            f"{row['ours']:9.3f} (n={row['n']}) - {row['reference']:9.3f} "
+            f"(n={row['reference_n']}) = {row['difference']:8.3f} "
+            f"[{row['difference_low']:.3f}, {row['difference_high']:.3f}]  "
+            f"p_holm {row['p_holm']:.3f}  "
+            + ("DIFFERENT" if row["different"] else "no difference detected")
+        ),
+    )
+
+
+def _emit(result: dict[str, Any], quiet: bool, line: Callable[[dict], str]) -> dict[str, Any]:
+    """One line per figure (unless ``quiet``), then the JSON object as the last line."""
+    if not quiet:
+        for name, row in result["figures"].items():
+            print(f"{name:20s} {line(row)}")
+    print(json.dumps(result))
+    return result
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", help="a preset's run tree (<method>/seed<k>/), the new code's")
     parser.add_argument("--reference", default=str(DEFAULT_REFERENCE), help="a summary.json")
     parser.add_argument("--method", default="ma-d")
     parser.add_argument("--json", action="store_true", help="print only the JSON object")
+    parser.add_argument(
+        "--reference-runs",
+        nargs="+",
+        metavar="TREE",
+        help="two-sample mode: the old code's run trees (one per floating-point order) or "
+        "--save-reference files, pooled",
+    )
+    parser.add_argument(
+        "--save-reference",
+        metavar="FILE",
+        help="two-sample mode: also write the pooled reference's per-seed values to FILE",
+    )
     args = parser.parse_args(argv)
+    if args.reference_runs:
+        return main_two_sample(args)
 
     from ace_torchrl.experiments.report import build_report
 
@@ -81,16 +249,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     result = check(figures(report, args.method), figures(reference_report, args.method))
     result.update(method=args.method, runs=str(args.runs), reference=str(args.reference))
-    if not args.json:
-        for name, row in result["figures"].items():
-            verdict = "within" if row["within"] else "OUTSIDE"
-            print(
-                f"{name:20s} {row['ours']:9.3f} (n={row['n']})  reference "
-                f"[{row['reference_low']:.3f}, {row['reference_high']:.3f}]  {verdict}"
-            )
-    print(json.dumps(result))
-    return result
+    return _emit(
+        result,
+        args.json,
+        lambda row: (
+            f"{row['ours']:9.3f} (n={row['n']})  reference "
+            f"[{row['reference_low']:.3f}, {row['reference_high']:.3f}]  "
+            + ("within" if row["within"] else "OUTSIDE")
+        ),
+    )
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main()["all_within"] else 1)
+    out = main()
+    sys.exit(0 if out.get("all_within", out.get("no_difference_detected")) else 1)

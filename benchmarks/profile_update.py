@@ -6,7 +6,7 @@ a packed buffer, then profiles ``--updates`` updates exactly as the runner calls
 operators sorted by self CPU time, and the update's phases (sample, forward + losses,
 backward, clipping, Adam, soft update) timed with ``record_function`` labels.
 
-    python benchmarks/profile_update.py [--updates 64] [--rows 25]
+    python benchmarks/profile_update.py [--updates 64] [--rows 25] [--compile]
 """
 
 from __future__ import annotations
@@ -24,11 +24,11 @@ from ace_torchrl.experiments.maddpg import MADDPG
 from ace_torchrl.experiments.runner import SAMPLE_CHUNK, minibatches
 
 
-def build(num_envs: int, batch: int) -> tuple[MADDPG, ScreenedReplayBuffer]:
+def build(num_envs: int, batch: int, compile: bool = False) -> tuple[MADDPG, ScreenedReplayBuffer]:
     """A paper-scale agent and a buffer holding ``8 * batch`` or more transitions."""
     torch.manual_seed(0)
     env = make_tag_env("vmas", num_envs=num_envs, seed=0)
-    agent = MADDPG(env)
+    agent = MADDPG(env, compile=compile)
     rb = ScreenedReplayBuffer(
         storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
     )
@@ -46,9 +46,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--updates", type=int, default=64)
     parser.add_argument("--rows", type=int, default=25, help="operators listed")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--compile", action="store_true", help="the compile=True update")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    agent, rb = build(args.num_envs, args.batch)
+    agent, rb = build(args.num_envs, args.batch, args.compile)
     for sample in minibatches(rb, 2 * SAMPLE_CHUNK, args.batch):  # warm-up
         agent.update(sample)
     start = time.perf_counter()

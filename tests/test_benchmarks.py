@@ -170,3 +170,57 @@ def test_learning_check_refuses_another_preset_or_a_missing_method(tmp_path, cap
     with pytest.raises(SystemExit, match="preset 'ablation', the reference 'obstacles'"):
         check([str(runs), "--reference", str(tmp_path / "other.json"), "--json"])
     capsys.readouterr()
+
+
+def _seed_tree(root, level: float, tr: float, seeds=range(5)):
+    from test_report import curve, write_run
+
+    for seed in seeds:
+        ev = {p: {"hunters": 5.0, "prey": 1.0} for p in ("TT", "RR")}
+        ev["TR"] = {"hunters": tr + seed, "prey": 0.0}
+        ev["RT"] = {"hunters": 3.0 + 0.1 * seed, "prey": 1.0}
+        write_run(root, "ma-d", seed, curve(level, 3000.0, seed), final_eval=ev)
+    return root
+
+
+def test_learning_check_two_sample_pools_reference_trees_and_detects_a_shift(tmp_path, capsys):
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["main"]
+    # the reference at two floating-point orders: one tree each, pooled
+    refs = [str(_seed_tree(tmp_path / f"ref{i}" / "ablation", 22.0, 30.0)) for i in (1, 2)]
+    same = _seed_tree(tmp_path / "same" / "ablation", 22.0, 30.0)
+    result = check([str(same), "--reference-runs", *refs, "--json"])
+    assert result["no_difference_detected"] and not result["missing"]
+    for name, row in result["figures"].items():
+        assert (row["n"], row["reference_n"]) == (5, 10), name
+        assert row["p_holm"] >= row["p"] and not row["different"], name
+        assert row["difference_low"] <= row["difference"] <= row["difference_high"], name
+    # the hunters learn less (their level 12 instead of 22; the prey's return mirrors it)
+    # and score less against random prey; the prey against random hunters are unchanged
+    shifted = _seed_tree(tmp_path / "new" / "ablation", 12.0, 15.0)
+    worse = check([str(shifted), "--reference-runs", *refs, "--json"])
+    assert not worse["no_difference_detected"]
+    rows = worse["figures"]
+    assert rows["hunters_final_level"]["different"] and rows["TR"]["different"]
+    assert rows["prey_final_level"]["different"] and not rows["RT"]["different"]
+    assert rows["TR"]["difference"] == pytest.approx(-15.0)
+    assert rows["TR"]["difference_high"] < 0
+    with pytest.raises(SystemExit, match="no 'es' runs"):
+        check([str(same), "--reference-runs", *refs, "--method", "es", "--json"])
+    # the pooled reference saved, then used in place of its trees: the same verdicts
+    saved = tmp_path / "reference.json"
+    check([str(shifted), "--reference-runs", *refs, "--save-reference", str(saved), "--json"])
+    again = check([str(shifted), "--reference-runs", str(saved), "--json"])
+    assert again["figures"] == worse["figures"]
+    with pytest.raises(SystemExit, match="holds 'ma-d' seeds, not 'es'"):
+        check([str(same), "--reference-runs", str(saved), "--method", "es", "--json"])
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(json.loads(saved.read_text()) | {"preset": "obstacles"}))
+    with pytest.raises(SystemExit, match=r"preset 'ablation', the reference .*'obstacles'"):
+        check([str(same), "--reference-runs", str(other), "--json"])
+    capsys.readouterr()
+
+
+def test_learning_check_holm_adjusts_step_down():
+    holm = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["holm"]
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
