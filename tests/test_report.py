@@ -315,3 +315,35 @@ def test_the_papers_numbers_are_transcribed_consistently():
         for change, rows in changes.items():
             for label, row in rows.items():
                 assert row["trapped"] == (row["sigma"] <= -0.2), (preset, change, label)
+
+
+def _platform(cpu: str, threads: int = 1) -> dict:
+    return {
+        "torch": "2.14.1",
+        "torchrl": "0.15.0",
+        "cpu": cpu,
+        "cpu_capability": "AVX2",
+        "torch_threads": threads,
+    }
+
+
+def test_runs_say_their_platform_and_a_seed_split_across_platforms_is_flagged(tree, tree_report):
+    assert tree_report["platforms"] == {
+        "seen": [{"platform": "not recorded", "runs": 12}],
+        "mixed_seeds": [],
+    }
+    for path in tree.glob("*/seed*/summary.json"):
+        summary = json.loads(path.read_text())
+        other = path.parent.name == "seed2" and path.parent.parent.name == "ace-d"
+        summary["platform"] = _platform("EPYC", threads=2 if other else 1)
+        path.write_text(json.dumps(summary))
+    report = build_report(tree)
+    seen = {p["platform"]: p["runs"] for p in report["platforms"]["seen"]}
+    assert seen == {
+        "EPYC (AVX2), torch 2.14.1, 1 thread(s)": 11,
+        "EPYC (AVX2), torch 2.14.1, 2 thread(s)": 1,
+    }
+    assert report["platforms"]["mixed_seeds"] == [2]
+    text = markdown(report, [])
+    assert "**Not paired by platform:** seed(s) 2 ran on more than one platform" in text
+    assert "Not paired" not in markdown(tree_report, [])

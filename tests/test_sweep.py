@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 
 import pytest
+import torch
 from conftest import TINY_RUN
 
 from ace_torchrl.experiments import ConfigError, Run
@@ -131,6 +133,10 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
         assert summary["episodes"] == 60 and summary["changes"] == [{"phase": 1, "episode": 20}]
         assert _episodes(j.run_dir) == [10, 20, 30, 40, 50, 60]  # the resume continued the rows
         assert summary["peak_rss_mb"] > 100
+        # what set its floating-point order: one worker on this machine gets every core
+        platform = summary["platform"]
+        assert platform["torch_threads"] == max(1, os.cpu_count() or 1)
+        assert platform["torch"] == torch.__version__ and platform["cpu_capability"]
     # one worker, yet each run had a process of its own (its memory returned when it ended)
     assert done[0].result["pid"] != done[1].result["pid"]
     again = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
@@ -170,15 +176,17 @@ def test_bad_executor_and_workers(tmp_path):
         run_sweep(jobs, workers=0)
 
 
-def test_cli_sweep_then_report(tmp_path, capsys):
+def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
+    monkeypatch.delenv("RL_LOGGING_LEVEL", raising=False)  # torchrl's INFO default
     args = ["--episodes", "60", "--runs-dir", str(tmp_path), "num_envs=10", "batch_size=64"]
     args += ["buffer_size=5000", "learning_starts=300", "num_cells=16,16", "eval_episodes=8"]
     args += ["eval_every=10"]
     code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args])
-    out = capsys.readouterr().out
+    out, err = capfd.readouterr()  # the file descriptors: the spawned worker's lines too
     assert code == 0 and "1 runs, 0 already finished, 1 to run" in out and "ma-d/seed0: ok" in out
+    assert "Initialized LazyTensorStorage" not in out + err
     assert main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args]) == 0
-    assert "ma-d/seed0: skipped" in capsys.readouterr().out
+    assert "ma-d/seed0: skipped" in capfd.readouterr().out
     assert main(["report", str(tmp_path / "ablation"), "--out", str(tmp_path / "rep")]) == 0
     assert (tmp_path / "rep" / "summary.md").exists()
 

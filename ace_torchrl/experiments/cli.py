@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides
+from ace_torchrl.experiments.recording import quiet_torchrl_info
 
 __all__ = ["main"]
 
@@ -109,19 +108,6 @@ def _config(args: argparse.Namespace) -> TrainConfig:
 
 #: The ``train`` option that sets a config field, where it is not ``--<field-with-dashes>``.
 _OPTION_OF = {"progress": "--no-progress"}
-
-
-def _quiet_torchrl_info() -> None:
-    """Keep TorchRL's INFO lines (e.g. "Initialized LazyTensorStorage") off the console.
-
-    They are printed to stdout in the middle of the progress bar. Warnings and errors still
-    show; an explicit ``RL_LOGGING_LEVEL`` in the environment is left as the user set it.
-    """
-    if "RL_LOGGING_LEVEL" in os.environ:
-        return
-    torchrl_logger = logging.getLogger("torchrl")
-    if torchrl_logger.getEffectiveLevel() < logging.WARNING:
-        torchrl_logger.setLevel(logging.WARNING)
 
 
 def _print_summary(summary: dict) -> None:
@@ -211,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
-    _quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported
+    quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported
 
     try:
         if args.command == "sweep":

@@ -184,3 +184,17 @@ def make_logger(
     if config is not None:
         logger.log_hparams(config)
     return logger
+
+
+def quiet_torchrl_info() -> None:
+    """Keep TorchRL's INFO lines (e.g. "Initialized LazyTensorStorage") off the console.
+
+    They are printed to stdout in the middle of the progress bar (and, from a sweep's
+    worker processes, between its lines). Warnings and errors still
+    show; an explicit ``RL_LOGGING_LEVEL`` in the environment is left as the user set it.
+    """
+    if "RL_LOGGING_LEVEL" in os.environ:
+        return
+    torchrl_logger = logging.getLogger("torchrl")
+    if torchrl_logger.getEffectiveLevel() < logging.WARNING:
+        torchrl_logger.setLevel(logging.WARNING)

@@ -6,15 +6,19 @@ Mixed into :class:`~ace_torchrl.experiments.runner.Run`; it reads the run's attr
 from __future__ import annotations
 
 import math
+import platform
 import resource
 import sys
 import time
+from functools import cache
 from typing import Any
+
+import torch
 
 from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
 
-__all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records"]
+__all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records", "platform_info"]
 
 
 AW_STAT_KEYS: tuple[str, ...] = ("q05", "q50", "q95", "low_frac", "high_frac")
@@ -132,12 +136,43 @@ class Records:
             # the process's peak resident memory so far (a sweep runs each run in its own
             # process, so there it is the run's; ru_maxrss is in KiB on Linux)
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "platform": platform_info(),
             "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
             "detections": list(self.detections),
             "scheduled_changes": list(self.schedule.change_episodes),
             "phases": phases,
             "final_eval": final_eval,
         }
+
+
+def platform_info() -> dict[str, Any]:
+    """What sets a run's floating-point order besides its code and seed: torch and TorchRL's
+    versions, the CPU and the kernels torch picked for it, and torch's thread count.
+
+    The same seed on another CPU (or at another thread count) is another run, not a copy: a
+    change of rounding re-draws the outcome (docs/performance.md).
+    """
+    import torchrl
+
+    return {
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "cpu": _cpu_model(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+@cache
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _finite(v: Any) -> bool:

@@ -132,8 +132,10 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
     """Run one job (in a worker process); returns its summary or its error."""
     import torch
 
+    from ace_torchrl.experiments.recording import quiet_torchrl_info
     from ace_torchrl.experiments.runner import Run
 
+    quiet_torchrl_info()  # a spawned worker imports torchrl afresh, at its INFO level
     torch.set_num_threads(threads)
     run_dir = Path(config["run_dir"])
     try:

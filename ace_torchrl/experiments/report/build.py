@@ -275,6 +275,25 @@ def _aw_variants(
     return {"default": {"mode": DEFAULT_AW_MODE, "rew_i": DEFAULT_AW_REWARD}, "rows": rows}
 
 
+def _platforms(records: list[RunRecord]) -> dict[str, Any]:
+    """Which platforms (``summary.json``'s ``platform``) the runs ran on, and the seeds whose
+    methods ran on more than one: there a seed is not the same run up to the change."""
+    seen: dict[str, dict[str, Any]] = {}
+    by_seed: dict[int, set[str]] = defaultdict(set)
+    for r in records:
+        platform = (r.summary or {}).get("platform")
+        key = (
+            "not recorded"
+            if platform is None
+            else f"{platform['cpu']} ({platform['cpu_capability']}), torch "
+            f"{platform['torch']}, {platform['torch_threads']} thread(s)"
+        )
+        seen.setdefault(key, {"platform": key, "runs": 0})["runs"] += 1
+        by_seed[r.seed].add(key)
+    mixed = sorted(seed for seed, keys in by_seed.items() if len(keys) > 1)
+    return {"seen": list(seen.values()), "mixed_seeds": mixed}
+
+
 def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
     """The whole report as a JSON-friendly dict (see :mod:`ace_torchrl.experiments.report`)."""
     preset, records = load_runs(runs_dir)
@@ -328,4 +347,5 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "aw_variants": _aw_variants(by_label, per_run, tables, final_eval),
         "baselines": baselines(by_label, per_run, n_changes),
         "paper": PAPER.get(preset, {}),
+        "platforms": _platforms(usable),
     }

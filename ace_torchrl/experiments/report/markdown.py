@@ -100,6 +100,21 @@ def _baseline_rows(base: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _platform_lines(platforms: dict[str, Any] | None) -> list[str]:
+    if not platforms:  # a report from before the field
+        return []
+    seen = "; ".join(f"{p['platform']}: {p['runs']} runs" for p in platforms["seen"])
+    lines = [f"- Platforms: {seen}."]
+    if platforms["mixed_seeds"]:
+        seeds = ", ".join(str(s) for s in platforms["mixed_seeds"])
+        lines.append(
+            f"- **Not paired by platform:** seed(s) {seeds} ran on more than one platform, so "
+            "their methods are not the same run up to the change (another CPU or thread "
+            "count re-draws the outcome); their paired differences compare different runs."
+        )
+    return lines
+
+
 def markdown(report: dict[str, Any], figures: list[Path]) -> str:
     """The report's ``summary.md``."""
     runs = ", ".join(f"{k} x{v}" for k, v in sorted(report["runs"].items()))
@@ -122,6 +137,7 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "differences are per seed, bootstrapped paired. IQM and P(> MA-D) are rliable's.",
         f"- {report['ci']}.",
         f"- {report['ma_s']}",
+        *_platform_lines(report.get("platforms")),
         "",
     ]
     if any(1 < n < 5 for n in report["runs"].values()):
