@@ -22,9 +22,12 @@ floating-point order it spans:
     python benchmarks/learning_check.py NEW/ablation --reference-runs OLD_1T/ablation OLD_2T/ablation
 
 ``--save-reference FILE`` writes the pooled reference's per-seed values, and a later check
-takes FILE in place of the trees, so it needs no run tree:
+takes FILE in place of the trees, so it needs no run tree. A seed whose four figures another
+reference tree already gave, exactly, is the same run (a thread count that left the order as
+it was) and counts once (``duplicates``). The committed reference,
+``benchmarks/learning_reference.json``, is ``ma-d``'s eager seeds 0-4 of 2026-12-17:
 
-    python benchmarks/learning_check.py NEW/ablation --reference-runs reference.json
+    python benchmarks/learning_check.py NEW/ablation --reference-runs benchmarks/learning_reference.json
 
 Per figure it gives the difference of means, its 95% bootstrap interval, and a two-sided
 permutation test (``scipy.stats``); the four p-values are Holm-adjusted, and
@@ -86,25 +89,32 @@ def check(ours: dict[str, dict], reference: dict[str, dict]) -> dict[str, Any]:
 FIGURES = ("hunters_final_level", "prey_final_level", "TR", "RT")
 
 
-def seed_values(runs: str | Path, method: str) -> tuple[str, dict[str, list[float]]]:
-    """The preset, and each figure's value per seed of ``method`` in one run tree."""
+def seed_rows(runs: str | Path, method: str) -> tuple[str, dict[int, dict[str, float]]]:
+    """The preset, and per seed of ``method`` in one run tree its figures."""
     from ace_torchrl.experiments.report import build_report
     from ace_torchrl.experiments.report.runs import load_runs
 
     report = build_report(runs)
     if method not in report["per_run"]:
         raise SystemExit(f"learning_check: no {method!r} runs in {str(runs)!r}")
-    out: dict[str, list[float]] = {name: [] for name in FIGURES}
+    rows: dict[int, dict[str, float]] = {}
     for entry in report["per_run"][method]:  # segment 1: after the (first) change
-        for team in ("hunters", "prey"):
-            out[f"{team}_final_level"].append(entry["segments"][1][team]["final_level"])
+        rows[entry["seed"]] = {
+            f"{team}_final_level": entry["segments"][1][team]["final_level"]
+            for team in ("hunters", "prey")
+        }
     _, records = load_runs(runs)
     for r in records:
         final = (r.summary or {}).get("final_eval") if r.usable and r.label == method else None
         for pairing in ("TR", "RT"):
             if final and pairing in final:
-                out[pairing].append(final[pairing]["hunters"])
-    return report["preset"], out
+                rows.setdefault(r.seed, {})[pairing] = final[pairing]["hunters"]
+    return report["preset"], rows
+
+
+def columns(rows: list[dict[str, float]]) -> dict[str, list[float]]:
+    """Each figure's values over the rows that have it."""
+    return {name: [row[name] for row in rows if name in row] for name in FIGURES}
 
 
 def holm(pvalues: list[float]) -> list[float]:
@@ -162,27 +172,57 @@ def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) 
     }
 
 
-def reference_values(source: str, method: str) -> tuple[str, dict[str, list[float]]]:
-    """A reference's preset and per-seed values: a run tree, or a JSON file written by
-    ``--save-reference`` (``{"preset", "method", "figures": {figure: [values]}}``)."""
+def reference_rows(source: str, method: str) -> tuple[str, list[dict[str, Any]]]:
+    """A reference's preset and per-seed rows (``{"seed", figure: value}``): a run tree, or a
+    JSON file written by ``--save-reference`` (``{"preset", "method", "sources", "rows"}``)."""
     if source.endswith(".json"):
         saved = json.loads(Path(source).read_text())
         if saved.get("method") != method:
             raise SystemExit(
                 f"learning_check: {source!r} holds {saved.get('method')!r} seeds, not {method!r}"
             )
-        return saved["preset"], {name: list(saved["figures"][name]) for name in FIGURES}
-    return seed_values(source, method)
+        return saved["preset"], list(saved["rows"])
+    preset, rows = seed_rows(source, method)
+    return preset, [{"seed": seed, **row} for seed, row in sorted(rows.items())]
+
+
+def provenance(source: str, method: str) -> list[dict[str, Any]]:
+    """Where a reference's seeds came from: per run tree, its seeds and the platforms its
+    runs recorded (``summary.json``'s ``platform``; ``None`` for runs from before the field).
+    A saved file passes on its own sources."""
+    if source.endswith(".json"):
+        return list(json.loads(Path(source).read_text())["sources"])
+    from ace_torchrl.experiments.report.runs import load_runs
+
+    runs = [r for r in load_runs(source)[1] if r.usable and r.label == method]
+    platforms = {json.dumps((r.summary or {}).get("platform"), sort_keys=True) for r in runs}
+    return [
+        {
+            "runs": str(source),
+            "seeds": sorted(r.seed for r in runs),
+            "platforms": [json.loads(p) for p in sorted(platforms)],
+        }
+    ]
 
 
 def main_two_sample(args: argparse.Namespace) -> dict[str, Any]:
-    pooled: dict[str, list[float]] = {name: [] for name in FIGURES}
+    pooled: list[dict[str, Any]] = []
+    duplicates: list[dict[str, Any]] = []
+    seen: set[tuple] = set()
     presets = {}  # the references first: a saved file's refusal comes before any report
     for source in args.reference_runs:
-        presets[source], values = reference_values(source, args.method)
-        for name in FIGURES:
-            pooled[name] += values[name]
-    preset, ours = seed_values(args.runs, args.method)
+        presets[source], rows = reference_rows(source, args.method)
+        for row in rows:
+            # a seed whose figures another tree already gave, exactly: the same run (a
+            # platform where the change of thread count left the floating-point order as
+            # it was), counted once
+            key = (row["seed"], *(row.get(name) for name in FIGURES))
+            if key in seen:
+                duplicates.append({"source": source, "seed": row["seed"]})
+            else:
+                seen.add(key)
+                pooled.append(row)
+    preset, ours = seed_rows(args.runs, args.method)
     for source, ref_preset in presets.items():
         if ref_preset != preset:
             raise SystemExit(
@@ -190,9 +230,16 @@ def main_two_sample(args: argparse.Namespace) -> dict[str, Any]:
                 f"{source!r} {ref_preset!r}"
             )
     if args.save_reference:
-        saved = {"preset": preset, "method": args.method, "sources": args.reference_runs}
-        Path(args.save_reference).write_text(json.dumps({**saved, "figures": pooled}, indent=1))
-    result = two_sample(ours, pooled)
+        sources = [s for source in args.reference_runs for s in provenance(source, args.method)]
+        saved = {"preset": preset, "method": args.method, "sources": sources}
+        Path(args.save_reference).write_text(json.dumps({**saved, "rows": pooled}, indent=1))
+    result = two_sample(columns(list(ours.values())), columns(pooled))
+    result["duplicates"] = duplicates
+    if duplicates and not args.json:
+        print(
+            f"counted once: {len(duplicates)} reference seed(s) identical to another tree's "
+            "(the same run, not another floating-point order)"
+        )
     result.update(method=args.method, runs=str(args.runs), reference_runs=args.reference_runs)
     return _emit(
         result,

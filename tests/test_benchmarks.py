@@ -186,10 +186,14 @@ def _seed_tree(root, level: float, tr: float, seeds=range(5)):
 def test_learning_check_two_sample_pools_reference_trees_and_detects_a_shift(tmp_path, capsys):
     check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["main"]
     # the reference at two floating-point orders: one tree each, pooled
-    refs = [str(_seed_tree(tmp_path / f"ref{i}" / "ablation", 22.0, 30.0)) for i in (1, 2)]
+    refs = [
+        str(_seed_tree(tmp_path / f"ref{i}" / "ablation", 22.0, tr))
+        for i, tr in ((1, 30.0), (2, 30.5))
+    ]
     same = _seed_tree(tmp_path / "same" / "ablation", 22.0, 30.0)
     result = check([str(same), "--reference-runs", *refs, "--json"])
     assert result["no_difference_detected"] and not result["missing"]
+    assert result["duplicates"] == []
     for name, row in result["figures"].items():
         assert (row["n"], row["reference_n"]) == (5, 10), name
         assert row["p_holm"] >= row["p"] and not row["different"], name
@@ -202,13 +206,21 @@ def test_learning_check_two_sample_pools_reference_trees_and_detects_a_shift(tmp
     rows = worse["figures"]
     assert rows["hunters_final_level"]["different"] and rows["TR"]["different"]
     assert rows["prey_final_level"]["different"] and not rows["RT"]["different"]
-    assert rows["TR"]["difference"] == pytest.approx(-15.0)
+    assert rows["TR"]["difference"] == pytest.approx(-15.25)
     assert rows["TR"]["difference_high"] < 0
     with pytest.raises(SystemExit, match="no 'es' runs"):
         check([str(same), "--reference-runs", *refs, "--method", "es", "--json"])
+    # one tree given twice (or a thread count that changed nothing): its seeds count once
+    twice = check([str(same), "--reference-runs", refs[0], refs[0], "--json"])
+    assert {row["reference_n"] for row in twice["figures"].values()} == {5}
+    assert twice["duplicates"] == [{"source": refs[0], "seed": s} for s in range(5)]
     # the pooled reference saved, then used in place of its trees: the same verdicts
     saved = tmp_path / "reference.json"
     check([str(shifted), "--reference-runs", *refs, "--save-reference", str(saved), "--json"])
+    sources = json.loads(saved.read_text())["sources"]
+    assert [(s["runs"], s["seeds"], s["platforms"]) for s in sources] == [
+        (ref, [0, 1, 2, 3, 4], [None]) for ref in refs
+    ]
     again = check([str(shifted), "--reference-runs", str(saved), "--json"])
     assert again["figures"] == worse["figures"]
     with pytest.raises(SystemExit, match="holds 'ma-d' seeds, not 'es'"):
@@ -224,3 +236,12 @@ def test_learning_check_holm_adjusts_step_down():
     holm = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["holm"]
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+
+
+def test_learning_check_interval_mode_rejects_unchanged_outcomes_far_above_5_percent(capsys):
+    result = _run("learning_check_null.py", ["--sims", "300", "--resamples", "2000"], capsys)
+    # the new mean's own sampling error: about 28% at 5 seeds a side, not 5%
+    assert 0.15 < result["outside_rate"] < 0.45
+    assert result["any_of_four"] == pytest.approx(1 - (1 - result["outside_rate"]) ** 4, abs=1e-3)
+    with pytest.raises(SystemExit, match="--n must be >= 2"):
+        _run("learning_check_null.py", ["--n", "1"], capsys)
