@@ -146,6 +146,16 @@ def test_weight_summary_bounds():
     assert out["low_frac"].item() == 0.5 and out["high_frac"].item() == 0.25
 
 
+def test_weight_summary_under_a_float64_default_dtype():
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:  # quantile() refused its float64 q against the float32 weights
+        out = weight_summary(torch.tensor([0.0, 1.0, 1.0, 2.0]), "robust")
+    finally:
+        torch.set_default_dtype(previous)
+    assert out["q50"].item() == 1.0
+
+
 @pytest.mark.parametrize(("mode", "hint"), [("paper", "paper_signed"), ("normalized", "robust")])
 def test_renamed_modes_say_so(mode, hint):
     with pytest.raises(ValueError, match=f"mode must be one of .*use '{hint}'"):

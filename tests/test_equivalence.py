@@ -8,12 +8,18 @@ fixed batch must give the same losses, gradients, parameters and target paramete
 
 "The same" is to float rounding: the direct path computes the critics' first layer as one
 matrix product over every input (observations, actions, a bias column) where the reference
-sums two batched products and a bias, so sums are rounded in another order. Measured: losses
-agree to ~1e-7, gradients to ~3e-8 (absolute), parameters after Adam to ~1e-5 (Adam divides
-by the gradients' running magnitude, which magnifies rounding on near-zero gradients); one
-Adam step moves a parameter by up to lr = 1e-2, so the tolerance below (1e-4) is 1% of one
-step, far below any algorithmic difference (a wrong target, action or weighting moves losses
-and parameters by orders of magnitude more).
+sums two batched products and a bias, so sums are rounded in another order. The comparison
+runs in double precision (every tensor of both agents, the env and the batch). In float32 it
+depends on the machine: a ReLU unit whose pre-activation is within rounding of zero switches
+side in one update and not in the other, which moves that unit's gradient by one sample's
+share and, through Adam's division by the gradient's running scale, its parameters by up to
+a whole step. On one VM float32 agreed to ~1e-7 (losses), ~3e-8 (gradients) and ~1e-5
+(parameters) over four updates; on another (AMD EPYC, AVX2 kernels) one unit of one agent's
+critic switched at the second update (150 of 57,600 first-layer gradients off by 1.6e-4,
+parameters by 1.7e-2 after Adam). In float64 both updates agree to ~1e-14 on that VM, so the
+tolerances below are 1e-9 to 1e-10: far above double rounding, far below any algorithmic
+difference (a wrong target, action or weighting moves losses and parameters by orders of
+magnitude more: ``test_a_wrong_update_is_caught``).
 """
 
 from __future__ import annotations
@@ -34,9 +40,9 @@ from ace_torchrl.modules import JOINT, JointDDPGLoss, JointSoftUpdate
 from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
 
 UPDATES = 4
-LOSS_TOL = {"rtol": 1e-5, "atol": 1e-6}
-GRAD_TOL = {"rtol": 1e-4, "atol": 1e-6}
-PARAM_TOL = {"rtol": 0.0, "atol": 1e-4}
+LOSS_TOL = {"rtol": 1e-9, "atol": 1e-12}
+GRAD_TOL = {"rtol": 1e-9, "atol": 1e-12}
+PARAM_TOL = {"rtol": 0.0, "atol": 1e-10}
 
 
 class Reference:
@@ -146,6 +152,15 @@ def deterministic():
     torch.use_deterministic_algorithms(previous)
 
 
+@pytest.fixture(autouse=True)
+def double_precision():
+    """Every tensor both updates make, in float64 (see the module's docstring)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
+
+
 def test_the_agent_uses_the_direct_path():
     agent, _, _ = build(aw=False, prioritized=False)
     assert isinstance(agent.ddpg, JointDDPGLoss) and agent.ddpg._direct()
@@ -192,37 +207,23 @@ def _actor_critic_params(agent) -> list[tuple[str, torch.Tensor]]:
 
 def test_the_compiled_update_matches_the_generic_update():
     """``compile=True`` (``joint_fused.joint_losses`` under inductor) against the same generic
-    update. Its products run in another layout (``W^T x`` for ``x W``), so pre-activations
-    differ by rounding (~1e-7). The first update is held to the tolerances above. Later
-    ones are not bit-close by nature: a ReLU unit within rounding of zero in one sample
-    switches side, which moves that agent's gradient by one sample's share (measured: 3e-3
-    relative for one agent at update 4, every other agent 5e-7), and Adam divides each step
-    by the gradient's running scale. So updates 2-4 check losses to the same tolerance, every
-    gradient to 1% and parameters to half of one lr = 1e-2 step (a wrong target, action or
-    weighting misses all three by far: ``test_a_wrong_update_is_caught``)."""
+    update, every update to the tolerances above. Its products run in another layout
+    (``W^T x`` for ``x W``), so pre-activations differ by rounding; in float32 (~1e-7) a ReLU
+    unit within rounding of zero switched side by the fourth update (3e-3 relative on one
+    agent's gradient), which float64 leaves far out of reach."""
     agent, reference, batch = build(aw=False, prioritized=False, compile=True)
     for step in range(UPDATES):
         ours = agent.update(batch.clone())
         theirs = reference.update(batch.clone())
-        first = step == 0
         for key in ("loss_value", "loss_actor", "actor_reg", "td_error", "target_value"):
             torch.testing.assert_close(
                 ours[key], theirs[key], **LOSS_TOL, msg=f"{key} at update {step}"
             )
-        grad_tol = GRAD_TOL if first else {"rtol": 1e-2, "atol": 1e-6}
-        param_tol = PARAM_TOL if first else {"rtol": 0.0, "atol": 5e-3}
         mine = _actor_critic_params(agent)
         for (name, p), (_, q) in zip(mine, _actor_critic_params(reference), strict=True):
             where = f"{name} at update {step}"
-            torch.testing.assert_close(
-                p.grad.norm(dim=tuple(range(1, p.dim()))),
-                q.grad.norm(dim=tuple(range(1, q.dim()))),
-                **grad_tol,
-                msg=f"per-agent gradient norm of {where}",
-            )
-            if first:
-                torch.testing.assert_close(p.grad, q.grad, **grad_tol, msg=f"gradient of {where}")
-            torch.testing.assert_close(p, q, **param_tol, msg=where)
+            torch.testing.assert_close(p.grad, q.grad, **GRAD_TOL, msg=f"gradient of {where}")
+            torch.testing.assert_close(p, q, **PARAM_TOL, msg=where)
     assert "_compiled_losses" in agent.ddpg.__dict__  # the compiled path was the one tested
 
 
@@ -248,7 +249,7 @@ def test_a_wrong_update_is_caught():
         (p - q).abs().max()
         for p, q in zip(agent.critic.parameters(), reference.critic.parameters(), strict=True)
     ]
-    assert max(diffs) > 10 * PARAM_TOL["atol"]
+    assert max(diffs) > 1e-3  # 1e7 times the tolerance
 
 
 def test_other_value_estimators_fall_back_to_torchrls_code():

@@ -180,7 +180,7 @@ def weight_summary(w: torch.Tensor, mode: str, *, tol: float = 0.01) -> dict[str
     lo, hi = MODE_BOUNDS[check_mode(mode)]
     margin = tol * (hi - lo)
     flat = w.detach().reshape(-1).float()
-    q = torch.quantile(flat, torch.tensor([0.05, 0.5, 0.95], device=flat.device))
+    q = torch.quantile(flat, torch.tensor([0.05, 0.5, 0.95], dtype=flat.dtype, device=flat.device))
     return {
         "q05": q[0],
         "q50": q[1],
