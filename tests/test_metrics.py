@@ -160,3 +160,19 @@ class TestPageHinkley:
     def test_bad_parameters(self):
         with pytest.raises(ValueError, match="window must be >= 3"):
             PageHinkley(window=2)
+
+
+def test_rliable_intervals_do_not_depend_on_numpys_global_generator():
+    """rliable 1.2 ignores its random_state (np.random.choice): the intervals must still be
+    the same whatever the caller's global state, and that state is left as it was."""
+    from ace_torchrl.metrics.aggregate import iqm, probability_of_improvement
+
+    x, y = [3.0, 4.1, 5.2, 2.2, 6.0], [1.0, 2.5, 3.5, 4.4, 2.0]
+    results = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        results.append((iqm(x), probability_of_improvement(x, y)))
+        assert np.random.get_state()[1][:4].tolist() == (
+            np.random.RandomState(seed).get_state()[1][:4].tolist()
+        )
+    assert results[0] == results[1]

@@ -7,6 +7,7 @@
     ace-torchrl sweep --preset P --methods ma-s,ma-d,es,aw,ace-d --seeds 0-4 \\
         [--executor local|ray] [--workers N] [--runs-dir DIR] [key=value ...]
     ace-torchrl report RUNS_DIR/<preset> [--out DIR] [--beside OTHER_RUNS_DIR]
+    ace-torchrl export-records RUNS_DIR/<preset> --out DIR [--overwrite]
 
 Exit status: 0 done; 2 bad input (one line naming the option, before anything is built or
 written); 1 a fault stopped the run (a NaN, an unwritable checkpoint: one line, the last
@@ -79,6 +80,15 @@ def _parser() -> argparse.ArgumentParser:
         "report-index", help="REPORTS_DIR/README.md: the paper's claims by setting and change"
     )
     index.add_argument("reports_dir", help="holding <preset>/summary.json (ace-torchrl report)")
+    export = sub.add_parser(
+        "export-records",
+        help="copy finished runs' config.json, metrics.csv, summary.json (no checkpoints)",
+    )
+    export.add_argument("runs_dir", help="RUNS_DIR/<preset> (holding <method>/seed<k>/)")
+    export.add_argument("--out", required=True, help="e.g. reports/<preset>/runs")
+    export.add_argument(
+        "--overwrite", action="store_true", help="replace records that differ (reruns)"
+    )
     return parser
 
 
@@ -192,6 +202,20 @@ def _report_index(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_records(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.records import export_records
+
+    done = export_records(args.runs_dir, args.out, overwrite=args.overwrite)
+    print(
+        f"records: {len(done.copied)} copied, {len(done.unchanged)} unchanged, "
+        f"{len(done.unfinished)} unfinished (not copied)"
+    )
+    for name in done.unfinished:
+        print(f"  unfinished: {name}")
+    print(f"records directory: {done.out}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
@@ -206,6 +230,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _report(args)
         if args.command == "report-index":
             return _report_index(args)
+        if args.command == "export-records":
+            return _export_records(args)
         run = Run(_config(args)) if args.command == "train" else Run.resume(args.run_dir)
     except ConfigError as err:
         print(f"ace-torchrl: error: {err}", file=sys.stderr)

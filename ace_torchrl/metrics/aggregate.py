@@ -167,11 +167,19 @@ def _rliable(score_dict: Mapping[str, np.ndarray], func) -> tuple[dict, dict]:
 
     from rliable import library
 
-    with warnings.catch_warnings():  # arch's notice about its future default generator
-        warnings.simplefilter("ignore", FutureWarning)
-        return library.get_interval_estimates(
-            score_dict, func, reps=RLIABLE_RESAMPLES, random_state=np.random.RandomState(0)
-        )
+    # rliable 1.2's stratified bootstraps draw their indices with np.random.choice, from
+    # NumPy's global generator, whatever random_state says: seed that generator for the call
+    # (and put the caller's state back), or the intervals change from one report to the next
+    state = np.random.get_state()
+    np.random.seed(0)
+    try:
+        with warnings.catch_warnings():  # arch's notice about its future default generator
+            warnings.simplefilter("ignore", FutureWarning)
+            return library.get_interval_estimates(
+                score_dict, func, reps=RLIABLE_RESAMPLES, random_state=np.random.RandomState(0)
+            )
+    finally:
+        np.random.set_state(state)
 
 
 def iqm(values: Sequence[float | None]) -> dict[str, Any]:

@@ -1,0 +1,111 @@
+"""Run records: the small files of finished runs, kept (in git) apart from their checkpoints.
+
+A finished run's record is its ``config.json``, ``metrics.csv`` and ``summary.json`` (tens of
+kilobytes; its checkpoints are gigabytes). They are everything
+:func:`~ace_torchrl.experiments.report.build_report` reads, and a sweep skips a run whose
+``summary.json`` exists, so exported records let a report be rebuilt anywhere and let a
+sweep go on elsewhere, on another day or machine, from the runs that are done::
+
+    ace-torchrl export-records runs/continuous_2 --out reports/continuous_2/runs
+    cp -r reports/continuous_2/runs/. runs/continuous_2/   # later, on a fresh machine
+    ace-torchrl sweep --preset continuous_2 ... --runs-dir runs   # runs only the rest
+
+Each ``summary.json`` carries the run's platform, so a report flags a seed whose methods
+ran on different machines.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ace_torchrl.experiments.config import ConfigError
+
+__all__ = ["RECORD_FILES", "Exported", "export_records"]
+
+#: A run's record, in the order it is written: ``summary.json`` (what marks a run finished)
+#: last, so an interrupted export never leaves a record that looks finished.
+RECORD_FILES = ("config.json", "metrics.csv", "summary.json")
+
+
+@dataclass
+class Exported:
+    """What :func:`export_records` did, run by run (``<label>/seed<k>``)."""
+
+    out: Path
+    copied: list[str] = field(default_factory=list)
+    unchanged: list[str] = field(default_factory=list)
+    unfinished: list[str] = field(default_factory=list)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = False) -> Exported:
+    """Copy the records of the finished runs under ``runs_dir`` (``<label>/seed<k>/``) to ``out``.
+
+    Unfinished, partial or corrupt runs are listed in ``unfinished`` and not copied. A run
+    already in ``out`` with the same files is left as it is; one with other files (a rerun)
+    is refused unless ``overwrite``. Refused before anything is written (``ConfigError``):
+    a ``runs_dir`` that holds no runs, ``out`` inside ``runs_dir`` or the reverse, and
+    records in ``out`` of another preset or protocol than ``runs_dir``'s.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> tree = Path(tempfile.mkdtemp()) / "ablation"
+        >>> run = tree / "ma-d" / "seed0"
+        >>> run.mkdir(parents=True)
+        >>> _ = (run / "config.json").write_text(json.dumps({"preset": "ablation", "reward": "shaped"}))
+        >>> _ = (run / "metrics.csv").write_text(
+        ...     "episodes,hunters_return,prey_return,eval_TT_hunters,eval_TT_prey\\n500,1,2,3,4\\n")
+        >>> _ = (run / "summary.json").write_text(json.dumps({"episodes": 500, "changes": []}))
+        >>> (run / "checkpoints").mkdir()
+        >>> done = export_records(tree, tree.parent / "records")
+        >>> done.copied, sorted(p.name for p in (done.out / "ma-d" / "seed0").iterdir())
+        (['ma-d/seed0'], ['config.json', 'metrics.csv', 'summary.json'])
+        >>> export_records(tree, tree.parent / "records").unchanged
+        ['ma-d/seed0']
+    """
+    from ace_torchrl.experiments.report.runs import _check_protocol, load_runs
+
+    src, dst = Path(runs_dir), Path(out)
+    _, records = load_runs(src)  # refuses a missing or empty tree, or mixed protocols
+    a, b = src.resolve(), dst.resolve()
+    if a == b or a in b.parents or b in a.parents:
+        raise ConfigError(
+            f"out: {str(dst)!r} and runs_dir {str(src)!r} must lie outside each other"
+        )
+    if dst.is_dir() and any(p.is_dir() for p in dst.iterdir()):
+        _, existing = load_runs(dst)
+        _check_protocol([*existing, *records], dst)
+    finished = [r for r in records if r.usable]
+    done = Exported(out=dst)
+    done.unfinished = [f"{r.label}/{r.path.name} ({r.problem})" for r in records if not r.usable]
+    plan = []
+    for r in finished:
+        name = f"{r.label}/{r.path.name}"
+        target = dst / r.label / r.path.name
+        data = {f: (r.path / f).read_bytes() for f in RECORD_FILES}
+        old = {f: (target / f).read_bytes() for f in RECORD_FILES if (target / f).exists()}
+        if old == data:
+            done.unchanged.append(name)
+            continue
+        if (target / "summary.json").exists() and not overwrite:
+            raise ConfigError(
+                f"out: {name} is already recorded in {str(dst)!r} with other files (a rerun?); "
+                "pass overwrite=True (--overwrite) to replace it"
+            )
+        plan.append((name, target, data))
+    for name, target, data in plan:
+        target.mkdir(parents=True, exist_ok=True)
+        if (target / "summary.json").exists():  # replacing: unmark it finished first
+            (target / "summary.json").unlink()
+        for f in RECORD_FILES:
+            _write_atomic(target / f, data[f])
+        done.copied.append(name)
+    return done

@@ -1,0 +1,92 @@
+"""Run records: finished runs exported without checkpoints, rebuilt into the same report, and
+picked up by a sweep as finished."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from test_report import curve, write_run, write_tree
+
+from ace_torchrl.experiments import ConfigError
+from ace_torchrl.experiments.cli import main
+from ace_torchrl.experiments.records import RECORD_FILES, export_records
+from ace_torchrl.experiments.report import build_report
+from ace_torchrl.experiments.sweep import plan
+
+
+@pytest.fixture
+def tree(tmp_path):
+    root = write_tree(tmp_path / "runs" / "ablation")
+    (root / "ma-d" / "seed0" / "checkpoints").mkdir()
+    (root / "ma-d" / "seed0" / "checkpoints" / "ckpt_00001000.pt").write_bytes(b"x" * 1000)
+    write_run(root, "ma-d", 9, curve(0.0, 1.0, 0), summary=False)  # still running
+    return root
+
+
+def test_only_finished_runs_are_exported_and_only_their_records(tree, tmp_path):
+    out = tmp_path / "records"
+    done = export_records(tree, out)
+    assert len(done.copied) == 12 and done.unfinished[0].startswith("ma-d/seed9 (partial")
+    assert not (out / "ma-d" / "seed9").exists()
+    for run in out.glob("*/seed*"):
+        assert sorted(p.name for p in run.iterdir()) == sorted(RECORD_FILES)
+        src = tree / run.parent.name / run.name
+        for f in RECORD_FILES:
+            assert (run / f).read_bytes() == (src / f).read_bytes()
+
+
+def test_the_report_rebuilt_from_the_records_is_the_same(tree, tmp_path):
+    out = tmp_path / "records"
+    export_records(tree, out)
+    shutil.rmtree(tree / "ma-d" / "seed9")  # the original's unfinished run, listed apart
+    original, rebuilt = build_report(tree), build_report(out)
+    for key in ("claims", "tables", "per_run", "seeds"):
+        assert json.dumps(rebuilt[key], sort_keys=True) == json.dumps(original[key], sort_keys=True)
+
+
+def test_a_sweep_over_copied_records_runs_only_the_rest(tree, tmp_path):
+    out = tmp_path / "records"
+    export_records(tree, out)
+    fresh = tmp_path / "elsewhere"
+    shutil.copytree(out, fresh / "ablation")
+    jobs = plan("ablation", "ma-d", "0-4", fresh, episodes=600, num_envs=10, eval_every=0)
+    assert [j.action for j in jobs] == ["skip"] * 4 + ["train"]
+
+
+def test_exporting_twice_changes_nothing_and_a_rerun_is_refused(tree, tmp_path):
+    out = tmp_path / "records"
+    export_records(tree, out)
+    again = export_records(tree, out)
+    assert again.copied == [] and len(again.unchanged) == 12
+    summary = tree / "ma-s" / "seed2" / "summary.json"
+    summary.write_text(summary.read_text().replace("30000", "30000 "))  # a rerun's record
+    before = (out / "ma-s" / "seed2" / "summary.json").read_bytes()
+    with pytest.raises(ConfigError, match=r"ma-s/seed2 is already recorded.*--overwrite"):
+        export_records(tree, out)
+    assert (out / "ma-s" / "seed2" / "summary.json").read_bytes() == before  # nothing written
+    assert export_records(tree, out, overwrite=True).copied == ["ma-s/seed2"]
+    assert (out / "ma-s" / "seed2" / "summary.json").read_bytes() == summary.read_bytes()
+
+
+def test_refusals_before_anything_is_written(tree, tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        export_records(tmp_path / "nope", tmp_path / "out")
+    with pytest.raises(ConfigError, match="must lie outside each other"):
+        export_records(tree, tree / "records")
+    other = tmp_path / "other" / "ablation"
+    write_run(other, "ma-d", 0, curve(22.0, 3000.0, 0), config={"reward": "sparse"})
+    with pytest.raises(ConfigError, match=r"different protocols.*reward="):
+        export_records(tree, other)
+    assert sorted(p.name for p in other.iterdir()) == ["ma-d"]
+    assert sorted(p.name for p in (other / "ma-d").iterdir()) == ["seed0"]
+
+
+def test_cli_export_records(tree, tmp_path, capsys):
+    out = tmp_path / "records"
+    assert main(["export-records", str(tree), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "12 copied, 0 unchanged, 1 unfinished" in text and "unfinished: ma-d/seed9" in text
+    assert main(["export-records", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert "does not exist" in capsys.readouterr().err
