@@ -7,6 +7,9 @@
 * mpe2: ``mpe2.simple_tag_v3.parallel_env`` stepping one world ("raw") against
   ``make_tag_env("mpe")`` over N worlds: world-steps per second in both cases. TorchRL's ``PettingZooWrapper``
   around the raw env is reported for context.
+* mpe2 as a run uses it (``--mpe-run-envs`` worlds, the paper's shaped reward, the
+  ``agents_bunker`` bunker): the vectorized step (every world at once as arrays, bitwise
+  mpe2's results) against mpe2's ``World`` objects stepped one by one (``vectorized=False``).
 
 Every measurement uses precomputed actions, resets every 25 steps, and alternates the
 contenders over several rounds (the median of each is reported) so that machine noise hits
@@ -149,6 +152,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     parser.add_argument("--vmas-envs", type=int, default=512)
     parser.add_argument("--mpe-envs", type=int, default=32)
+    parser.add_argument("--mpe-run-envs", type=int, default=500, help="worlds of a real run")
+    parser.add_argument(
+        "--mpe-run-rounds", type=int, default=3, help="rounds of the world-by-world contender"
+    )
     parser.add_argument("--steps", type=int, default=100, help="steps per round")
     parser.add_argument("--rounds", type=int, default=9)
     parser.add_argument("--threads", type=int, default=2)
@@ -183,6 +190,22 @@ def main(argv: list[str] | None = None) -> dict:
         args.rounds,
     )
 
+    from ace_torchrl.envs.presets import REWARDS
+
+    bunker = get_preset("agents_bunker")
+    run_envs = {
+        vec: bunker.make_env(
+            "mpe", num_envs=args.mpe_run_envs, seed=0, vectorized=vec, **REWARDS["shaped"]
+        )
+        for vec in (True, False)
+    }
+    run_t = alternate(
+        {vec: torchrl_env_runner(env) for vec, env in run_envs.items()},
+        HORIZON,
+        args.mpe_run_rounds,
+    )
+    run_rates = {vec: args.mpe_run_envs * HORIZON / t for vec, t in run_t.items()}
+
     vmas_raw_rate = args.vmas_envs * args.steps / vmas_t["raw"]
     vmas_ours_rate = args.vmas_envs * args.steps / vmas_t["ours"]
     mpe_raw_rate = mpe_steps / mpe_t["raw"]
@@ -199,6 +222,10 @@ def main(argv: list[str] | None = None) -> dict:
         "mpe_ours_steps_per_s": round(mpe_ours_rate),
         "mpe_ratio": round(mpe_ours_rate / mpe_raw_rate, 3),
         "mpe_pettingzoo_wrapper_ratio": round((mpe_steps / mpe_t["pz"]) / mpe_raw_rate, 3),
+        "mpe_run_num_envs": args.mpe_run_envs,
+        "mpe_run_vectorized_steps_per_s": round(run_rates[True]),
+        "mpe_run_world_by_world_steps_per_s": round(run_rates[False]),
+        "mpe_run_vectorized_speedup": round(run_rates[True] / run_rates[False], 1),
         "steps_per_round": args.steps,
         "rounds": args.rounds,
         "threads": args.threads,

@@ -36,6 +36,21 @@ def test_sampler_benchmark_compares_with_torchrls_prioritized_sampler(capsys):
     )
 
 
+def test_env_benchmark_times_the_vectorized_mpe2_step_against_world_by_world(capsys):
+    out = _run(
+        "bench_envs.py",
+        [
+            *("--vmas-envs", "8", "--mpe-envs", "2", "--mpe-run-envs", "4"),
+            *("--steps", "25", "--rounds", "1", "--mpe-run-rounds", "1", "--threads", "1"),
+        ],
+        capsys,
+    )
+    assert out["mpe_run_num_envs"] == 4
+    vec, ref = out["mpe_run_vectorized_steps_per_s"], out["mpe_run_world_by_world_steps_per_s"]
+    assert vec > 0 and ref > 0
+    assert out["mpe_run_vectorized_speedup"] == pytest.approx(vec / ref, rel=0.05, abs=0.1)
+
+
 def test_inductor_relu_benchmark_times_both_patterns(capsys):
     result = _run("inductor_relu.py", ["--shape", "2", "8", "64", "--calls", "3"], capsys)
     for key in ("eager_relu_ms", "compiled_relu_ms", "eager_relu_and_mask_ms"):

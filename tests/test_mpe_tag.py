@@ -112,3 +112,96 @@ def test_actions_are_clipped_like_mpe2():
     td_t["adversary", "action"] = wild.clamp(0, 1)
     td_t["agent", "action"] = wild.clamp(0, 1)
     torch.testing.assert_close(env.step(td)["next"], twin.step(td_t)["next"])
+
+
+CROWDED = Region((-0.3, -0.3), (0.3, 0.3))
+
+
+@pytest.mark.parametrize(
+    ("phases", "shaped"),
+    [
+        ([Phase()], False),
+        (
+            [Phase(prey=CROWDED, hunters=CROWDED), Phase(bunker=Region((-0.2, -0.6), (0.2, 0.2)))],
+            True,
+        ),
+        ("agents_bunker", True),
+        ("continuous_1", True),
+    ],
+)
+def test_the_vectorized_step_is_bitwise_mpe2s_world_by_world_step(phases, shaped):
+    """Every output key, bit for bit, over three episodes with a change, against mpe2's own
+    ``World.step``, rewards and observations stepped world by world; the collisions, the
+    speed clamp, the boundary penalty (its exp branch too) and the bunker all happen."""
+    from torchrl.envs.utils import step_mdp
+
+    from ace_torchrl.envs import get_preset
+
+    if isinstance(phases, str):
+        phases = list(get_preset(phases).phases)
+    kw = dict(num_envs=16, seed=5, shape_agent_rew=shaped, shape_adversary_rew=shaped)
+    fast, ref = MPETagEnv(phases, **kw), MPETagEnv(phases, vectorized=False, **kw)
+    assert fast.vectorized and not ref.vectorized
+    td_f, td_r = fast.reset(), ref.reset()
+    rng = np.random.default_rng(0)
+    drift = rng.random((16, 6, 5), dtype=np.float32)  # each world's agents head somewhere
+    seen = {"caught": 0, "clamped": 0, "outside": 0, "hidden": 0}
+    for t in range(75):
+        if t == 30 and len(phases) > 1:
+            fast.set_phase(1)
+            ref.set_phase(1)
+        act = torch.from_numpy(0.6 * drift + rng.random((16, 6, 5), dtype=np.float32) - 0.3)
+        for td in (td_f, td_r):
+            td["adversary", "action"], td["agent", "action"] = act[:, :3], act[:, 3:]
+        out_f, out_r = fast.step(td_f), ref.step(td_r)
+        for key in out_r.keys(True, True):
+            assert torch.equal(out_f.get(key), out_r.get(key)), (t, key)
+        for w_f, w_r in zip(fast.worlds, ref.worlds, strict=True):
+            for a_f, a_r in zip(w_f.agents, w_r.agents, strict=True):
+                assert np.array_equal(a_f.state.p_pos, a_r.state.p_pos)
+                assert np.array_equal(a_f.state.p_vel, a_r.state.p_vel)
+                speed = np.sqrt(np.sum(np.square(a_r.state.p_vel)))
+                seen["clamped"] += bool(abs(speed - a_r.max_speed) < 1e-12)
+                seen["outside"] += (not a_r.adversary) and bool(np.abs(a_r.state.p_pos).max() >= 1)
+            seen["hidden"] += sum(ref.scenario.hidden_agents(w_r))
+        seen["caught"] += int((out_r["next", "adversary", "reward"] >= 5).sum())
+        td_f, td_r = step_mdp(out_f), step_mdp(out_r)
+        if t % 25 == 24:
+            td_f, td_r = fast.reset(), ref.reset()
+    assert seen["caught"] and seen["clamped"] and seen["outside"], seen
+    assert seen["hidden"] or all(p.bunker is None for p in phases), seen
+
+
+def test_configurations_it_cannot_reproduce_step_world_by_world():
+    from ace_torchrl.envs._mpe_batched import supported
+
+    env = MPETagEnv(num_envs=2, seed=0)
+    assert supported(env.scenario, env.worlds)
+    env.worlds[0].agents[1].u_noise = 0.1  # mpe2 would draw action noise: not reproduced
+    assert not supported(env.scenario, env.worlds)
+    with pytest.raises(ValueError, match="vectorized must be True or False"):
+        MPETagEnv(num_envs=2, vectorized="yes")
+
+
+def test_a_training_run_on_the_vectorized_step_is_the_world_by_world_run(tmp_path):
+    """The same seed trains the same run: every logged value but the clocks, and the final
+    cross-play, are identical."""
+    import csv
+    import json
+
+    from conftest import tiny_config
+
+    from ace_torchrl.experiments import train
+
+    clocks = {"wall_s", "env_steps_per_s"}
+    out = {}
+    for vec in (True, False):
+        cfg = tiny_config(
+            tmp_path / str(vec), backend="mpe", eval_every=20, env_options={"vectorized": vec}
+        )
+        summary = train(cfg).summary
+        with open(tmp_path / str(vec) / "metrics.csv") as f:
+            rows = [{k: v for k, v in r.items() if k not in clocks} for r in csv.DictReader(f)]
+        out[vec] = (rows, json.dumps(summary["final_eval"], sort_keys=True))
+    assert len(out[True][0]) == 6 and any(r["eval_TT_hunters"] for r in out[True][0])
+    assert out[True] == out[False]

@@ -30,7 +30,7 @@ _VMAS_OPTIONS = frozenset(
         "continuous_actions",
     }
 )
-_MPE_OPTIONS = frozenset({"shape_agent_rew", "shape_adversary_rew"})
+_MPE_OPTIONS = frozenset({"shape_agent_rew", "shape_adversary_rew", "vectorized"})
 
 
 def _check_device(device: str | torch.device) -> torch.device:
@@ -86,7 +86,9 @@ def make_tag_env(
             ``shape_agent_rew``, ``shape_adversary_rew``, ``agents_share_rew``,
             ``adversaries_share_rew``, ``observe_same_team``, ``observe_pos``,
             ``observe_vel``, ``respawn_at_catch``, ``prey_boundary_penalty``,
-            ``continuous_actions``; mpe2: ``shape_agent_rew``, ``shape_adversary_rew``.
+            ``continuous_actions``; mpe2: ``shape_agent_rew``, ``shape_adversary_rew``,
+            ``vectorized`` (default True: every world stepped at once, bitwise mpe2's results;
+            False: mpe2's ``World`` objects stepped one by one).
 
     Returns:
         A :class:`~ace_torchrl.envs.VmasTagEnv` or :class:`~ace_torchrl.envs.MPETagEnv` with

@@ -7,8 +7,10 @@ With the default whole-map phase it draws exactly what mpe2 draws (same seed, sa
 :class:`MPETagEnv` is one TorchRL :class:`~torchrl.envs.EnvBase` over ``num_envs`` mpe2
 worlds. TorchRL's ``PettingZooWrapper`` around mpe2's parallel env runs at ~0.44x mpe2's raw
 speed here (dict-of-agents conversions on every step); this class skips the PettingZoo layer
-and drives ``World.step`` directly, one world after the other, converting the whole batch
-to tensors once per step (``benchmarks/bench_envs.py`` measures the per-world rate).
+and steps all its worlds at once as arrays (:mod:`ace_torchrl.envs._mpe_batched`: mpe2's
+physics, rewards and observations operation for operation, bitwise mpe2's results), or with
+``vectorized=False`` drives mpe2's ``World.step`` one world after the other
+(``benchmarks/bench_envs.py`` measures both).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from ace_torchrl.envs._common import (
     PhasedTagEnvMixin,
     check_int,
 )
+from ace_torchrl.envs._mpe_batched import BatchedTag, supported
 from ace_torchrl.envs.phases import Phase, check_phases
 
 __all__ = ["MPEDynamicTag", "MPETagEnv"]
@@ -203,6 +206,10 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         shape_agent_rew, shape_adversary_rew: mpe2's optional reward shaping.
         seed: base seed (default: drawn from torch's global generator).
         device: where the output tensors live.
+        vectorized: step every world at once as arrays, with mpe2's operations in mpe2's
+            order (the same results, bit for bit; about 100x faster at 500 worlds); ``False``
+            steps mpe2's ``World`` objects one by one. Either way ``worlds`` holds the
+            current state in mpe2's objects.
 
     Examples:
         >>> from ace_torchrl.envs import Phase
@@ -227,12 +234,15 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         shape_adversary_rew: bool = False,
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        vectorized: bool = True,
     ) -> None:
         check_int(num_envs, "num_envs", minimum=1)
         check_int(max_steps, "max_steps", minimum=1)
         check_int(num_hunters, "num_hunters", minimum=1)
         check_int(num_prey, "num_prey", minimum=1)
         check_int(num_obstacles, "num_obstacles", minimum=0)
+        if not isinstance(vectorized, bool):
+            raise ValueError(f"vectorized must be True or False, got {vectorized!r}")
         phases = check_phases(
             (Phase(),) if phases is None else phases,
             num_hunters=num_hunters,
@@ -265,6 +275,15 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
             self.scenario.reset_world(world, rng)
         self._make_specs()
         self._set_seed(seed)  # the first reset draws what mpe2's reset(seed=seed) draws
+        self._batch: BatchedTag | None = None
+        if vectorized and supported(self.scenario, self.worlds):
+            self._batch = BatchedTag(self.scenario, self.worlds)
+            self._batch.load()  # the entities' states become views of its arrays
+
+    @property
+    def vectorized(self) -> bool:
+        """Whether the worlds are stepped as arrays (see ``vectorized``)."""
+        return self._batch is not None
 
     # ----------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -328,6 +347,15 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
 
     # ------------------------------------------------------------------- reset/step
     def _observe(self) -> dict[str, torch.Tensor]:
+        if self._batch is not None:
+            phases = self.scenario.phases
+            hunters, prey = self._batch.observations(
+                [phases[world.phase_index].bunker for world in self.worlds]
+            )
+            out = {HUNTER_GROUP: hunters, PREY_GROUP: prey}
+            return {
+                g: torch.from_numpy(v.astype(np.float32)).to(self.device) for g, v in out.items()
+            }
         n_h = self._n_hunters
         out = {
             g: np.empty((self.num_envs, self._book.group_sizes[g], d), dtype=np.float32)
@@ -349,10 +377,14 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
             mask = tensordict.get("_reset").reshape(-1).cpu()
             if mask.all():
                 mask = None
+        reset = []
         for w, (world, rng) in enumerate(zip(self.worlds, self._rngs, strict=True)):
             if mask is None or mask[w]:
-                self.scenario.reset_world(world, rng)
+                self.scenario.reset_world(world, rng)  # sets every entity's whole state
                 self._active[w] = world.phase_index
+                reset.append(w)
+        if self._batch is not None:
+            self._batch.load(reset)
         self._book.reset(None if mask is None else mask.to(self.device))
         return self._book.reset_output(self._observe(), self._active)
 
@@ -365,6 +397,18 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         # mpe2 SimpleEnv._set_action: u = (a2 - a1, a4 - a3) in float32, scaled by accel.
         u = np.stack([a[..., 2] - a[..., 1], a[..., 4] - a[..., 3]], axis=-1).astype(np.float64)
         u *= self._accel[None, :, None]
+        if self._batch is not None:
+            self._batch.step(u)
+            rewards = self._batch.rewards().astype(np.float32)
+        else:
+            rewards = self._world_by_world_step(u)
+        rew = torch.from_numpy(rewards).to(self.device).unsqueeze(-1)
+        per_group = {HUNTER_GROUP: rew[:, : self._n_hunters], PREY_GROUP: rew[:, self._n_hunters :]}
+        terminated = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        return self._book.step_output(self._observe(), per_group, terminated, self._active)
+
+    def _world_by_world_step(self, u: np.ndarray) -> np.ndarray:
+        """mpe2's own ``World.step`` and rewards, one world after the other."""
         rewards = np.empty((self.num_envs, len(self._accel)), dtype=np.float32)
         reward = self.scenario.reward
         for w, world in enumerate(self.worlds):
@@ -373,7 +417,4 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
             world.step()
             for i, agent in enumerate(world.agents):
                 rewards[w, i] = reward(agent, world)
-        rew = torch.from_numpy(rewards).to(self.device).unsqueeze(-1)
-        per_group = {HUNTER_GROUP: rew[:, : self._n_hunters], PREY_GROUP: rew[:, self._n_hunters :]}
-        terminated = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
-        return self._book.step_output(self._observe(), per_group, terminated, self._active)
+        return rewards
