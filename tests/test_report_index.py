@@ -41,6 +41,20 @@ def test_every_setting_change_and_claim_has_a_row_and_unrun_ones_are_not_filled_
     assert [r["change"] for r in rows if r["preset"] == "continuous_1"] == [1, 1, 1, 2, 2, 2]
 
 
+def test_a_setting_with_records_but_no_report_says_how_many_runs_are_recorded(tmp_path):
+    for label, seed in (("ma-d", 0), ("ma-d", 1), ("es", 0)):
+        run = tmp_path / "continuous_2" / "runs" / label / f"seed{seed}"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text("{}")
+    (tmp_path / "continuous_2" / "runs" / "es" / "seed1").mkdir()  # unfinished: not counted
+    rows = [r for r in build_index(tmp_path)["rows"] if r["preset"] == "continuous_2"]
+    assert {r["verdict"] for r in rows} == {"not run"}
+    assert {r["reason"] for r in rows} == {
+        "no report yet: 3 finished runs recorded in `continuous_2/runs/`"
+    }
+    assert "3 finished runs recorded" in index_markdown(build_index(tmp_path))
+
+
 def test_the_markdown_shows_paper_ours_n_and_verdict(tmp_path):
     _report(tmp_path, "ablation", [_claim(1, "reward", "cannot be judged", 0.198)])
     text = index_markdown(build_index(tmp_path))

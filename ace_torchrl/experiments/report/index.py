@@ -88,6 +88,10 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
             f"{preset}/{f.name}" for f in (root / preset).glob("curves_*.png") if report
         )
         claims = {(c["change"], c["key"]): c for c in (report or {}).get("claims", [])}
+        recorded = len(list((root / preset / "runs").glob("*/seed*/summary.json")))
+        missing = "no report"
+        if report is None and recorded:  # ace-torchrl export-records: a sweep under way
+            missing = f"no report yet: {recorded} finished runs recorded in `{preset}/runs/`"
         for change in changes:
             for key in CLAIMS:
                 row = {
@@ -98,7 +102,7 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
                 }
                 found = claims.get((change, key))
                 if found is None:
-                    why = "no report" if report is None else "this change is not in the report"
+                    why = missing if report is None else "this change is not in the report"
                     row.update(verdict="not run", reason=why, ours=None)
                 else:
                     row.update(verdict=found["verdict"], reason=found["reason"], ours=found["stat"])
