@@ -111,3 +111,75 @@ def test_the_baselines_table_and_its_plain_words_come_from_the_reports(tmp_path)
     assert "| `ablation` | Figure 4: comparison of effects of ablation experiments |" in text
     assert "![ablation/curves_hunters.png](ablation/curves_hunters.png)" in text
     assert "| `obstacles` | Figure 6a: the reward curve of Scenario 1 | not run |" in text
+
+
+def _backend_report(root, preset, backend, levels, where=None):
+    """A report whose tables and per-run levels hold ``levels[label][seed]`` after change 1."""
+
+    def stat(values):
+        return {"mean": sum(values) / len(values), "low": min(values), "high": max(values)}
+
+    teams = {}
+    for team in ("hunters", "prey"):
+        sign = 1 if team == "hunters" else -1
+        cells = {
+            lb: {"final_level": stat([sign * v for v in s.values()])} for lb, s in levels.items()
+        }
+        diffs = [sign * (levels["ace-d"][s] - levels["ma-d"][s]) for s in levels["ma-d"]]
+        cells["ace-d"]["vs_ma-d"] = {"final_level_diff": stat(diffs)}
+        teams[team] = cells
+    per_run = {
+        lb: [
+            {
+                "seed": s,
+                "segments": [
+                    {},
+                    {
+                        t: {"final_level": (1 if t == "hunters" else -1) * v}
+                        for t in ("hunters", "prey")
+                    },
+                ],
+            }
+            for s, v in by_seed.items()
+        ]
+        for lb, by_seed in levels.items()
+    }
+    report = {
+        "preset": preset,
+        "backend": backend,
+        "claims": [],
+        "per_run": per_run,
+        "tables": [{"change": 1, "teams": teams}],
+    }
+    path = root / preset / (where or "")
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "summary.json").write_text(json.dumps(report))
+
+
+def test_the_mpe2_fidelity_runs_are_set_beside_vmas_per_change(tmp_path):
+    _backend_report(
+        tmp_path, "agents_bunker", "vmas", {"ma-d": {0: 5.0, 1: 6.0}, "ace-d": {0: 7.0, 1: 5.5}}
+    )
+    assert build_index(tmp_path)["fidelity"] == []  # no mpe2 report yet
+    _backend_report(
+        tmp_path,
+        "agents_bunker",
+        "mpe",
+        {"ma-d": {0: 4.0, 1: 4.0}, "ace-d": {0: 3.0, 1: 3.5}},
+        "mpe2",
+    )
+    rows = build_index(tmp_path)["fidelity"]
+    assert [(r["backend"], r["change"]) for r in rows] == [("vmas", 1), ("mpe2", 1)]
+    assert rows[1]["hunters"]["per_seed"] == {0: -1.0, 1: -0.5}
+    assert rows[1]["prey"]["per_seed"] == {0: 1.0, 1: 0.5}
+    text = index_markdown(build_index(tmp_path))
+    assert "| `agents_bunker` | 1 | mpe2 | 2 | 4.00 [4.00, 4.00] | 3.25 [3.00, 3.50] |" in text
+    assert "-0.75 [-1.00, -0.50] (-1.00, -0.50)" in text
+    assert "hunters vmas: ACE-D above, mpe2: ACE-D below;" in text
+
+
+def test_an_mpe2_report_of_another_setting_or_backend_is_refused(tmp_path):
+    levels = {"ma-d": {0: 4.0}, "ace-d": {0: 3.0}}
+    _backend_report(tmp_path, "compound", "vmas", levels, "mpe2")
+    with pytest.raises(ValueError, match="backend 'vmas', not of 'compound' on mpe2"):
+        build_index(tmp_path)

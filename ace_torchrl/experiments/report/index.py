@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.report.build import CLAIMS
+from ace_torchrl.experiments.report.fidelity import fidelity_markdown, fidelity_rows
 from ace_torchrl.experiments.report.markdown import cell, effect_cell
 from ace_torchrl.experiments.report.paper import PAPER
 
@@ -113,6 +114,7 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
         "sentences": SENTENCES,
         "rows": out,
         "versus": versus,
+        "fidelity": fidelity_rows(root, list(PAPER)),
         "figures": figures,
     }
 
@@ -200,6 +202,7 @@ def index_markdown(index: dict[str, Any]) -> str:
     lines += [f'- {CLAIMS[k]}: "{s}"' for k, s in SENTENCES.items()]
     lines.append("")
     lines += _versus_markdown(index)
+    lines += fidelity_markdown(index.get("fidelity", []))
     lines += _figures_markdown(index)
     return "\n".join(lines)
 
