@@ -48,7 +48,7 @@ def test_env_benchmark_times_the_vectorized_mpe2_step_against_world_by_world(cap
     assert out["mpe_run_num_envs"] == 4
     vec, ref = out["mpe_run_vectorized_steps_per_s"], out["mpe_run_world_by_world_steps_per_s"]
     assert vec > 0 and ref > 0
-    assert out["mpe_run_vectorized_speedup"] == pytest.approx(vec / ref, rel=0.05, abs=0.1)
+    assert out["mpe_run_vectorized_speedup"] == pytest.approx(vec / ref, rel=0.02, abs=0.06)
 
 
 def test_inductor_relu_benchmark_times_both_patterns(capsys):
