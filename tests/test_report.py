@@ -157,6 +157,20 @@ def test_one_seed_cannot_be_judged(tmp_path):
     assert "1 paired seed(s)" in claims[0]["reason"]
 
 
+def test_three_seeds_cannot_be_judged_even_all_on_one_side(tmp_path):
+    """With 3 paired seeds the percentile interval is their range: no verdict."""
+    root = tmp_path / "ablation"
+    for label in TREE:
+        for seed in range(3):
+            write_run(root, label, seed, curve(TREE[label][0], TREE[label][1], seed))
+    claims = build_report(root)["claims"]
+    assert {c["verdict"] for c in claims} == {"cannot be judged"}
+    assert all("3 paired seeds: a verdict needs at least 4" in c["reason"] for c in claims)
+    for label in TREE:  # a fourth seed: judged again
+        write_run(root, label, 3, curve(TREE[label][0], TREE[label][1], 3))
+    assert "supported" in {c["verdict"] for c in build_report(root)["claims"]}
+
+
 def test_the_premise_is_checked_per_run(tree_report):
     premise = tree_report["premise"]["ma-d"]["before_change_1_hunters"]
     assert premise["settled"] == "4/4" and premise["level"]["mean"] == pytest.approx(11.5, abs=0.05)

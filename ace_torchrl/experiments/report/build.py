@@ -65,11 +65,23 @@ def _by_seed(entries: list[dict], seg: int, team: str, key: str) -> dict[int, An
     return {e["seed"]: e["segments"][seg][team][key] for e in entries if len(e["segments"]) > seg}
 
 
+#: The fewest paired seeds a verdict is given on. With 3 or fewer, every resample that draws
+#: one seed's value throughout has probability >= 1/27 > 2.5%, so the 95% percentile
+#: interval is the seeds' range: "supported" would only say that every seed lies on one side.
+MIN_VERDICT_SEEDS = 4
+
+
 def _verdict(stat: dict[str, Any], threshold: float, *, at_most: bool = False) -> dict[str, Any]:
     """Supported / contradicted / cannot be judged, from a paired interval and a threshold."""
     n, low, high = stat.get("n", 0), stat.get("low"), stat.get("high")
     if stat.get("mean") is None or n < 2 or low is None:
         why = f"{n} paired seed(s): no interval"
+        return {"verdict": "cannot be judged", "reason": why}
+    if n < MIN_VERDICT_SEEDS:
+        why = (
+            f"{n} paired seeds: a verdict needs at least {MIN_VERDICT_SEEDS}; with 3 or fewer the"
+            " 95% interval is the seeds' range"
+        )
         return {"verdict": "cannot be judged", "reason": why}
     if at_most:  # the claim is "value <= threshold"
         if high <= threshold:
