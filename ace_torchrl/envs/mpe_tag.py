@@ -207,7 +207,7 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         seed: base seed (default: drawn from torch's global generator).
         device: where the output tensors live.
         vectorized: step every world at once as arrays, with mpe2's operations in mpe2's
-            order (the same results, bit for bit; about 100x faster at 500 worlds); ``False``
+            order (the same results, bit for bit; 64x faster at 500 worlds, bench_envs.py); ``False``
             steps mpe2's ``World`` objects one by one. Either way ``worlds`` holds the
             current state in mpe2's objects.
 
