@@ -29,6 +29,11 @@ critics over all agents as ours). Reported:
   recorded and replayed on operands of the same shapes and strides), in the same alternating
   rounds; ``matmuls_over_floor`` is it over the floor. The rest of ``ours_update_ms`` is
   everything but the products (elementwise kernels, autograd, dispatch, Adam, the soft update).
+* ``update_matmuls_gflop``: those products' FLOPs, counted from their recorded shapes
+  (``update_matmuls.flops``). They are fewer than ``update_gflop`` (the 4A + 6C model of
+  ``update_flops``, which is an upper bound: the update skips products the model counts,
+  gradients nothing reads and work its passes share). ``own_floor_update_ms`` is those FLOPs at ``matmul_gflops`` and
+  ``update_over_own_floor`` is ``ours_update_ms`` over it: the stricter floor of the two.
 
 And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation
 --method ma-d --seed 0 --no-progress keep_checkpoints=false`` (30,000 episodes, the 1e6
@@ -105,7 +110,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     sys.path.insert(0, str(HERE))
     from torchrl.data import LazyTensorStorage
     from torchrl_reference import ReferenceMADDPG
-    from update_matmuls import record_matmuls, replay
+    from update_matmuls import flops, record_matmuls, replay
 
     from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
     from ace_torchrl.envs import make_tag_env
@@ -162,7 +167,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
                 fn()
             times[name].append((time.perf_counter() - start) / n * 1e3)
     out = {k: statistics.median(v) for k, v in times.items() if v}
-    return {**out, "products": len(calls), "compile_s": compile_s}
+    return {**out, "products": len(calls), "product_flops": flops(calls), "compile_s": compile_s}
 
 
 # The whole loops run in fresh processes so that their memory and caches are their own.
@@ -307,6 +312,7 @@ def main(argv: list[str] | None = None) -> dict:
     floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
     times = update_times_ms(args.num_envs, args.batch, args.rounds, not args.no_compiled)
     ours_ms, ref_ms, matmuls_ms = times["ours"], times["reference"], times["matmuls"]
+    own_floor_ms = times["product_flops"] / (gflops * 1e9) * 1e3
 
     with tempfile.TemporaryDirectory() as tmp:
         ours = _subprocess(
@@ -372,6 +378,9 @@ def main(argv: list[str] | None = None) -> dict:
         "update_matmuls_ms": round(matmuls_ms, 2),
         "update_matmuls": times["products"],
         "matmuls_over_floor": round(matmuls_ms / floor_ms, 2),
+        "update_matmuls_gflop": round(times["product_flops"] / 1e9, 3),
+        "own_floor_update_ms": round(own_floor_ms, 2),
+        "update_over_own_floor": round(ours_ms / own_floor_ms, 2),
     }
     if "compiled" in times:
         result.update(

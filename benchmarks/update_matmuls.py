@@ -6,11 +6,13 @@ shapes and strides; ``replay(calls)`` returns a function that runs the same prod
 same order, on fresh tensors of those shapes and strides and nothing else. Timing it against
 the update in alternating rounds splits the update into its products and everything else
 (elementwise kernels, autograd, dispatch, the optimiser), and says how far the products
-alone sit from the FLOP floor at these shapes.
+alone sit from the FLOP floor at these shapes. ``flops(calls)`` counts the products' FLOPs
+(``2 m k n`` each, batched products times their batch), exactly, from the recorded shapes.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -66,3 +68,16 @@ def replay(calls: list[Call]) -> Callable[[], None]:
             func(*args, **kwargs)
 
     return run
+
+
+def flops(calls: list[Call]) -> int:
+    """The FLOPs of ``calls``' products: ``2 m k n`` for each ``(m, k) @ (k, n)``, times the
+    batch of a batched product (``addmm`` and ``baddbmm``'s added input is not counted)."""
+    total = 0
+    for func, spec, _ in calls:
+        operands = [a for a in spec if isinstance(a, tuple)]
+        if func in (_aten.addmm.default, _aten.baddbmm.default):
+            operands = operands[1:]  # the input added to the product
+        (left, _, _), (right, _, _) = operands[:2]
+        total += 2 * math.prod(left) * right[-1]
+    return total

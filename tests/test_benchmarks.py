@@ -22,6 +22,15 @@ def _run(script: str, args: list[str], capsys) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+def _assert_rounded_ratio(result: dict, ratio: str, num: str, den: str) -> None:
+    """``result[ratio]`` is ``result[num] / result[den]``, all three rounded to 2 decimals:
+    the reported ratio lies within what the rounding of its parts allows, and no further."""
+    half = 0.005
+    low = (result[num] - half) / (result[den] + half) - half
+    high = (result[num] + half) / max(result[den] - half, 1e-9) + half
+    assert low <= result[ratio] <= high, (ratio, result[ratio], result[num], result[den])
+
+
 def test_sampler_benchmark_compares_with_torchrls_prioritized_sampler(capsys):
     result = _run(
         "bench_samplers.py",
@@ -107,22 +116,28 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     )
     # compile=True: the update timed in the same rounds, and the same run compiled
     assert result["ours_compiled_update_ms"] > 0 and result["compile_s"] > 0
-    assert result["compiled_update_over_floor"] == pytest.approx(
-        result["ours_compiled_update_ms"] / result["flop_floor_update_ms"], rel=0.05
+    _assert_rounded_ratio(
+        result, "compiled_update_over_floor", "ours_compiled_update_ms", "flop_floor_update_ms"
     )
     assert result["paper_scale_compiled_updates"] == result["paper_scale_updates"]
     assert result["compiled_floor_ratio"] == pytest.approx(
         result["paper_scale_compiled_measured_s"] / result["paper_scale_floor_s"], rel=0.05
     )
-    assert result["update_over_floor"] == pytest.approx(
-        result["ours_update_ms"] / result["flop_floor_update_ms"], rel=0.02
-    )
-    # the update's products alone: fewer ms than the whole update, the ratio from its parts
-    assert 0 < result["update_matmuls_ms"] < result["ours_update_ms"]
+    _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
+    # the update's products alone, timed; whether they take fewer ms than the whole update is
+    # a timing claim (docs/performance.md, an idle machine), not one a contended CI can test
+    assert result["update_matmuls_ms"] > 0
     assert result["update_matmuls"] >= 20
-    assert result["matmuls_over_floor"] == pytest.approx(
-        result["update_matmuls_ms"] / result["flop_floor_update_ms"], rel=0.02
+    # their FLOPs, counted from their shapes, are within the 4A + 6C model's (an upper bound)
+    assert 0 < result["update_matmuls_gflop"] <= result["update_gflop"]
+    assert result["own_floor_update_ms"] == pytest.approx(
+        result["flop_floor_update_ms"] * result["update_matmuls_gflop"] / result["update_gflop"],
+        rel=0.05,
+        abs=0.02,
     )
+    _assert_rounded_ratio(result, "update_over_own_floor", "ours_update_ms", "own_floor_update_ms")
+    assert result["update_over_own_floor"] >= result["update_over_floor"]
+    _assert_rounded_ratio(result, "matmuls_over_floor", "update_matmuls_ms", "flop_floor_update_ms")
 
 
 def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts():
@@ -136,6 +151,12 @@ def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts(
     seen = [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in calls]
     recorded = update_matmuls["record_matmuls"](update_matmuls["replay"](calls))
     assert [[a[:2] for a in spec if isinstance(a, tuple)] for _, spec, _ in recorded] == seen
+    # 2 m k n each: forward (4x5 @ 5x3), input gradient (4x3 @ 3x5), weight gradient (3x4 @ 4x5)
+    assert update_matmuls["flops"](calls) == 3 * 2 * 4 * 5 * 3
+    batched = update_matmuls["record_matmuls"](
+        lambda: torch.baddbmm(torch.zeros(2, 4, 3), torch.randn(2, 4, 5), torch.randn(2, 5, 3))
+    )
+    assert update_matmuls["flops"](batched) == 2 * (2 * 4 * 5 * 3)
 
 
 def _learning_tree(root, level: float, tr: float):
