@@ -63,7 +63,7 @@ test:
 
 # The fast suite at the newest supported torchrl (the lock every other target uses).
 test-high: $(STAMP)
-	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow"
+	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow" --durations=25
 
 # The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed. The two
 # locks differ only in torch, torchrl, tensordict and BenchMARL, so the report's statistics
@@ -98,7 +98,7 @@ LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes
 	--deselect tests/test_runner.py::test_aw_switches_off_once_both_teams_settle \
 	--deselect tests/test_runner.py::test_aw_weighs_by_the_chosen_rew_i_and_logs_its_weights
 test-low: $(LOW_STAMP)
-	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" \
+	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" --durations=25 \
 		-p no:cacheprovider -p torchrl_low $(LOW_RUN_ONCE)
 
 # sdist + wheel, checked by twine; then the wheel installed into a fresh venv (see the test).
