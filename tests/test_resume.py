@@ -106,6 +106,42 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(
     assert not list((run_dir / "checkpoints").glob(".tmp-*"))
 
 
+def _interrupt_at(run: Run, episode: int) -> Run:
+    original = run._record_episodes
+
+    def signal_once(batch):
+        out = original(batch)
+        if run.episodes == episode:
+            run._stop = signal.SIGTERM  # what the handler does
+        return out
+
+    run._record_episodes = signal_once
+    return run
+
+
+# 10: before the first regular checkpoint; 20: the change and a regular checkpoint; 30: between
+@pytest.mark.parametrize("episode", [10, 20, 30])
+def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupted, episode):
+    run_dir = tmp_path / "run"
+    with pytest.raises(Interrupted):
+        _interrupt_at(Run(config(run_dir)), episode).run()
+    assert latest_checkpoint(run_dir).name == f"ckpt-{episode:09d}"
+    result = Run.resume(run_dir).run()
+    summary, table = uninterrupted
+    assert rows(run_dir) == table  # the same episodes after the interrupt, not merely as many
+    assert comparable(result.summary) == summary
+
+
+def test_sigterm_then_resume_equals_the_uninterrupted_run_on_mpe2(tmp_path):
+    whole = Run(config(tmp_path / "whole", backend="mpe")).run()
+    run_dir = tmp_path / "run"
+    with pytest.raises(Interrupted):
+        _interrupt_at(Run(config(run_dir, backend="mpe")), 30).run()
+    result = Run.resume(run_dir).run()
+    assert rows(run_dir) == rows(tmp_path / "whole")
+    assert comparable(result.summary) == comparable(whole.summary)
+
+
 def test_the_hook_never_fires_twice_or_skips_across_a_resume(tmp_path):
     run_dir = tmp_path / "run"
     cfg = config(run_dir, preset="continuous_1", episodes=120, checkpoint_every=30)
@@ -190,16 +226,7 @@ def test_nan_in_a_loss_or_gradient_stops_before_touching_the_parameters(tmp_path
 
 
 def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(tmp_path):
-    run = Run(config(tmp_path / "run", checkpoint_every=0))
-    original = run._record_episodes
-
-    def signal_once(batch):
-        out = original(batch)
-        if run.episodes == 30:
-            run._stop = signal.SIGTERM  # what the handler does
-        return out
-
-    run._record_episodes = signal_once
+    run = _interrupt_at(Run(config(tmp_path / "run", checkpoint_every=0)), 30)
     with pytest.raises(
         Interrupted,
         match=r"SIGTERM at episode 30: checkpoint written to .*ckpt-000000030; resume with: ace-torchrl resume",

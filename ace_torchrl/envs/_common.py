@@ -274,6 +274,22 @@ class PhasedTagEnvMixin:
         """``[num_envs]`` the phase each world is playing now."""
         return self._active_phase_tensor().clone()
 
+    def rng_state_before_reset(self) -> dict:
+        """The random state :meth:`get_rng_state` returned just before the last full reset.
+
+        Restoring it and resetting every world again draws that reset's initial states and
+        leaves the env in the random state it reached after it. A checkpoint taken between two
+        batches, where the collector's auto-reset has already drawn the next episodes, stores
+        this state, so that a resume (which resets) replays that reset instead of drawing other
+        episodes (``Run``'s SIGTERM checkpoints).
+        """
+        state = getattr(self, "_rng_before_reset", None)
+        return self.get_rng_state() if state is None else state
+
+    def _note_full_reset(self) -> None:
+        """Backends call this first in a reset of every world, before anything is drawn."""
+        self._rng_before_reset = self.get_rng_state()
+
     @property
     def max_steps(self) -> int:
         """Episode length: an episode is truncated after this many steps."""

@@ -377,6 +377,8 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
             mask = tensordict.get("_reset").reshape(-1).cpu()
             if mask.all():
                 mask = None
+        if mask is None:
+            self._note_full_reset()
         reset = []
         for w, (world, rng) in enumerate(zip(self.worlds, self._rngs, strict=True)):
             if mask is None or mask[w]:

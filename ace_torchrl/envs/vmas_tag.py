@@ -176,6 +176,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
             if mask.all():
                 mask = None
         if mask is None:
+            self._note_full_reset()
             self._env.reset(return_observations=False)
         elif mask.any():
             self._scenario.env_reset_world_at(mask)  # one vectorised call, not a loop

@@ -1,9 +1,12 @@
 """Checkpoints, resume and signals for :class:`~ace_torchrl.experiments.runner.Run`.
 
-Every checkpoint is taken at a batch boundary and, in a run that goes on, followed by a full
-collector reset; a resume restores everything and performs that same reset. Interrupted
-(SIGKILL included) and uninterrupted runs therefore play the same episodes and write the
-same ``metrics.csv`` and ``summary.json`` (``tests/test_resume.py``).
+Every checkpoint is taken at a batch boundary. A regular one (every ``checkpoint_every``
+episodes) is, in a run that goes on, followed by a full collector reset; a resume restores
+everything and performs that same reset. A SIGINT/SIGTERM checkpoint between two regular ones
+is not: there the run had already drawn its next episodes (the collector's auto-reset), so it
+stores the env's random state from just before that reset, which the resume's reset replays.
+Interrupted (SIGKILL, SIGTERM) and uninterrupted runs therefore play the same episodes and
+write the same ``metrics.csv`` and ``summary.json`` (``tests/test_resume.py``).
 """
 
 from __future__ import annotations
@@ -59,8 +62,13 @@ class Persistence:
         path = latest_checkpoint(self.run_dir)
         return f"the last good checkpoint is {path}" if path else "no checkpoint was written yet"
 
-    def state_dict(self) -> dict[str, Any]:
-        """Everything a resume needs besides the replay buffer (written with its own dumps)."""
+    def state_dict(self, *, replay_reset: bool = False) -> dict[str, Any]:
+        """Everything a resume needs besides the replay buffer (written with its own dumps).
+
+        ``replay_reset``: store the env's random state from before its last full reset (see
+        the module docstring), for a checkpoint that no collector reset follows.
+        """
+        env_rng = self.env.rng_state_before_reset() if replay_reset else self.env.get_rng_state()
         return {
             "config": self.config.to_dict(),
             "agent": self.agent.state_dict(),
@@ -87,19 +95,20 @@ class Persistence:
                 "torch": torch.get_rng_state(),
                 "numpy": np.random.get_state(),
                 "python": random.getstate(),
-                "env": self.env.get_rng_state(),
+                "env": env_rng,
                 "eval_env": None if self._eval_env is None else self._eval_env.get_rng_state(),
             },
         }
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self, *, replay_reset: bool = False) -> Path:
         """Write an atomic checkpoint of the whole run (see :mod:`.checkpoint`).
 
-        Every checkpoint is taken at a batch boundary and, in a run that goes on, followed by
-        a full collector reset, which is exactly where a resume starts: restore, then reset.
+        Every checkpoint is taken at a batch boundary. A resume restores it, then resets the
+        collector: where a regular checkpoint's run resets too, and where ``replay_reset``
+        (a checkpoint no reset follows) replays the auto-reset the run had already made.
         Interrupted and uninterrupted runs therefore play the same episodes.
         """
-        state = self.state_dict()
+        state = self.state_dict(replay_reset=replay_reset)
 
         def fill(tmp: Path) -> None:
             torch.save(state, tmp / "state.pt")

@@ -370,10 +370,11 @@ class Run(Persistence, ChangeActions, Records):
                 if self.episodes >= total:
                     break
                 self._elapsed = time.perf_counter() - start
-                if self._stop is not None:
-                    path = self.checkpoint()
+                regular = next_checkpoint is not None and self.episodes >= next_checkpoint
+                if self._stop is not None:  # no reset follows unless a regular one was due
+                    path = self.checkpoint(replay_reset=not regular)
                     raise Interrupted(self._stop, self.run_dir, path, self.episodes)
-                if next_checkpoint is not None and self.episodes >= next_checkpoint:
+                if regular:
                     self.checkpoint()
                     self.collector.reset()  # a resume starts here too (see checkpoint())
                     next_checkpoint = self._next_checkpoint()
