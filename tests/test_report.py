@@ -361,3 +361,47 @@ def test_runs_say_their_platform_and_a_seed_split_across_platforms_is_flagged(tr
     text = markdown(report, [])
     assert "**Not paired by platform:** seed(s) 2 ran on more than one platform" in text
     assert "Not paired" not in markdown(tree_report, [])
+
+
+def _edit_metrics(run_dir, episode: int, column: str, delta: float) -> None:
+    path = run_dir / "metrics.csv"
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        if int(row["episodes"]) == episode:
+            row[column] = str(float(row[column]) + delta)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_each_seed_is_checked_to_be_the_same_run_up_to_the_change(tree, tree_report):
+    # ma-s and ma-d train alike until the change; ace-d (AW) is a group of its own
+    assert tree_report["pairing"] == {"groups": [["ma-d", "ma-s"]], "pairs": 4, "unpaired": []}
+    assert "4 of 4 runs are identical to their seed's reference" in markdown(tree_report, [])
+    _edit_metrics(tree / "ma-s" / "seed1", 4_000, "hunters_return", 1e-3)  # training, before
+    _edit_metrics(tree / "ma-s" / "seed2", 10_000, "eval_TT_prey", 1e-3)  # the change's point
+    _edit_metrics(tree / "ma-s" / "seed3", 10_500, "eval_TT_hunters", 5.0)  # after: allowed
+    _edit_metrics(tree / "ace-d" / "seed0", 500, "eval_TT_hunters", 5.0)  # no reference
+    report = build_report(tree)
+    assert report["pairing"]["unpaired"] == [
+        {
+            "run": "ma-s/seed1",
+            "against": "ma-d/seed1",
+            "seed": 1,
+            "episode": 4_000,
+            "change": CHANGE,
+        },
+        {
+            "run": "ma-s/seed2",
+            "against": "ma-d/seed2",
+            "seed": 2,
+            "episode": 10_000,
+            "change": CHANGE,
+        },
+    ]
+    text = markdown(report, [])
+    assert "2 of 4 runs are identical" in text
+    assert "`ma-s/seed1` left `ma-d/seed1` at episode 4,000 (change at 10,000)" in text
+    assert report["runs"] == tree_report["runs"]  # flagged, never dropped

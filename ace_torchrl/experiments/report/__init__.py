@@ -11,6 +11,8 @@ the final cross-play evaluation, ACE-D's AW variants, and optionally another tre
 
 * :mod:`~ace_torchrl.experiments.report.runs`: reading runs, the protocol check;
 * :mod:`~ace_torchrl.experiments.report.build`: the numbers;
+* :mod:`~ace_torchrl.experiments.report.pairing`: whether each seed is the same run up to the
+  change for every method, checked on the recorded curves;
 * :mod:`~ace_torchrl.experiments.report.markdown`, :mod:`~ace_torchrl.experiments.report.figures`:
   ``summary.md`` and the PNGs.
 """

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ace_torchrl.experiments.report.baselines import baselines, cross_play
+from ace_torchrl.experiments.report.pairing import pairing
 from ace_torchrl.experiments.report.paper import PAPER
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
 from ace_torchrl.metrics import (
@@ -360,4 +361,5 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         "baselines": baselines(by_label, per_run, n_changes),
         "paper": PAPER.get(preset, {}),
         "platforms": _platforms(usable),
+        "pairing": pairing(usable),
     }

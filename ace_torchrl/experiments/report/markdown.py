@@ -115,6 +115,29 @@ def _platform_lines(platforms: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def _pairing_lines(pairing: dict[str, Any] | None) -> list[str]:
+    if not pairing or not pairing["pairs"]:  # a report from before the field, or no pair
+        return []
+    groups = "; ".join(", ".join(g) for g in pairing["groups"])
+    bad = pairing["unpaired"]
+    lines = [
+        f"- Checked on the data: {pairing['pairs'] - len(bad)} of {pairing['pairs']} runs are "
+        "identical to their seed's reference (training returns and evaluation curve) up to "
+        f"the first change, among the methods that train alike until then ({groups})."
+    ]
+    if bad:
+        listed = "; ".join(
+            f"`{u['run']}` left `{u['against']}` at episode {u['episode']:,} (change at "
+            f"{u['change']:,})"
+            for u in bad
+        )
+        lines.append(
+            f"- **Not the same run before the change:** {listed}. Their paired differences "
+            "compare different runs (counted, not dropped); rerun them from scratch."
+        )
+    return lines
+
+
 def markdown(report: dict[str, Any], figures: list[Path]) -> str:
     """The report's ``summary.md``."""
     runs = ", ".join(f"{k} x{v}" for k, v in sorted(report["runs"].items()))
@@ -138,6 +161,7 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         f"- {report['ci']}.",
         f"- {report['ma_s']}",
         *_platform_lines(report.get("platforms")),
+        *_pairing_lines(report.get("pairing")),
         "",
     ]
     if any(1 < n < 5 for n in report["runs"].values()):
