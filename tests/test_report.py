@@ -405,3 +405,14 @@ def test_each_seed_is_checked_to_be_the_same_run_up_to_the_change(tree, tree_rep
     assert "2 of 4 runs are identical" in text
     assert "`ma-s/seed1` left `ma-d/seed1` at episode 4,000 (change at 10,000)" in text
     assert report["runs"] == tree_report["runs"]  # flagged, never dropped
+
+
+def test_the_odd_run_is_named_even_when_it_is_ma_d(tree):
+    for seed in range(4):  # a third method that trains alike until the change
+        write_run(tree, "es", seed, curve(25.0, 2000.0, seed))
+    _edit_metrics(tree / "ma-d" / "seed0", 2_000, "prey_return", 1e-3)
+    pairing = build_report(tree)["pairing"]
+    assert pairing["groups"] == [["es", "ma-d", "ma-s"]] and pairing["pairs"] == 8
+    assert pairing["unpaired"] == [
+        {"run": "ma-d/seed0", "against": "es/seed0", "seed": 0, "episode": 2_000, "change": CHANGE}
+    ]

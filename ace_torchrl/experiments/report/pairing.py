@@ -94,9 +94,10 @@ def pairing(records: list[RunRecord]) -> dict[str, Any]:
     """For every seed, the runs that should be the same run up to the first change, checked.
 
     Returns ``{"groups": [[labels that train alike], ...], "pairs": n checked,
-    "unpaired": [{"run", "against", "seed", "episode"}, ...]}``: each run is compared with
-    its group's reference for that seed (``ma-d`` where present, else the first label), on
-    the training returns and the evaluation curve at every episode up to the first change.
+    "unpaired": [{"run", "against", "seed", "episode", "change"}, ...]}``: each run is
+    compared with its group's reference for that seed (the run that most of the others are
+    identical to; ``ma-d`` first among equals), on the training returns and the evaluation
+    curve at every episode up to the first change.
     """
     by_group: dict[str, dict[int, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))
     labels: dict[str, set[str]] = defaultdict(set)
@@ -109,16 +110,22 @@ def pairing(records: list[RunRecord]) -> dict[str, Any]:
     for seeds in by_group.values():
         for seed, runs in sorted(seeds.items()):
             runs = sorted(runs, key=lambda r: (r.label != "ma-d", r.label))
-            reference = runs[0]
-            for other in runs[1:]:
-                until = min(reference.changes[0], other.changes[0])
+            until = min(r.changes[0] for r in runs)
+            prefixes = [_prefix(r, until) for r in runs]
+            # the reference: the run most others agree with (ma-d first among equals), so
+            # that one odd run is named, not every run that agrees with the rest
+            agree = [sum(_first_difference(p, q) is None for q in prefixes) for p in prefixes]
+            ref = agree.index(max(agree))
+            for i, other in enumerate(runs):
+                if i == ref:
+                    continue
                 pairs += 1
-                episode = _first_difference(_prefix(reference, until), _prefix(other, until))
+                episode = _first_difference(prefixes[ref], prefixes[i])
                 if episode is not None:
                     unpaired.append(
                         {
                             "run": f"{other.label}/seed{seed}",
-                            "against": f"{reference.label}/seed{seed}",
+                            "against": f"{runs[ref].label}/seed{seed}",
                             "seed": seed,
                             "episode": episode,
                             "change": until,
