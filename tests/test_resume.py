@@ -132,6 +132,19 @@ def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupte
     assert comparable(result.summary) == summary
 
 
+def test_sigterm_at_a_change_between_checkpoints_then_resume_equals_the_uninterrupted_run(
+    tmp_path,
+):
+    # no scheduled checkpoint: at episode 20 the hook's reset (the change) is the last one
+    whole = Run(config(tmp_path / "whole", checkpoint_every=0)).run()
+    run_dir = tmp_path / "run"
+    with pytest.raises(Interrupted):
+        _interrupt_at(Run(config(run_dir, checkpoint_every=0)), 20).run()
+    result = Run.resume(run_dir).run()
+    assert rows(run_dir) == rows(tmp_path / "whole")
+    assert comparable(result.summary) == comparable(whole.summary)
+
+
 def test_sigterm_then_resume_equals_the_uninterrupted_run_on_mpe2(tmp_path):
     whole = Run(config(tmp_path / "whole", backend="mpe")).run()
     run_dir = tmp_path / "run"
