@@ -45,7 +45,10 @@ def test_env_benchmark_runs_and_prints_its_json(capsys):
     """Not a timing test: the script keeps working and reports every field it promises."""
     bench = runpy.run_path(str(EXAMPLES.parent / "benchmarks" / "bench_envs.py"), run_name="bench")
     bench["main"](
-        ["--json", "--vmas-envs", "8", "--mpe-envs", "2", "--steps", "25", "--rounds", "1"]
+        [
+            *("--json", "--vmas-envs", "8", "--mpe-envs", "2", "--steps", "25", "--rounds", "1"),
+            *("--mpe-run-envs", "4", "--mpe-run-rounds", "1"),  # the default, 500 worlds: minutes
+        ]
     )
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in (
