@@ -63,13 +63,17 @@ test:
 
 # The fast suite at the newest supported torchrl (the lock every other target uses).
 test-high: $(STAMP)
-	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow" --durations=25
+	ACE_TORCHRL_LOCK=$(LOCK) $(PY) -m pytest -q -m "not slow" --durations=25 $(HIGH_RUN_ONCE)
 
 # The fast suite at the oldest supported torchrl, with BenchMARL 1.5.2 installed. The two
-# locks differ only in torch, torchrl, tensordict and BenchMARL, so the report's statistics
-# tests (synthetic run trees through numpy, SciPy, rliable, lifelines and matplotlib, at the same
-# versions in both locks) and the paper-scale benchmark's smoke test run once, in test-high; so
-# does the TorchRL test/rb harness's test (it targets the TorchRL whose test/rb it runs).
+# locks differ only in torch, torchrl, tensordict and BenchMARL, so some tests run once.
+# In test-low only (it is the shorter suite, so this balances the two cores): the report's
+# statistics tests (synthetic run trees through numpy, SciPy, rliable, lifelines and
+# matplotlib, at the same versions in both locks) and the paper-scale benchmark's smoke test
+# (it checks the benchmark's arithmetic and FLOP counts, not a torch version's speed).
+HIGH_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
+	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor
+# In test-high only: the TorchRL test/rb harness's test (it targets the TorchRL whose test/rb it runs).
 # The same holds for the tests of this package's own orchestration around a run: the sweep
 # driver, the CLI's sweep, SIGTERM handling, resume's refusals and the hook's once-only firing,
 # the metrics' columns, wandb's offline default, ACE-D-auto's detector and AW's switch-off and
@@ -78,9 +82,7 @@ test-high: $(STAMP)
 # The compiled update's equivalence test (and inductor_relu.py's) runs once too: inductor compiles for 50-75 s cold,
 # and what it tests is torch's (the same torch.compile path passed at 0.11 on 2026-12-17);
 # the compiled path's fallbacks run at both ends.
-LOW_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
-	--ignore=tests/test_torchrl_rb_suite.py \
-	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
+LOW_RUN_ONCE := --ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_benchmarks.py::test_learning_check \
 	--deselect tests/test_equivalence.py::test_the_compiled_update_matches_the_generic_update \
 	--deselect tests/test_benchmarks.py::test_inductor_relu_benchmark_times_both_patterns \

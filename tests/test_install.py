@@ -56,8 +56,8 @@ def test_the_two_locks_are_the_two_ends_of_the_range():
 
 
 def test_the_locks_share_every_pin_but_torch_torchrl_and_tensordict():
-    """`make test-low` runs the report's statistics tests only once, in test-high (see the
-    Makefile's LOW_RUN_ONCE): that holds while numpy, SciPy, rliable, lifelines, matplotlib and
+    """`make test` runs the report's statistics tests only once, in test-low (see the
+    Makefile's HIGH_RUN_ONCE): that holds while numpy, SciPy, rliable, lifelines, matplotlib and
     everything else both locks pin are pinned alike."""
     high, low = (_read_lock(ROOT / "constraints" / f"{end}.txt") for end in ("high", "low"))
     differ = {name for name in high.keys() & low.keys() if high[name] != low[name]}
