@@ -55,6 +55,30 @@ def test_a_setting_with_records_but_no_report_says_how_many_runs_are_recorded(tm
     assert "3 finished runs recorded" in index_markdown(build_index(tmp_path))
 
 
+def test_a_change_the_paper_does_not_report_is_listed_with_ours(tmp_path):
+    """Table 6 reports only continuous scenario 2's second change; the report judges both."""
+    assert list(PAPER["continuous_2"]) == [2]
+    claims = [_claim(1, "reward", "contradicted", -0.186), _claim(2, "reward", "supported", 0.4)]
+    _report(tmp_path, "continuous_2", claims)
+    index = build_index(tmp_path)
+    rows = [r for r in index["rows"] if r["preset"] == "continuous_2"]
+    assert [(r["change"], r["claim"]) for r in rows] == [
+        (c, k) for c in (1, 2) for k in ("trapped", "reward", "speed")
+    ]
+    first = {r["claim"]: r for r in rows if r["change"] == 1}
+    assert not first["reward"]["in_paper"] and first["reward"]["paper"] is None
+    assert first["reward"]["verdict"] == "contradicted"
+    assert first["trapped"]["verdict"] == "not run"  # judged by nobody: nothing filled in
+    second = {r["claim"]: r for r in rows if r["change"] == 2}
+    assert second["reward"]["in_paper"] and second["reward"]["paper"] == pytest.approx(0.3079)
+    line = next(
+        s for s in index_markdown(index).splitlines() if "`continuous_2`) | 1 | ACE-D's" in s
+    )
+    assert "| not reported | -18.6% [-28.6%, -8.6%] | 5 | contradicted |" in line
+    # a setting whose report judges no extra change keeps exactly the paper's changes
+    assert [r["change"] for r in index["rows"] if r["preset"] == "ablation"] == [1, 1, 1]
+
+
 def test_the_markdown_shows_paper_ours_n_and_verdict(tmp_path):
     _report(tmp_path, "ablation", [_claim(1, "reward", "cannot be judged", 0.198)])
     text = index_markdown(build_index(tmp_path))

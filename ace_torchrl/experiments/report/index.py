@@ -4,7 +4,9 @@ Reads the ``summary.json`` that ``ace-torchrl report`` wrote into ``REPORTS_DIR/
 for every setting of the paper (:data:`~ace_torchrl.experiments.report.paper.PAPER`), and
 puts the paper's value beside ours (the paired estimate with its 95% interval and n) and the
 verdict. A setting without a report, or a change its report does not have, is listed as not
-run: nothing is filled in.
+run: nothing is filled in. A change the report judges but the paper's table does not report
+(Table 6 gives only continuous scenario 2's second change) gets its rows too, with the
+paper's value marked as not reported.
 """
 
 from __future__ import annotations
@@ -93,13 +95,15 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
         missing = "no report"
         if report is None and recorded:  # ace-torchrl export-records: a sweep under way
             missing = f"no report yet: {recorded} finished runs recorded in `{preset}/runs/`"
-        for change in changes:
+        judged = {change for change, _ in claims}
+        for change in sorted(set(changes) | judged):
             for key in CLAIMS:
                 row = {
                     "preset": preset,
                     "change": change,
                     "claim": key,
                     "paper": _paper_value(preset, change, key),
+                    "in_paper": change in changes,
                 }
                 found = claims.get((change, key))
                 if found is None:
@@ -183,14 +187,20 @@ def index_markdown(index: dict[str, Any]) -> str:
         "Written by `ace-torchrl report-index` from each setting's `summary.json` (see each"
         " setting's `summary.md` for its tables and figures). Ours: the paired difference over"
         " seeds on the evaluation curves, with its 95% bootstrap interval and the number of"
-        " paired seeds; *not run*: no runs yet, nothing filled in.",
+        " paired seeds; *not run*: no runs yet, nothing filled in; *not reported*: a change"
+        " the paper's table has no row for, judged by our report all the same.",
         "",
         "| setting | change | claim | paper | ours [95%] | n | verdict |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in index["rows"]:
         pct = row["claim"] != "trapped"
-        paper = "n/a" if row["paper"] is None else cell({"mean": row["paper"]}, 3, pct=pct)
+        if not row.get("in_paper", True):
+            paper = "not reported"
+        elif row["paper"] is None:
+            paper = "n/a"
+        else:
+            paper = cell({"mean": row["paper"]}, 3, pct=pct)
         ours = row["ours"]
         verdict = row["verdict"] + (f" ({row['reason']})" if row["reason"] else "")
         lines.append(
