@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -207,3 +208,19 @@ def test_an_mpe2_report_of_another_setting_or_backend_is_refused(tmp_path):
     _backend_report(tmp_path, "compound", "vmas", levels, "mpe2")
     with pytest.raises(ValueError, match="backend 'vmas', not of 'compound' on mpe2"):
         build_index(tmp_path)
+
+
+def _claim_table(text: str) -> list[str]:
+    lines = text.splitlines()
+    start = lines.index("| setting | change | claim | paper | ours [95%] | n | verdict |")
+    end = next(i for i in range(start, len(lines)) if not lines[i].startswith("|"))
+    return lines[start:end]
+
+
+def test_the_readme_quotes_the_committed_claim_table():
+    """README's Results quotes reports/README.md's table as `report-index` wrote it, and that
+    table is what the committed reports give."""
+    root = Path(__file__).resolve().parents[1]
+    committed = _claim_table((root / "reports" / "README.md").read_text())
+    assert _claim_table((root / "README.md").read_text()) == committed
+    assert _claim_table(index_markdown(build_index(root / "reports"))) == committed
