@@ -71,14 +71,22 @@ test-high: $(STAMP)
 # statistics tests (synthetic run trees through numpy, SciPy, rliable, lifelines and
 # matplotlib, at the same versions in both locks) and the paper-scale benchmark's smoke test
 # (it checks the benchmark's arithmetic and FLOP counts, not a torch version's speed).
+# So do the tests of the runner's own logic around a run: the metrics' columns, wandb's
+# offline default, ACE-D-auto's detector and AW's switch-off and reward choice.
 HIGH_RUN_ONCE := --ignore=tests/test_report.py --ignore=tests/test_report_changes.py \
-	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor
+	--deselect tests/test_benchmarks.py::test_train_benchmark_reports_a_real_run_and_its_floor \
+	--deselect tests/test_runner.py::test_method_actions_are_visible_in_the_metrics \
+	--deselect tests/test_runner.py::test_wandb_goes_offline_by_itself \
+	--deselect tests/test_runner.py::test_ace_d_auto_acts_on_its_detector_not_on_the_schedule \
+	--deselect tests/test_runner.py::test_ace_d_auto_with_its_real_detector_on_a_quiet_stream \
+	--deselect tests/test_runner.py::test_aw_switches_off_once_both_teams_settle \
+	--deselect tests/test_runner.py::test_aw_weighs_by_the_chosen_rew_i_and_logs_its_weights
 # In test-high only: the TorchRL test/rb harness's test (it targets the TorchRL whose test/rb it runs).
 # The same holds for the tests of this package's own orchestration around a run: the sweep
-# driver, the CLI's sweep, SIGTERM handling, resume's refusals and the hook's once-only firing,
-# the metrics' columns, wandb's offline default, ACE-D-auto's detector and AW's switch-off and
-# reward choice. The TorchRL pieces those runs go through (collector, DDPGLoss, the buffer and
-# its state_dict, every method on both backends, an exact SIGKILL resume) are tested at both ends.
+# driver, the CLI's sweep, SIGTERM handling and its exact resume (it replays this package's
+# env random state), resume's refusals and the hook's once-only firing. The TorchRL pieces
+# those runs go through (collector, DDPGLoss, the buffer and its state_dict, every method on
+# both backends, an exact SIGKILL resume) are tested at both ends.
 # The compiled update's equivalence test (and inductor_relu.py's) runs once too: inductor compiles for 50-75 s cold,
 # and what it tests is torch's (the same torch.compile path passed at 0.11 on 2026-12-17);
 # the compiled path's fallbacks run at both ends.
@@ -93,12 +101,8 @@ LOW_RUN_ONCE := --ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_resume.py::test_resume_refuses_a_changed_config_or_schema \
 	--deselect tests/test_resume.py::test_sigterm_writes_a_checkpoint_and_says_how_to_resume \
 	--deselect tests/test_resume.py::test_a_real_sigterm_is_caught \
-	--deselect tests/test_runner.py::test_method_actions_are_visible_in_the_metrics \
-	--deselect tests/test_runner.py::test_wandb_goes_offline_by_itself \
-	--deselect tests/test_runner.py::test_ace_d_auto_acts_on_its_detector_not_on_the_schedule \
-	--deselect tests/test_runner.py::test_ace_d_auto_with_its_real_detector_on_a_quiet_stream \
-	--deselect tests/test_runner.py::test_aw_switches_off_once_both_teams_settle \
-	--deselect tests/test_runner.py::test_aw_weighs_by_the_chosen_rew_i_and_logs_its_weights
+	--deselect tests/test_resume.py::test_sigterm_then_resume_equals_the_uninterrupted_run \
+	--deselect tests/test_resume.py::test_sigterm_at_a_change_between_checkpoints_then_resume_equals_the_uninterrupted_run
 test-low: $(LOW_STAMP)
 	ACE_TORCHRL_LOCK=$(LOW_LOCK) PYTHONPATH=.ci $(LOW_PY) -m pytest -q -m "not slow" --durations=25 \
 		-p no:cacheprovider -p torchrl_low $(LOW_RUN_ONCE)
