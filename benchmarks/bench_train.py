@@ -14,7 +14,8 @@ critics over all agents as ours). Reported:
   agent (sample, losses, backward, optimisers, soft update), medians over rounds that
   alternate between the two in one process (machine noise hits both alike);
 * ``flop_floor_update_ms``: the update's matrix-product FLOPs at the float32 matrix-product
-  rate measured in this run on the update's own shapes (``matmul_gflops``);
+  rate measured on the update's own shapes (``matmul_gflops``: the median over the same
+  alternating rounds, as this VM's rate drifts by 10-15% within minutes);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
   step, one update per 100 steps, the loop's other overhead per step);
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
@@ -23,7 +24,9 @@ critics over all agents as ours). Reported:
 * ``ours_compiled_update_ms``: the same update with ``compile=True`` (the losses under
   ``torch.compile``, ``ace_torchrl.modules.joint_fused``), in the same alternating rounds,
   after its compile (``compile_s``, in this process: a warm inductor cache makes it
-  shorter); ``compiled_update_over_floor`` is it over the floor;
+  shorter); ``compiled_update_over_floor`` is it over the floor; ``compile_cold_s``: the
+  same compile in a fresh process with an empty inductor cache (a machine's first compiled
+  run; ``--no-cold-compile`` skips it);
 * ``update_matmuls_ms``: our update's own matrix products alone (``update_matmuls``: every
   ``mm``/``bmm``/``baddbmm`` of one update, forward and backward, ``update_matmuls`` of them,
   recorded and replayed on operands of the same shapes and strides), in the same alternating
@@ -45,11 +48,14 @@ buffer, every default) in a fresh process:
 * ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps (training,
   and ``paper_scale_eval_env_steps``: its evaluation curve and final cross-play) at raw
   VMAS speed (``vmas_raw_env_steps_per_s``: ``vmas.make_env`` stepping our scenario with
-  random actions, ``num_envs`` worlds), both measured in this process;
+  random actions, ``num_envs`` worlds), both rates measured in this process right before
+  and right after the run (their means; the matrix-product rate is
+  ``paper_scale_matmul_gflops``): this VM's rates drift by tens of percent within minutes;
 * ``floor_ratio``: ``paper_scale_measured_s / paper_scale_floor_s``.
 
 And the same run with ``compile=true`` (``--no-compiled`` skips it): ``paper_scale_compiled_*``
-(its compile included) and ``compiled_floor_ratio`` against the same floor.
+(its compile included) and ``compiled_floor_ratio`` against its own floor
+(``paper_scale_compiled_floor_s``, its rates measured around it the same way).
 
     python benchmarks/bench_train.py --json      # last line: one JSON object
 """
@@ -73,13 +79,17 @@ HERE = Path(__file__).resolve().parent
 PAPER_STEPS = 750_000
 
 
-def matmul_gflops(batch: int, hidden: int = 64, in_critic: int = 150, n: int = 6) -> float:
-    """Float32 rate of the update's own batched matrix products (best of several repeats)."""
+def _floor_shapes(batch: int, hidden: int = 64, in_critic: int = 150, n: int = 6):
     shapes = [(n, batch, in_critic, hidden), (n, batch, hidden, hidden), (n, batch, 24, hidden)]
     flops = sum(2 * b * m * k * o for b, m, k, o in shapes)
-    tensors = [(torch.randn(b, m, k), torch.randn(b, k, o)) for b, m, k, o in shapes]
+    return flops, [(torch.randn(b, m, k), torch.randn(b, k, o)) for b, m, k, o in shapes]
+
+
+def matmul_gflops(batch: int, repeats: int = 7, tensors=None) -> float:
+    """Float32 rate of the update's own batched matrix products (best of ``repeats``)."""
+    flops, tensors = tensors or _floor_shapes(batch)
     best = float("inf")
-    for _ in range(7):
+    for _ in range(repeats):
         start = time.perf_counter()
         for _ in range(20):
             for x, w in tensors:
@@ -105,8 +115,8 @@ def update_flops(
 def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = True) -> dict:
     """Median ms of one update: ours, ours compiled (``compile=True``), the reference's, and
     our update's matrix products alone (recorded, then replayed: ``update_matmuls``),
-    measured in alternating rounds; how many products one update runs, and the compile's
-    seconds."""
+    measured in alternating rounds, and the floor's matrix-product rate (``gflops``) measured
+    in the same rounds; how many products one update runs, and the compile's seconds."""
     sys.path.insert(0, str(HERE))
     from torchrl.data import LazyTensorStorage
     from torchrl_reference import ReferenceMADDPG
@@ -139,7 +149,14 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
         for sample in minibatches(rb, SAMPLE_CHUNK, batch):
             fused.update(sample)
 
-    times: dict[str, list[float]] = {"ours": [], "reference": [], "matmuls": [], "compiled": []}
+    times: dict[str, list[float]] = {
+        "ours": [],
+        "reference": [],
+        "matmuls": [],
+        "compiled": [],
+        "gflops": [],
+    }
+    floor_operands = _floor_shapes(batch)
     ours()  # warm-up
     compile_s = 0.0
     if fused is not None:
@@ -161,6 +178,8 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
     for _ in range(rounds):
+        # the floor's matrix-product rate, in the same rounds: the VM's rate drifts
+        times["gflops"].append(matmul_gflops(batch, repeats=3, tensors=floor_operands))
         for name, fn, n, calls_n in runs:
             start = time.perf_counter()
             for _ in range(calls_n):
@@ -200,9 +219,38 @@ print(json.dumps(run(env, {steps}, batch_size={batch}, buffer_size={buffer})))
 """
 
 
-def _subprocess(code: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+def _subprocess(code: str, env: dict | None = None) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# A machine's first compiled run: the first update's compile with an empty inductor cache.
+_COLD = """
+import json, sys, time, torch
+torch.set_num_threads({threads})
+sys.path.insert(0, {here!r})
+from profile_update import build
+from ace_torchrl.experiments.runner import minibatches
+agent, rb = build({num_envs}, {batch}, compile=True)
+sample = next(iter(minibatches(rb, 1, {batch})))
+start = time.perf_counter()
+agent.update(sample)
+print(json.dumps({{"compile_cold_s": time.perf_counter() - start}}))
+"""
+
+
+def cold_compile_s(num_envs: int, batch: int, threads: int, cache: str | None = None) -> float:
+    """Seconds of the first ``compile=True`` update in a fresh process with an empty
+    inductor cache (what a machine's first compiled run pays; later runs find the cache).
+
+    ``cache``: the inductor cache directory to use (default: a new temporary one).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=cache or tmp)
+        code = _COLD.format(threads=threads, here=str(HERE), num_envs=num_envs, batch=batch)
+        return _subprocess(code, env)["compile_cold_s"]
 
 
 # The paper-scale run: the CLI's own entry point in a fresh process, which reports its peak
@@ -264,21 +312,50 @@ def _eval_env_steps(run_dir: Path) -> int:
     return (points + len(PAIRINGS)) * config["eval_episodes"] * config["max_steps"]
 
 
-def vmas_raw_rate(num_envs: int, steps: int = 200, repeats: int = 3) -> float:
-    """Env steps per second of raw VMAS on our scenario (best of ``repeats``)."""
-    sys.path.insert(0, str(HERE))
-    from bench_envs import vmas_raw
+class FloorRates:
+    """The floor's two rates, measured on demand: the matrix-product rate on the update's
+    shapes (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
+    ``num_envs`` worlds (best of ``repeats`` runs of ``steps`` steps)."""
 
-    from ace_torchrl.envs import get_preset
+    def __init__(self, num_envs: int, batch: int, steps: int = 200, repeats: int = 3) -> None:
+        sys.path.insert(0, str(HERE))
+        from bench_envs import vmas_raw
 
-    run = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
-    run(25)  # warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run(steps)
-        best = min(best, time.perf_counter() - start)
-    return steps * num_envs / best
+        from ace_torchrl.envs import get_preset
+
+        self.batch, self.num_envs, self.steps, self.repeats = batch, num_envs, steps, repeats
+        self.operands = _floor_shapes(batch)
+        self._vmas = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
+        self._vmas(25)  # warm-up
+
+    def vmas(self) -> float:
+        best = float("inf")
+        for _ in range(self.repeats):
+            start = time.perf_counter()
+            self._vmas(self.steps)
+            best = min(best, time.perf_counter() - start)
+        return self.steps * self.num_envs / best
+
+    def measure(self) -> tuple[float, float]:
+        """``(matmul GFLOP/s, raw VMAS env steps/s)`` now."""
+        return matmul_gflops(self.batch, repeats=3, tensors=self.operands), self.vmas()
+
+
+def bracketed_run(rates: FloorRates, run) -> tuple[dict, float, float]:
+    """``run()``'s result with the floor's rates measured right before and right after it
+    (their means): this VM's rates drift by tens of percent within minutes, so a floor
+    measured at another time than its run does not describe it."""
+    before = rates.measure()
+    result = run()
+    after = rates.measure()
+    return result, (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
+
+
+def run_floor_s(paper: dict, batch: int, gflops: float, raw_rate: float) -> float:
+    """A paper-scale run's floor: its updates at ``gflops`` and its env steps (training and
+    evaluation) at ``raw_rate``."""
+    env_steps = paper["env_steps"] + paper["eval_env_steps"]
+    return paper["updates"] * update_flops(batch) / (gflops * 1e9) + env_steps / raw_rate
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -302,15 +379,20 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--no-compiled", action="store_true", help="skip compile=True (update and paper run)"
     )
+    parser.add_argument(
+        "--no-cold-compile",
+        action="store_true",
+        help="skip timing a compile with an empty inductor cache (~25-75 s)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     # whole episodes of every world, in a count whose one-third change lands on a batch
     unit = 3 * args.num_envs * 25
     steps = max(unit, args.steps - args.steps % unit)
 
-    gflops = matmul_gflops(args.batch)
-    floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
     times = update_times_ms(args.num_envs, args.batch, args.rounds, not args.no_compiled)
+    gflops = times["gflops"]
+    floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
     ours_ms, ref_ms, matmuls_ms = times["ours"], times["reference"], times["matmuls"]
     own_floor_ms = times["product_flops"] / (gflops * 1e9) * 1e3
 
@@ -348,12 +430,16 @@ def main(argv: list[str] | None = None) -> dict:
     paper = compiled_paper = None
     if not args.no_paper:
         extra = shlex.split(args.paper_args)
-        paper = paper_scale_run(extra, args.threads, args.paper_run_dir)
+        rates = FloorRates(args.num_envs, args.batch)
+        paper, paper_gflops, raw_rate = bracketed_run(
+            rates, lambda: paper_scale_run(extra, args.threads, args.paper_run_dir)
+        )
+        floor_s = run_floor_s(paper, args.batch, paper_gflops, raw_rate)
         if not args.no_compiled:
-            compiled_paper = paper_scale_run([*extra, "compile=true"], args.threads)
-        raw_rate = vmas_raw_rate(args.num_envs)
-        env_steps = paper["env_steps"] + paper["eval_env_steps"]  # training and evaluation
-        floor_s = paper["updates"] * floor_ms / 1e3 + env_steps / raw_rate
+            compiled_paper, c_gflops, c_raw = bracketed_run(
+                rates, lambda: paper_scale_run([*extra, "compile=true"], args.threads)
+            )
+            compiled_floor_s = run_floor_s(compiled_paper, args.batch, c_gflops, c_raw)
     result = {
         "ours_env_steps_per_s": round(ours_rate, 1),
         "reference_env_steps_per_s": round(ref_rate, 1),
@@ -388,6 +474,9 @@ def main(argv: list[str] | None = None) -> dict:
             compiled_update_over_floor=round(times["compiled"] / floor_ms, 2),
             compile_s=round(times["compile_s"], 1),
         )
+        if not args.no_cold_compile:
+            cold = cold_compile_s(args.num_envs, args.batch, args.threads)
+            result["compile_cold_s"] = round(cold, 1)
     if paper is not None:
         result.update(
             paper_scale_measured_s=round(paper["wall_s"], 2),
@@ -398,6 +487,7 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_eval_env_steps=paper["eval_env_steps"],
             paper_scale_episodes=paper["episodes"],
             vmas_raw_env_steps_per_s=round(raw_rate, 1),
+            paper_scale_matmul_gflops=round(paper_gflops, 1),
             paper_scale_floor_s=round(floor_s, 3),
             floor_ratio=round(paper["wall_s"] / floor_s, 2),
         )
@@ -407,7 +497,10 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_compiled_train_s=round(compiled_paper["train_s"], 1),
             paper_scale_compiled_peak_rss_mb=round(compiled_paper["peak_rss_mb"], 1),
             paper_scale_compiled_updates=compiled_paper["updates"],
-            compiled_floor_ratio=round(compiled_paper["wall_s"] / floor_s, 2),
+            paper_scale_compiled_matmul_gflops=round(c_gflops, 1),
+            paper_scale_compiled_vmas_raw_env_steps_per_s=round(c_raw, 1),
+            paper_scale_compiled_floor_s=round(compiled_floor_s, 3),
+            compiled_floor_ratio=round(compiled_paper["wall_s"] / compiled_floor_s, 2),
         )
     if not args.json:
         for k, v in result.items():

@@ -75,6 +75,7 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         [
             *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
             *("--rounds", "1"),
+            "--no-cold-compile",  # an empty inductor cache compiles for 25-75 s: the slow test
             "--paper-args",
             # the default 2x64 networks and batch 64, as the update timing above: the compiled
             # run then finds its graph in inductor's on-disk cache instead of compiling again
@@ -103,10 +104,11 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["paper_scale_updates"] > 0
     assert result["paper_scale_peak_rss_mb"] > 100
     assert result["paper_scale_measured_s"] >= result["paper_scale_train_s"] > 0
+    env_steps = result["paper_scale_env_steps"] + result["paper_scale_eval_env_steps"]
+    # the run's floor, at the rates measured around the run (not the update rounds' rate)
     floor = (
-        result["paper_scale_updates"] * result["flop_floor_update_ms"] / 1e3
-        + (result["paper_scale_env_steps"] + result["paper_scale_eval_env_steps"])
-        / result["vmas_raw_env_steps_per_s"]
+        result["paper_scale_updates"] * result["update_gflop"] / result["paper_scale_matmul_gflops"]
+        + env_steps / result["vmas_raw_env_steps_per_s"]
     )
     # 3 curve points (every 20 of 60 episodes) and 4 cross-play pairings, 8 worlds x 25 steps
     assert result["paper_scale_eval_env_steps"] == (3 + 4) * 8 * 25
@@ -116,12 +118,25 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     )
     # compile=True: the update timed in the same rounds, and the same run compiled
     assert result["ours_compiled_update_ms"] > 0 and result["compile_s"] > 0
+    assert "compile_cold_s" not in result  # --no-cold-compile
+    assert result["matmul_gflops"] > 0
+    assert result["flop_floor_update_ms"] == pytest.approx(
+        result["update_gflop"] / result["matmul_gflops"] * 1e3, rel=0.02, abs=0.02
+    )
     _assert_rounded_ratio(
         result, "compiled_update_over_floor", "ours_compiled_update_ms", "flop_floor_update_ms"
     )
     assert result["paper_scale_compiled_updates"] == result["paper_scale_updates"]
+    compiled_floor = (
+        result["paper_scale_compiled_updates"]
+        * result["update_gflop"]
+        / result["paper_scale_compiled_matmul_gflops"]
+        + env_steps / result["paper_scale_compiled_vmas_raw_env_steps_per_s"]
+    )
+    assert result["paper_scale_compiled_floor_s"] == pytest.approx(compiled_floor, rel=0.05)
     assert result["compiled_floor_ratio"] == pytest.approx(
-        result["paper_scale_compiled_measured_s"] / result["paper_scale_floor_s"], rel=0.05
+        result["paper_scale_compiled_measured_s"] / result["paper_scale_compiled_floor_s"],
+        rel=0.05,
     )
     _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
     # the update's products alone, timed; whether they take fewer ms than the whole update is
@@ -281,3 +296,13 @@ def test_learning_check_interval_mode_rejects_unchanged_outcomes_far_above_5_per
     assert result["any_of_four"] == pytest.approx(1 - (1 - result["outside_rate"]) ** 4, abs=1e-3)
     with pytest.raises(SystemExit, match="--n must be >= 2"):
         _run("learning_check_null.py", ["--n", "1"], capsys)
+
+
+@pytest.mark.slow
+def test_a_cold_compile_is_timed_in_a_fresh_process_with_an_empty_cache(tmp_path):
+    bench = runpy.run_path(str(BENCH / "bench_train.py"), run_name="bench")
+    cache = tmp_path / "inductor"
+    cold = bench["cold_compile_s"](10, 64, 1, str(cache))
+    assert any(cache.iterdir())  # it compiled into the empty cache ...
+    warm = bench["cold_compile_s"](10, 64, 1, str(cache))
+    assert warm < cold  # ... and a second process finds its graph there
