@@ -15,7 +15,8 @@ critics over all agents as ours). Reported:
   alternate between the two in one process (machine noise hits both alike);
 * ``flop_floor_update_ms``: the update's matrix-product FLOPs at the float32 matrix-product
   rate measured on the update's own shapes (``matmul_gflops``: the median over the same
-  alternating rounds, as this VM's rate drifts by 10-15% within minutes);
+  alternating rounds, as this VM's rate drifts by tens of percent within minutes;
+  ``benchmarks/floors.py``);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
   step, one update per 100 steps, the loop's other overhead per step);
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
@@ -76,40 +77,19 @@ from pathlib import Path
 import torch
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # the benchmarks' own modules
+
+from floors import (  # noqa: E402 (after the path insert)
+    FloorRates,
+    bracketed_run,
+    floor_operands,
+    floor_update_ms,
+    matmul_gflops,
+    run_floor_s,
+    update_flops,
+)
+
 PAPER_STEPS = 750_000
-
-
-def _floor_shapes(batch: int, hidden: int = 64, in_critic: int = 150, n: int = 6):
-    shapes = [(n, batch, in_critic, hidden), (n, batch, hidden, hidden), (n, batch, 24, hidden)]
-    flops = sum(2 * b * m * k * o for b, m, k, o in shapes)
-    return flops, [(torch.randn(b, m, k), torch.randn(b, k, o)) for b, m, k, o in shapes]
-
-
-def matmul_gflops(batch: int, repeats: int = 7, tensors=None) -> float:
-    """Float32 rate of the update's own batched matrix products (best of ``repeats``)."""
-    flops, tensors = tensors or _floor_shapes(batch)
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(20):
-            for x, w in tensors:
-                torch.bmm(x, w)
-        best = min(best, (time.perf_counter() - start) / 20)
-    return flops / best / 1e9
-
-
-def update_flops(
-    batch: int, obs: int = 24, act: int = 2, hidden: int = 64, n: int = 6, critic_in: int = 150
-) -> float:
-    """Matrix-product FLOPs of one MADDPG update of all ``n`` agents.
-
-    A = all actors' forward, C = all critics' forward. Target: A + C. Critic step: C forward
-    + 2C backward. Actor step: A + C forward, C backward to the actions, 2A backward.
-    Total 4A + 6C.
-    """
-    a = 2 * batch * n * (obs * hidden + hidden * hidden + hidden * act)
-    c = 2 * batch * n * (critic_in * hidden + hidden * hidden + hidden)
-    return 4 * a + 6 * c
 
 
 def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = True) -> dict:
@@ -156,7 +136,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
         "compiled": [],
         "gflops": [],
     }
-    floor_operands = _floor_shapes(batch)
+    operands = floor_operands(batch)
     ours()  # warm-up
     compile_s = 0.0
     if fused is not None:
@@ -179,7 +159,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts
-        times["gflops"].append(matmul_gflops(batch, repeats=3, tensors=floor_operands))
+        times["gflops"].append(matmul_gflops(operands))
         for name, fn, n, calls_n in runs:
             start = time.perf_counter()
             for _ in range(calls_n):
@@ -247,10 +227,11 @@ def cold_compile_s(num_envs: int, batch: int, threads: int, cache: str | None = 
 
     ``cache``: the inductor cache directory to use (default: a new temporary one).
     """
+    code = _COLD.format(threads=threads, here=str(HERE), num_envs=num_envs, batch=batch)
+    if cache is not None:
+        return _subprocess(code, dict(os.environ, TORCHINDUCTOR_CACHE_DIR=cache))["compile_cold_s"]
     with tempfile.TemporaryDirectory() as tmp:
-        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=cache or tmp)
-        code = _COLD.format(threads=threads, here=str(HERE), num_envs=num_envs, batch=batch)
-        return _subprocess(code, env)["compile_cold_s"]
+        return cold_compile_s(num_envs, batch, threads, tmp)
 
 
 # The paper-scale run: the CLI's own entry point in a fresh process, which reports its peak
@@ -312,52 +293,6 @@ def _eval_env_steps(run_dir: Path) -> int:
     return (points + len(PAIRINGS)) * config["eval_episodes"] * config["max_steps"]
 
 
-class FloorRates:
-    """The floor's two rates, measured on demand: the matrix-product rate on the update's
-    shapes (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
-    ``num_envs`` worlds (best of ``repeats`` runs of ``steps`` steps)."""
-
-    def __init__(self, num_envs: int, batch: int, steps: int = 200, repeats: int = 3) -> None:
-        sys.path.insert(0, str(HERE))
-        from bench_envs import vmas_raw
-
-        from ace_torchrl.envs import get_preset
-
-        self.batch, self.num_envs, self.steps, self.repeats = batch, num_envs, steps, repeats
-        self.operands = _floor_shapes(batch)
-        self._vmas = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
-        self._vmas(25)  # warm-up
-
-    def vmas(self) -> float:
-        best = float("inf")
-        for _ in range(self.repeats):
-            start = time.perf_counter()
-            self._vmas(self.steps)
-            best = min(best, time.perf_counter() - start)
-        return self.steps * self.num_envs / best
-
-    def measure(self) -> tuple[float, float]:
-        """``(matmul GFLOP/s, raw VMAS env steps/s)`` now."""
-        return matmul_gflops(self.batch, repeats=3, tensors=self.operands), self.vmas()
-
-
-def bracketed_run(rates: FloorRates, run) -> tuple[dict, float, float]:
-    """``run()``'s result with the floor's rates measured right before and right after it
-    (their means): this VM's rates drift by tens of percent within minutes, so a floor
-    measured at another time than its run does not describe it."""
-    before = rates.measure()
-    result = run()
-    after = rates.measure()
-    return result, (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
-
-
-def run_floor_s(paper: dict, batch: int, gflops: float, raw_rate: float) -> float:
-    """A paper-scale run's floor: its updates at ``gflops`` and its env steps (training and
-    evaluation) at ``raw_rate``."""
-    env_steps = paper["env_steps"] + paper["eval_env_steps"]
-    return paper["updates"] * update_flops(batch) / (gflops * 1e9) + env_steps / raw_rate
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="training throughput benchmark")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
@@ -382,7 +317,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--no-cold-compile",
         action="store_true",
-        help="skip timing a compile with an empty inductor cache (~25-75 s)",
+        help="skip timing a compile with an empty inductor cache (~20-75 s)",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -392,7 +327,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     times = update_times_ms(args.num_envs, args.batch, args.rounds, not args.no_compiled)
     gflops = times["gflops"]
-    floor_ms = update_flops(args.batch) / (gflops * 1e9) * 1e3
+    floor_ms = floor_update_ms(args.batch, gflops)
     ours_ms, ref_ms, matmuls_ms = times["ours"], times["reference"], times["matmuls"]
     own_floor_ms = times["product_flops"] / (gflops * 1e9) * 1e3
 

@@ -75,7 +75,7 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         [
             *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
             *("--rounds", "1"),
-            "--no-cold-compile",  # an empty inductor cache compiles for 25-75 s: the slow test
+            "--no-cold-compile",  # an empty inductor cache compiles for 20-75 s: the slow test
             "--paper-args",
             # the default 2x64 networks and batch 64, as the update timing above: the compiled
             # run then finds its graph in inductor's on-disk cache instead of compiling again

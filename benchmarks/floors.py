@@ -1,0 +1,107 @@
+"""The FLOP-and-raw-speed floor that ``bench_train.py`` measures runs against.
+
+``update_flops`` models one MADDPG update's matrix-product FLOPs (4A + 6C). The floor's
+two rates are the float32 matrix-product rate on the update's own shapes (``matmul_gflops``)
+and raw VMAS stepping our scenario (:class:`FloorRates`). This VM's rates drift by tens of
+percent within minutes, so ``bench_train.py`` measures them when the run they price runs:
+in the update's alternating rounds, and right before and after each paper-scale run
+(:func:`bracketed_run`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+
+Operands = tuple[int, list[tuple[torch.Tensor, torch.Tensor]]]
+
+
+def floor_operands(batch: int, hidden: int = 64, in_critic: int = 150, n: int = 6) -> Operands:
+    """The update's three large batched products: their FLOPs and random operands."""
+    shapes = [(n, batch, in_critic, hidden), (n, batch, hidden, hidden), (n, batch, 24, hidden)]
+    flops = sum(2 * b * m * k * o for b, m, k, o in shapes)
+    return flops, [(torch.randn(b, m, k), torch.randn(b, k, o)) for b, m, k, o in shapes]
+
+
+def matmul_gflops(operands: Operands, repeats: int = 3) -> float:
+    """Float32 rate of ``operands``' products (best of ``repeats`` runs of 20 calls each)."""
+    flops, tensors = operands
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(20):
+            for x, w in tensors:
+                torch.bmm(x, w)
+        best = min(best, (time.perf_counter() - start) / 20)
+    return flops / best / 1e9
+
+
+def update_flops(
+    batch: int, obs: int = 24, act: int = 2, hidden: int = 64, n: int = 6, critic_in: int = 150
+) -> float:
+    """Matrix-product FLOPs of one MADDPG update of all ``n`` agents.
+
+    A = all actors' forward, C = all critics' forward. Target: A + C. Critic step: C forward
+    + 2C backward. Actor step: A + C forward, C backward to the actions, 2A backward.
+    Total 4A + 6C.
+    """
+    a = 2 * batch * n * (obs * hidden + hidden * hidden + hidden * act)
+    c = 2 * batch * n * (critic_in * hidden + hidden * hidden + hidden)
+    return 4 * a + 6 * c
+
+
+def floor_update_ms(batch: int, gflops: float) -> float:
+    """One update's ms at the FLOP floor: ``update_flops`` at ``gflops``."""
+    return update_flops(batch) / (gflops * 1e9) * 1e3
+
+
+class FloorRates:
+    """The floor's two rates, measured on demand: the matrix-product rate on the update's
+    shapes (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
+    ``num_envs`` worlds (best of ``repeats`` runs of ``steps`` steps)."""
+
+    def __init__(self, num_envs: int, batch: int, steps: int = 200, repeats: int = 3) -> None:
+        sys.path.insert(0, str(HERE))
+        from bench_envs import vmas_raw
+
+        from ace_torchrl.envs import get_preset
+
+        self.num_envs, self.steps, self.repeats = num_envs, steps, repeats
+        self.operands = floor_operands(batch)
+        self._vmas = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
+        self._vmas(25)  # warm-up
+
+    def vmas(self) -> float:
+        """Raw VMAS env steps per second now."""
+        best = float("inf")
+        for _ in range(self.repeats):
+            start = time.perf_counter()
+            self._vmas(self.steps)
+            best = min(best, time.perf_counter() - start)
+        return self.steps * self.num_envs / best
+
+    def measure(self) -> tuple[float, float]:
+        """``(matmul GFLOP/s, raw VMAS env steps/s)`` now."""
+        return matmul_gflops(self.operands), self.vmas()
+
+
+def bracketed_run(rates: FloorRates, run) -> tuple[dict, float, float]:
+    """``run()``'s result with the floor's rates measured right before and right after it
+    (their means): this VM's rates drift by tens of percent within minutes, so a floor
+    measured at another time than its run does not describe it."""
+    before = rates.measure()
+    result = run()
+    after = rates.measure()
+    return result, (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
+
+
+def run_floor_s(paper: dict, batch: int, gflops: float, raw_rate: float) -> float:
+    """A paper-scale run's floor: its updates at ``gflops`` and its env steps (training and
+    evaluation) at ``raw_rate``."""
+    env_steps = paper["env_steps"] + paper["eval_env_steps"]
+    return paper["updates"] * floor_update_ms(batch, gflops) / 1e3 + env_steps / raw_rate
