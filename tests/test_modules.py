@@ -8,6 +8,7 @@ from tensordict import TensorDict
 
 from ace_torchrl.envs import make_tag_env
 from ace_torchrl.modules import JointActor, JointCritic, JointLayout, JointPolicy, StackedMLP
+from ace_torchrl.modules._thin import THIN_FEATURES, ThinBaddbmm, is_thin
 
 LAYOUT = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
 
@@ -45,6 +46,45 @@ class TestStackedMLP:
         assert not torch.allclose(out[1], out[2])
         with pytest.raises(ValueError, match="slots must have one entry per MLP"):
             StackedMLP(4, 5, 3, slots=[0, 1])
+
+
+class TestThinBaddbmm:
+    """Thin output layers take a faster form with baddbmm's values and gradients."""
+
+    @pytest.mark.parametrize("out", [1, 2, 5, THIN_FEATURES])
+    @pytest.mark.parametrize("bias_agents", [4, 1])
+    def test_values_and_gradients_equal_baddbmm(self, out, bias_agents):
+        g = torch.Generator().manual_seed(out)
+        x = torch.randn(4, 33, 7, generator=g, requires_grad=True)
+        w = torch.randn(4, 7, out, generator=g, requires_grad=True)
+        b = torch.randn(bias_agents, 1, out, generator=g, requires_grad=True)
+        upstream = torch.randn(4, 33, out, generator=g)
+        fast = ThinBaddbmm.apply(x, w, b)
+        grads = torch.autograd.grad(fast, (x, w, b), upstream)
+        slow = torch.baddbmm(b, x, w)
+        expected = torch.autograd.grad(slow, (x, w, b), upstream)
+        torch.testing.assert_close(fast, slow)
+        for got, want in zip(grads, expected, strict=True):
+            assert got.shape == want.shape
+            torch.testing.assert_close(got, want)
+
+    def test_only_thin_layers_take_it(self):
+        x, b = torch.zeros(6, 8, 64), torch.zeros(6, 1, 2)
+        assert is_thin(b, x, torch.zeros(6, 64, 2))
+        assert not is_thin(torch.zeros(6, 1, 64), x, torch.zeros(6, 64, THIN_FEATURES + 1))
+
+    def test_a_thin_hidden_layer_keeps_the_mlp_exact(self):
+        torch.manual_seed(0)
+        net = StackedMLP(4, 5, 1, num_cells=(3, 9))  # a thin hidden layer, then ReLU
+        x = torch.randn(4, 10, 5, requires_grad=True)
+        out = net(x)
+        out.sum().backward()
+        grad = x.grad.clone()
+        x.grad = None
+        naive = torch.stack([naive_mlp(x[i], net.weights, net.biases, i) for i in range(4)])
+        naive.sum().backward()
+        torch.testing.assert_close(out, naive)
+        torch.testing.assert_close(grad, x.grad)
 
 
 class TestJointCritic:

@@ -28,6 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from ace_torchrl.modules._thin import is_thin, thin_baddbmm
+
 __all__ = ["JOINT", "JointActor", "JointCritic", "JointLayout", "JointPolicy", "StackedMLP"]
 
 #: The sub-tensordict that holds the joint layout.
@@ -110,10 +112,11 @@ class StackedMLP(nn.Module):
         for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
             if self._shared:
                 w, b = w[self.slots], b[self.slots]
-            x = torch.baddbmm(b, x, w)
+            inplace = self._relu and not is_thin(b, x, w)  # a thin layer's output is a view
+            x = thin_baddbmm(b, x, w)  # baddbmm; thin layers in a faster form
             if k < last:
                 # in place for ReLU: baddbmm's backward does not need its output
-                x = torch.relu_(x) if self._relu else self.activation(x)
+                x = torch.relu_(x) if inplace else self.activation(x)
         return x
 
 

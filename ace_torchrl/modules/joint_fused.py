@@ -13,7 +13,12 @@ the work is laid out, so that inductor can fuse it:
   gradient (the actor loss's critic pass), and inductor's vectorised bool store ran at
   10.6 ms per ``[6, 64, 1024]`` mask here against 0.4-0.7 ms for eager's whole ReLU
   (torch 2.14, AVX-512; ``benchmarks/inductor_relu.py``); ``g * sign(y)`` equals
-  ``threshold_backward`` up to the sign of zeros.
+  ``threshold_backward`` up to the sign of zeros;
+* a layer with few outputs (the critics' value, the 2-D actions; at most
+  :data:`~ace_torchrl.modules._thin.THIN_FEATURES`) is a broadcast product and a sum, which
+  inductor fuses with its neighbours, forward and backward, instead of a ``bmm`` whose thin
+  operand the GEMM kernels handle badly (0.6 ms less per paper-scale update, paired median
+  over 12 alternating rounds, 2026-12-21).
 
 The float results are the eager path's up to summation order
 (``tests/test_equivalence.py`` compares losses, gradients and parameters after several
@@ -30,6 +35,7 @@ from collections.abc import Sequence
 
 import torch
 
+from ace_torchrl.modules._thin import THIN_FEATURES
 from ace_torchrl.modules.joint import JointActor, JointCritic
 
 __all__ = ["joint_losses"]
@@ -60,7 +66,10 @@ def _mlp(
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         if slots is not None:
             w, b = w[slots], b[slots]
-        x = torch.bmm(w.transpose(1, 2), x) + b.transpose(1, 2)
+        if w.shape[-1] <= THIN_FEATURES:  # elementwise, for inductor to fuse: see above
+            x = (w.unsqueeze(-1) * x.unsqueeze(2)).sum(1) + b.transpose(1, 2)
+        else:
+            x = torch.bmm(w.transpose(1, 2), x) + b.transpose(1, 2)
         if k < last:
             x = _ReLU.apply(x)
     return x
