@@ -22,6 +22,12 @@ critics over all agents as ours). Reported:
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
   writes no checkpoint; the paper-scale run below keeps the defaults and does);
 * ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``;
+* ``paired_update_over_floor``, ``paired_compiled_update_over_floor`` and
+  ``paired_update_speedup``: the same ratios taken round by round, then their median. Each
+  round's update is priced at the matrix-product rate measured right before and right after
+  it (their mean), and the reference's update ran right before ours. This VM flips between
+  speeds within seconds (87 and 148 GFLOP/s in one minute), and a ratio of medians can pair
+  a fast round's update with a slow round's floor;
 * ``ours_compiled_update_ms``: the same update with ``compile=True`` (the losses under
   ``torch.compile``, ``ace_torchrl.modules.joint_fused``), in the same alternating rounds,
   after its compile (``compile_s``, in this process: a warm inductor cache makes it
@@ -157,15 +163,32 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     ]
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
+    paired: dict[str, list[float]] = {"ours": [], "compiled": [], "reference": []}
     for _ in range(rounds):
-        # the floor's matrix-product rate, in the same rounds: the VM's rate drifts
-        times["gflops"].append(matmul_gflops(operands))
+        # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
+        # measured before and after each contender too, for per-round ratios to the floor
+        # (the VM flips between speeds within seconds; a ratio of medians mixes them)
+        before = matmul_gflops(operands)
+        times["gflops"].append(before)
         for name, fn, n, calls_n in runs:
             start = time.perf_counter()
             for _ in range(calls_n):
                 fn()
-            times[name].append((time.perf_counter() - start) / n * 1e3)
+            ms = (time.perf_counter() - start) / n * 1e3
+            times[name].append(ms)
+            after = matmul_gflops(operands)
+            if name in paired:
+                paired[name].append(ms / floor_update_ms(batch, (before + after) / 2))
+            before = after
     out = {k: statistics.median(v) for k, v in times.items() if v}
+    # the reference over ours, round by round (the two ran back to back)
+    speedups = [r / o for r, o in zip(times["reference"], times["ours"], strict=True)]
+    out["paired"] = {
+        "update_over_floor": statistics.median(paired["ours"]),
+        "update_speedup": statistics.median(speedups),
+    }
+    if paired["compiled"]:
+        out["paired"]["compiled_update_over_floor"] = statistics.median(paired["compiled"])
     return {**out, "products": len(calls), "product_flops": flops(calls), "compile_s": compile_s}
 
 
@@ -402,6 +425,7 @@ def main(argv: list[str] | None = None) -> dict:
         "update_matmuls_gflop": round(times["product_flops"] / 1e9, 3),
         "own_floor_update_ms": round(own_floor_ms, 2),
         "update_over_own_floor": round(ours_ms / own_floor_ms, 2),
+        **{f"paired_{k}": round(v, 2) for k, v in times["paired"].items()},
     }
     if "compiled" in times:
         result.update(

@@ -139,6 +139,14 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         rel=0.05,
     )
     _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
+    # the same ratios round by round (each round's floor measured around its update): they
+    # measure what the ratios of medians do, so they agree within the rounds' spread
+    for paired, whole in (
+        ("paired_update_over_floor", "update_over_floor"),
+        ("paired_compiled_update_over_floor", "compiled_update_over_floor"),
+        ("paired_update_speedup", "update_speedup"),
+    ):
+        assert result[paired] > 0 and 1 / 3 < result[paired] / result[whole] < 3, paired
     # the update's products alone, timed; whether they take fewer ms than the whole update is
     # a timing claim (docs/performance.md, an idle machine), not one a contended CI can test
     assert result["update_matmuls_ms"] > 0
