@@ -9,7 +9,9 @@ critics over all agents as ours). Reported:
 * ``ours_env_steps_per_s`` / ``reference_env_steps_per_s`` and ``speedup``: whole loops
   (collection, buffer, updates; no evaluation, as the reference has none), each in a fresh
   process, over the largest multiple of ``3 * num_envs`` episodes in ``--steps`` (the preset's
-  change at one third must land on a batch);
+  change at one third must land on a batch); ``--loop-rounds`` pairs of them, ours then the
+  reference (``loop_rounds``), the rates their medians and ``speedup`` the median of the
+  pairs' ratios (one pair's ratio read 1.48 to 3.58 on one VM in an hour);
 * ``ours_update_ms`` / ``reference_update_ms`` and ``update_speedup``: one update of every
   agent (sample, losses, backward, optimisers, soft update), medians over rounds that
   alternate between the two in one process (machine noise hits both alike);
@@ -326,6 +328,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rounds", type=int, default=15, help="alternating update-timing rounds")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
+        "--loop-rounds", type=int, default=3, help="pairs of whole loops (ours, the reference)"
+    )
+    parser.add_argument(
         "--paper-args",
         default="",
         help="extra `ace-torchrl train` arguments for the paper-scale run (tests shrink it)",
@@ -354,29 +359,38 @@ def main(argv: list[str] | None = None) -> dict:
     ours_ms, ref_ms, matmuls_ms = times["ours"], times["reference"], times["matmuls"]
     own_floor_ms = times["product_flops"] / (gflops * 1e9) * 1e3
 
-    with tempfile.TemporaryDirectory() as tmp:
-        ours = _subprocess(
-            _OURS.format(
+    pairs = []  # whole loops in pairs, ours then the reference: their speed drifts too
+    for _ in range(args.loop_rounds):
+        with tempfile.TemporaryDirectory() as tmp:
+            ours = _subprocess(
+                _OURS.format(
+                    threads=args.threads,
+                    episodes=steps // 25,
+                    num_envs=args.num_envs,
+                    batch=args.batch,
+                    buffer=args.buffer,
+                    run_dir=str(Path(tmp) / "run"),
+                )
+            )
+        ref = _subprocess(
+            _REFERENCE.format(
                 threads=args.threads,
-                episodes=steps // 25,
+                here=str(HERE),
                 num_envs=args.num_envs,
+                steps=steps,
                 batch=args.batch,
                 buffer=args.buffer,
-                run_dir=str(Path(tmp) / "run"),
             )
         )
-    ref = _subprocess(
-        _REFERENCE.format(
-            threads=args.threads,
-            here=str(HERE),
-            num_envs=args.num_envs,
-            steps=steps,
-            batch=args.batch,
-            buffer=args.buffer,
+        pairs.append(
+            (ours, ref, ours["env_steps"] / ours["wall_s"], ref["env_steps"] / ref["wall_s"])
         )
-    )
-    ours_rate = ours["env_steps"] / ours["wall_s"]
-    ref_rate = ref["env_steps"] / ref["wall_s"]
+    speedup = statistics.median(o / r for _, _, o, r in pairs)
+    ours_rate = statistics.median(o for _, _, o, _ in pairs)
+    ref_rate = statistics.median(r for _, _, _, r in pairs)
+    ours = min(pairs, key=lambda p: abs(p[2] - ours_rate))[0]  # the median run (odd counts)
+    ref = pairs[0][1]
+    loops_rss = max(p[0]["peak_rss_mb"] for p in pairs)
     # 750k env steps: collection at its measured rate, one update (measured) per 100 steps,
     # and the loop's remaining overhead per env step (buffer writes, bookkeeping) as measured
     collect_s = ours["env_steps"] / ours["collect_steps_per_s"]
@@ -401,7 +415,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "ours_env_steps_per_s": round(ours_rate, 1),
         "reference_env_steps_per_s": round(ref_rate, 1),
-        "speedup": round(ours_rate / ref_rate, 2),
+        "speedup": round(speedup, 2),
         "ours_update_ms": round(ours_ms, 2),
         "reference_update_ms": round(ref_ms, 2),
         "update_speedup": round(ref_ms / ours_ms, 2),
@@ -415,7 +429,8 @@ def main(argv: list[str] | None = None) -> dict:
         "ours_updates": ours["updates"],
         "reference_updates": ref["updates"],
         "paper_scale_projected_s": round(projected, 1),
-        "peak_rss_mb": round(ours["peak_rss_mb"], 1),
+        "peak_rss_mb": round(loops_rss, 1),
+        "loop_rounds": args.loop_rounds,
         "buffer": args.buffer,
         "threads": args.threads,
         "update_over_floor": round(ours_ms / floor_ms, 2),

@@ -74,7 +74,7 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         "bench_train.py",
         [
             *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
-            *("--rounds", "1"),
+            *("--rounds", "1", "--loop-rounds", "2"),
             "--no-cold-compile",  # an empty inductor cache compiles for 20-75 s: the slow test
             "--paper-args",
             # the default 2x64 networks and batch 64, as the update timing above: the compiled
@@ -99,6 +99,7 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         "peak_rss_mb",
     ):
         assert result[key] > 0, key
+    assert result["loop_rounds"] == 2  # the whole loops ran in two pairs
     assert result["paper_scale_episodes"] == 60
     assert result["paper_scale_env_steps"] == 60 * 25
     assert result["paper_scale_updates"] > 0

@@ -39,6 +39,10 @@ JOINT = "joint"
 class StackedMLP(nn.Module):
     """``n`` independent MLPs evaluated together: one ``baddbmm`` per layer.
 
+    A layer with few outputs (at most 8: a critic's value, a 2-D action) runs as
+    :class:`~ace_torchrl.modules._thin.ThinBaddbmm`, the same product in a form CPU GEMM
+    kernels run several times faster.
+
     Args:
         n: number of MLPs (agents).
         in_features, out_features: sizes of each MLP.
