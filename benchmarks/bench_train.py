@@ -165,7 +165,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     ]
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
-    paired: dict[str, list[float]] = {"ours": [], "compiled": [], "reference": []}
+    paired: dict[str, list[float]] = {"ours": [], "compiled": []}  # over their floors
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
         # measured before and after each contender too, for per-round ratios to the floor
@@ -348,6 +348,11 @@ def main(argv: list[str] | None = None) -> dict:
         help="skip timing a compile with an empty inductor cache (~20-75 s)",
     )
     args = parser.parse_args(argv)
+    for flag in ("rounds", "loop_rounds"):
+        if getattr(args, flag) < 1:
+            parser.error(
+                f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}"
+            )
     torch.set_num_threads(args.threads)
     # whole episodes of every world, in a count whose one-third change lands on a batch
     unit = 3 * args.num_envs * 25

@@ -164,6 +164,15 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     _assert_rounded_ratio(result, "matmuls_over_floor", "update_matmuls_ms", "flop_floor_update_ms")
 
 
+@pytest.mark.parametrize("flag", ["--rounds", "--loop-rounds"])
+def test_train_benchmark_refuses_zero_rounds_before_any_work(flag, capsys):
+    bench = runpy.run_path(str(BENCH / "bench_train.py"), run_name="bench")
+    with pytest.raises(SystemExit) as exit_info:
+        bench["main"]([flag, "0"])
+    assert exit_info.value.code == 2
+    assert f"{flag} must be at least 1, got 0" in capsys.readouterr().err
+
+
 def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts():
     update_matmuls = runpy.run_path(str(BENCH / "update_matmuls.py"))
     linear = torch.nn.Linear(5, 3)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["THIN_FEATURES", "ThinBaddbmm", "is_thin", "thin_baddbmm"]
+__all__ = ["THIN_FEATURES", "ThinBaddbmm", "is_thin"]
 
 #: Output sizes up to this use :class:`ThinBaddbmm` (the crossover measured on CPU was ~16).
 THIN_FEATURES = 8
@@ -59,14 +59,7 @@ class ThinBaddbmm(torch.autograd.Function):
 
 
 def is_thin(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> bool:
-    """Whether :func:`thin_baddbmm` takes :class:`ThinBaddbmm` for these operands (its
-    output is then a view, which autograd does not let an in-place op modify)."""
+    """Whether ``baddbmm(b, x, w)`` is a thin product that :class:`ThinBaddbmm` computes
+    (at most :data:`THIN_FEATURES` outputs, a bias broadcast over the batch). Its output is
+    then a view, which autograd does not let an in-place op modify."""
     return w.shape[-1] <= THIN_FEATURES and x.dim() == 3 and b.dim() == 3 and b.shape[1] == 1
-
-
-def thin_baddbmm(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``torch.baddbmm(b, x, w)``, through :class:`ThinBaddbmm` when :func:`is_thin` (the
-    same values up to summation order, faster on CPU)."""
-    if is_thin(b, x, w):
-        return ThinBaddbmm.apply(x, w, b)
-    return torch.baddbmm(b, x, w)

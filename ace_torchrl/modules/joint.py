@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from ace_torchrl.modules._thin import is_thin, thin_baddbmm
+from ace_torchrl.modules._thin import ThinBaddbmm, is_thin
 
 __all__ = ["JOINT", "JointActor", "JointCritic", "JointLayout", "JointPolicy", "StackedMLP"]
 
@@ -116,11 +116,12 @@ class StackedMLP(nn.Module):
         for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
             if self._shared:
                 w, b = w[self.slots], b[self.slots]
-            inplace = self._relu and not is_thin(b, x, w)  # a thin layer's output is a view
-            x = thin_baddbmm(b, x, w)  # baddbmm; thin layers in a faster form
+            thin = is_thin(b, x, w)
+            x = ThinBaddbmm.apply(x, w, b) if thin else torch.baddbmm(b, x, w)
             if k < last:
-                # in place for ReLU: baddbmm's backward does not need its output
-                x = torch.relu_(x) if inplace else self.activation(x)
+                # in place for ReLU: baddbmm's backward does not need its output (a thin
+                # layer's output is a view, which autograd does not let relu_ modify)
+                x = torch.relu_(x) if self._relu and not thin else self.activation(x)
         return x
 
 

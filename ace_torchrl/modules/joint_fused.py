@@ -35,7 +35,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ace_torchrl.modules._thin import THIN_FEATURES
+from ace_torchrl.modules._thin import is_thin
 from ace_torchrl.modules.joint import JointActor, JointCritic
 
 __all__ = ["joint_losses"]
@@ -66,7 +66,7 @@ def _mlp(
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         if slots is not None:
             w, b = w[slots], b[slots]
-        if w.shape[-1] <= THIN_FEATURES:  # elementwise, for inductor to fuse: see above
+        if is_thin(b, x, w):  # elementwise, for inductor to fuse: see above
             x = (w.unsqueeze(-1) * x.unsqueeze(2)).sum(1) + b.transpose(1, 2)
         else:
             x = torch.bmm(w.transpose(1, 2), x) + b.transpose(1, 2)
