@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import copy as copy_module
+
+import pytest
 import torch
 from torchrl.data import LazyTensorStorage
 
 from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
 from ace_torchrl.envs import make_tag_env
-from ace_torchrl.experiments.maddpg import MADDPG
+from ace_torchrl.experiments.maddpg import MADDPG, NonFiniteError
 from ace_torchrl.modules import JOINT
 
 
@@ -102,3 +105,78 @@ def test_state_dict_round_trip():
     torch.testing.assert_close(
         other.loss(sample.clone())["loss_value"], agent.loss(sample.clone())["loss_value"]
     )
+
+
+def _fill_grads(agent, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    for p in agent.actor_params + agent.critic_params:
+        p.grad = torch.randn(p.shape, generator=gen) * 3.0
+
+
+def test_gradient_clipping_is_torchs_per_group_clipping_exactly():
+    _, agent, _ = setup()
+    _fill_grads(agent)
+    expected = []
+    for group in agent.optimizer.param_groups:
+        grads = [p.grad.clone() for p in group["params"]]
+        norm = torch.nn.utils.get_total_norm(grads, foreach=True)
+        torch.nn.utils.clip_grads_with_norm_(
+            _with_grads(grads), agent.max_grad_norm, norm, foreach=True
+        )
+        expected += grads
+    agent._clip_gradients()
+    got = [p.grad for p in agent.actor_params + agent.critic_params]
+    assert all(torch.equal(a, b) for a, b in zip(got, expected, strict=True))
+    for group in agent.optimizer.param_groups:  # each group on its own, now at the limit
+        norm = torch.nn.utils.get_total_norm([p.grad for p in group["params"]])
+        assert abs(float(norm) - agent.max_grad_norm) < 1e-4
+
+
+def _with_grads(grads):
+    params = [torch.nn.Parameter(torch.empty_like(g)) for g in grads]
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g  # the same tensors: clipped in place
+    return params
+
+
+def test_a_non_finite_critic_gradient_raises_before_any_gradient_is_clipped():
+    _, agent, _ = setup()
+    _fill_grads(agent)
+    agent.critic_params[-1].grad[0] = float("inf")
+    before = [p.grad.clone() for p in agent.actor_params]
+    with pytest.raises(NonFiniteError, match="the gradient of the critics became inf"):
+        agent._clip_gradients()
+    assert all(torch.equal(p.grad, b) for p, b in zip(agent.actor_params, before, strict=True))
+
+
+def test_a_non_finite_loss_is_named():
+    _, agent, rb = setup()
+    with torch.no_grad():
+        agent.critic.rest.biases[-1].fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="loss_value became nan"):
+        agent.update(rb.sample(32))
+
+
+def test_the_loss_follows_parameters_that_are_replaced_or_reloaded():
+    """The loss reads its parameter tensors once; replacing them (load with assign=True,
+    .to(), a deepcopy) must not leave it computing with the old ones."""
+    _, agent, rb = setup()
+    _, other, _ = setup(seed=1)
+    sample = rb.sample(64)
+    agent.loss(sample.clone())  # the parameter lists are read here
+    agent.loss.load_state_dict(other.loss.state_dict(), assign=True)
+    torch.testing.assert_close(
+        agent.loss(sample.clone())["loss_actor"], other.loss(sample.clone())["loss_actor"]
+    )
+    _, fresh, _ = setup(seed=2)
+    fresh.loss._leaf_lists()  # read before the copy
+    copy = copy_module.deepcopy(fresh.loss)
+    with torch.no_grad():
+        for p in copy.parameters():
+            p.add_(1.0)
+    assert not torch.equal(
+        copy(sample.clone())["loss_value"], fresh.loss(sample.clone())["loss_value"]
+    )
+    other.loss.to(torch.float64)
+    double = sample.apply(lambda t: t.double() if t.is_floating_point() else t)
+    assert other.loss(double)["loss_value"].dtype == torch.float64

@@ -137,6 +137,20 @@ class TestJointCritic:
         padded[:, 3:, 22:] = 5.0  # padding is not an input
         torch.testing.assert_close(q(padded, act), base)
 
+    @pytest.mark.parametrize(
+        "groups",
+        [
+            {"adversary": (3, 24, 2), "agent": (3, 22, 2)},
+            {"a": (1, 7, 2), "b": (2, 9, 2), "c": (3, 4, 2)},  # no group is full width
+        ],
+    )
+    def test_real_observations_are_the_unpadded_entries_in_order(self, groups):
+        layout = JointLayout(groups, -1.0, 1.0)
+        critic = JointCritic(layout)
+        obs = torch.randn(5, layout.n_agents, layout.obs_dim)
+        rows = torch.cat(critic.real_observations(obs), 1)
+        assert torch.equal(rows, obs.reshape(5, -1)[:, layout.obs_mask.reshape(-1)])
+
     def test_cached_observation_part_is_never_stale(self):
         critic = JointCritic(LAYOUT)
         obs, act, behaviour = joint_batch()
@@ -181,6 +195,13 @@ class TestJointActorAndPolicy:
         diff = (actor(moved) - base).abs().amax((0, 2))
         assert diff[2] > 0 and diff[[0, 1, 3, 4, 5]].max() == 0
         assert ((base >= -1) & (base <= 1)).all()
+
+    def test_actions_are_the_bounds_affine_map_of_tanh_exactly(self):
+        layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -2.0, 3.0)
+        actor = JointActor(layout)
+        y = actor(torch.randn(64, 6, 24) * 3)
+        pre = actor.last_preactivation.transpose(0, 1)
+        assert torch.equal(y, -2.0 + torch.tensor(5.0) * (torch.tanh(pre) + 1) * 0.5)
 
     def test_bounds_follow_the_layout(self):
         layout = JointLayout({"adversary": (3, 24, 5), "agent": (3, 22, 5)}, 0.0, 1.0)

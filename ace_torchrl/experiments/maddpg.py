@@ -18,6 +18,7 @@ With Adaptive Weighting the ``DDPGLoss`` is wrapped in an
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -233,11 +234,12 @@ class MADDPG:
         """
         sample.set((JOINT, "behaviour_action"), sample.get((JOINT, "action")))
         out = self.loss(sample)
-        for key in ("loss_value", "loss_actor"):
-            value = out[key].detach()
-            if not torch.isfinite(value):
-                raise NonFiniteError(key, float(value))
-        loss = out["loss_actor"] + out["loss_value"]
+        loss = out.get("loss_actor") + out.get("loss_value")
+        if not math.isfinite(loss.item()):  # one check for both losses; then which
+            for key in ("loss_value", "loss_actor"):
+                value = out.get(key).item()
+                if not math.isfinite(value):
+                    raise NonFiniteError(key, value)
         if self.actor_reg:
             # MADDPG's 1e-3 * mean(pre-tanh output^2): the actor's last call was the one
             # inside loss_actor (online parameters, the sampled observations)
@@ -246,16 +248,41 @@ class MADDPG:
             loss = loss + self.actor_reg * reg
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        for group in self.optimizer.param_groups:  # actors and critics clipped separately
-            params = group["params"]
-            norm = torch.nn.utils.get_total_norm([p.grad for p in params], foreach=True)
-            if not torch.isfinite(norm):  # before any parameter is touched
-                raise NonFiniteError(f"the gradient of the {group['name']}", float(norm))
-            if self.max_grad_norm is not None:
-                torch.nn.utils.clip_grads_with_norm_(params, self.max_grad_norm, norm, foreach=True)
+        self._clip_gradients()
         self.optimizer.step()
         self.updater.step()
         return out
+
+    def _clip_gradients(self) -> None:
+        """Check, then clip, the actors' and the critics' gradients, each group on its own.
+
+        Per group this is exactly ``torch.nn.utils.get_total_norm(grads, foreach=True)`` and
+        ``clip_grads_with_norm_(params, max_grad_norm, norm, foreach=True)``: the same
+        per-tensor norms, the same total and the same scaling. Both groups share one
+        ``_foreach_norm`` call and one finiteness check, which halves the calls of the
+        update's fixed cost that clipping takes. A non-finite norm raises
+        :class:`NonFiniteError` before any gradient or parameter is touched.
+        """
+        groups = [
+            [p.grad for p in group["params"] if p.grad is not None]
+            for group in self.optimizer.param_groups
+        ]
+        norms = torch._foreach_norm([g for grads in groups for g in grads], 2.0)
+        zero = torch.zeros((), device=self.device)
+        totals, start = [], 0
+        for grads in groups:
+            part = norms[start : start + len(grads)]
+            start += len(grads)
+            # an empty group's norm is get_total_norm's for no tensors: zero
+            totals.append(torch.linalg.vector_norm(torch.stack(part), 2.0) if part else zero)
+        totals = torch.stack(totals)
+        for group, total in zip(self.optimizer.param_groups, totals.tolist(), strict=True):
+            if not math.isfinite(total):
+                raise NonFiniteError(f"the gradient of the {group['name']}", total)
+        if self.max_grad_norm is not None:
+            coefs = torch.clamp(float(self.max_grad_norm) / (totals + 1e-6), max=1.0)
+            for grads, coef in zip(groups, coefs.unbind(), strict=True):
+                torch._foreach_mul_(grads, coef)
 
     # ------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:

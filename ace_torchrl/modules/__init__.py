@@ -3,11 +3,11 @@
 from ace_torchrl.modules.joint import (
     JOINT,
     JointActor,
-    JointCritic,
     JointLayout,
     JointPolicy,
     StackedMLP,
 )
+from ace_torchrl.modules.joint_critic import JointCritic
 from ace_torchrl.modules.joint_loss import JointDDPGLoss, JointSoftUpdate
 
 __all__ = [

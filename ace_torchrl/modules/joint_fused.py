@@ -36,7 +36,8 @@ from collections.abc import Sequence
 import torch
 
 from ace_torchrl.modules._thin import is_thin
-from ace_torchrl.modules.joint import JointActor, JointCritic
+from ace_torchrl.modules.joint import JointActor
+from ace_torchrl.modules.joint_critic import JointCritic
 
 __all__ = ["joint_losses"]
 

@@ -36,7 +36,8 @@ from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import TD0Estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from ace_torchrl.modules.joint import JOINT, JointActor, JointCritic
+from ace_torchrl.modules.joint import JOINT, JointActor
+from ace_torchrl.modules.joint_critic import JointCritic
 from ace_torchrl.modules.joint_fused import joint_losses
 
 __all__ = ["JointDDPGLoss", "JointSoftUpdate"]
@@ -110,6 +111,39 @@ class JointDDPGLoss(DDPGLoss):
     def _joint_critic(self) -> JointCritic:
         return self.value_network
 
+    def _leaf_lists(self) -> tuple[tuple, tuple, tuple, tuple, tuple]:
+        """The online and target actor and critic parameters as tensor lists: actor,
+        critic, target actor, target critic (:meth:`_actor_params`/:meth:`_critic_params`),
+        and the critic's detached (the actor loss's critic, which it does not train).
+
+        Read from the ``TensorDictParams`` once, then reused: the optimiser and
+        ``SoftUpdate`` change these tensors in place, and ``load_state_dict`` copies into
+        them. The entry is named ``_cache_*``, so ``LossModule._apply`` (``.to()``, ...)
+        erases it, as it erases TorchRL's own caches; so do ``load_state_dict`` (whose
+        ``assign=True`` replaces the parameters) and ``__getstate__``.
+        """
+        lists = self.__dict__.get("_cache_leaf_lists")
+        if lists is None:
+            w, b, rest_w, rest_b = critic = self._critic_params(self.value_network_params)
+            detached = (
+                w.detach(),
+                b.detach(),
+                [p.detach() for p in rest_w],
+                [p.detach() for p in rest_b],
+            )
+            lists = self.__dict__["_cache_leaf_lists"] = (
+                self._actor_params(self.actor_network_params),
+                critic,
+                self._actor_params(self.target_actor_network_params),
+                self._critic_params(self.target_value_network_params),
+                detached,
+            )
+        return lists
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        self._erase_cache()  # ``assign=True`` replaces the parameters the lists hold
+        super()._load_from_state_dict(*args, **kwargs)
+
     def _actor_params(self, params: TensorDictBase) -> tuple[list, list]:
         n = len(self._joint_actor.mlp.weights)
         return (
@@ -160,10 +194,9 @@ class JointDDPGLoss(DDPGLoss):
         actor, critic = self._joint_actor, self._joint_critic
         with torch.no_grad():
             next_obs = nxt.get(_OBS)
-            next_act = actor.functional(
-                next_obs, *self._actor_params(self.target_actor_network_params)
-            )
-            w, b, rest_w, rest_b = self._critic_params(self.target_value_network_params)
+            _, _, target_actor, target_critic, _ = self._leaf_lists()
+            next_act = actor.functional(next_obs, *target_actor)
+            w, b, rest_w, rest_b = target_critic
             h = critic.first_layer(next_obs, next_act, w, b)
             next_value = critic.head(h, rest_w, rest_b, inplace=True)
             next_value = next_value.reshape(*next_obs.shape[:-1], 1)
@@ -216,6 +249,7 @@ class JointDDPGLoss(DDPGLoss):
     def __getstate__(self) -> dict:
         state = super().__getstate__()
         state.pop("_compiled_losses", None)  # compiled again after unpickling
+        state.pop("_cache_leaf_lists", None)  # the copy's own tensors, read again
         return state
 
     def _fused_forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -231,10 +265,7 @@ class JointDDPGLoss(DDPGLoss):
             nxt.get(_OBS),
             reward,
             terminated,
-            self._actor_params(self.actor_network_params),
-            self._critic_params(self.value_network_params),
-            self._actor_params(self.target_actor_network_params),
-            self._critic_params(self.target_value_network_params),
+            *self._leaf_lists()[:4],
         )
         self._joint_actor.last_preactivation = pre  # [N, A, B]: MADDPG's regulariser reads it
         td_error = (pred - target).pow(2)
@@ -272,7 +303,7 @@ class JointDDPGLoss(DDPGLoss):
         obs, act = tensordict.get(_OBS), tensordict.get(_ACT)
         behaviour = tensordict.get(_BEHAVIOUR, None)
         stored = act if behaviour is None else behaviour
-        w, b, rest_w, rest_b = self._critic_params(self.value_network_params)
+        w, b, rest_w, rest_b = self._leaf_lists()[1]
         first = critic.first_layer(obs.detach(), stored.detach(), w, b)
         self._first_cache = (self._cache_key(obs, stored, w, b), first.detach())
         h = critic.own_action_correction(first, act.detach(), stored.detach(), w)
@@ -314,9 +345,9 @@ class JointDDPGLoss(DDPGLoss):
         actor, critic = self._joint_actor, self._joint_critic
         obs = tensordict.get(_OBS).detach()
         behaviour = tensordict.get(_BEHAVIOUR, None)
-        act = actor.functional(obs, *self._actor_params(self.actor_network_params))
-        w, b, rest_w, rest_b = self._critic_params(self.value_network_params)
-        w, b = w.detach(), b.detach()
+        actor_params, _, _, _, detached_critic = self._leaf_lists()
+        act = actor.functional(obs, *actor_params)
+        w, b, rest_w, rest_b = detached_critic  # the critic is not trained by this loss
         cached, self._first_cache = self._first_cache, None
         if behaviour is None:  # every agent's action from the current actors
             h = critic.first_layer(obs, act, w, b)
@@ -327,7 +358,7 @@ class JointDDPGLoss(DDPGLoss):
             else:
                 first = critic.first_layer(obs, stored, w, b)
             h = critic.own_action_correction(first, act, stored, w)
-        q = critic.head(h, [p.detach() for p in rest_w], [p.detach() for p in rest_b], inplace=True)
+        q = critic.head(h, rest_w, rest_b, inplace=True)
         loss_actor = -q.reshape(*obs.shape[:-1], 1).squeeze(-1)
         loss_actor = self._reduce(loss_actor, tensordict, weights)
         return loss_actor, {}
