@@ -106,11 +106,10 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     measured in alternating rounds, and the floor's matrix-product rate (``gflops``) measured
     in the same rounds; how many products one update runs, and the compile's seconds."""
     sys.path.insert(0, str(HERE))
-    from torchrl.data import LazyTensorStorage
     from torchrl_reference import ReferenceMADDPG
     from update_matmuls import flops, record_matmuls, replay
 
-    from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+    from ace_torchrl.data import PackTransitions, RowGatherStorage, ScreenedReplayBuffer
     from ace_torchrl.envs import make_tag_env
     from ace_torchrl.experiments.maddpg import MADDPG
     from ace_torchrl.experiments.runner import SAMPLE_CHUNK, minibatches
@@ -118,7 +117,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     env = make_tag_env("vmas", num_envs=num_envs, seed=0)
     agent = MADDPG(env)
     rb = ScreenedReplayBuffer(
-        storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
+        storage=RowGatherStorage(200_000), min_window=batch, transform=PackTransitions()
     )
     ref = ReferenceMADDPG(env, batch_size=batch, buffer_size=200_000)
     fused = MADDPG(env, compile=True) if compiled else None

@@ -16,9 +16,8 @@ import time
 
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
-from torchrl.data import LazyTensorStorage
 
-from ace_torchrl.data import PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.data import PackTransitions, RowGatherStorage, ScreenedReplayBuffer
 from ace_torchrl.envs import make_tag_env
 from ace_torchrl.experiments.maddpg import MADDPG
 from ace_torchrl.experiments.runner import SAMPLE_CHUNK, minibatches
@@ -30,7 +29,7 @@ def build(num_envs: int, batch: int, compile: bool = False) -> tuple[MADDPG, Scr
     env = make_tag_env("vmas", num_envs=num_envs, seed=0)
     agent = MADDPG(env, compile=compile)
     rb = ScreenedReplayBuffer(
-        storage=LazyTensorStorage(200_000), min_window=batch, transform=PackTransitions()
+        storage=RowGatherStorage(200_000), min_window=batch, transform=PackTransitions()
     )
     with torch.no_grad():
         data = agent.layout.joint_transitions(env.rollout(25, agent.policy)).reshape(-1)

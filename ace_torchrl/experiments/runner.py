@@ -27,10 +27,15 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, RandomSampler
+from torchrl.data import RandomSampler
 
 from ace_torchrl.compat import Collector, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
-from ace_torchrl.data import FilledRowsCheckpointer, PackTransitions, ScreenedReplayBuffer
+from ace_torchrl.data import (
+    FilledRowsCheckpointer,
+    PackTransitions,
+    RowGatherStorage,
+    ScreenedReplayBuffer,
+)
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
@@ -287,7 +292,7 @@ class Run(Persistence, ChangeActions, Records):
 
     def _make_buffer(self):
         cfg = self.config
-        storage = LazyTensorStorage(cfg.buffer_size, device=cfg.device)
+        storage = RowGatherStorage(cfg.buffer_size, device=cfg.device)  # index_select gathers
         generator = torch.Generator().manual_seed(cfg.seed)
         # no batch_size here: the runner always asks for its size (chunks of minibatches)
         common = {"storage": storage, "generator": generator}
