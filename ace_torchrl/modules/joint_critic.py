@@ -168,17 +168,18 @@ class JointCritic(TensorDictModuleBase):
         return torch.mm(x, w).view(-1, n, width).transpose(0, 1)
 
     def real_observations(self, obs: torch.Tensor) -> list[torch.Tensor]:
-        """The real (unpadded) entries of ``[B, N, D]`` observations, group by group, as
-        ``[B, agents * size]`` blocks: concatenated, ``obs.reshape(B, -1)[:, obs_index]``."""
-        full = obs.shape[-1]
-        return [
-            (
-                obs.narrow(1, start, agents)
-                if size == full
-                else obs[:, start : start + agents, :size]
-            ).reshape(obs.shape[0], agents * size)
-            for start, agents, size in self._group_rows
-        ]
+        """The real (unpadded) entries of ``[B, N, D]`` observations as ``[B, k]`` blocks
+        that concatenate to ``obs.reshape(B, -1)[:, obs_index]``: one block per full-width
+        group, one per agent of a padded group. Every block is a view (no copy), so the
+        first layer's ``cat`` is the only pass over them."""
+        batch, full = obs.shape[0], obs.shape[-1]
+        blocks = []
+        for start, agents, size in self._group_rows:
+            if size == full:
+                blocks.append(obs.narrow(1, start, agents).reshape(batch, agents * size))
+            else:
+                blocks += [obs[:, start + k, :size] for k in range(agents)]
+        return blocks
 
     def own_action_correction(
         self, h: torch.Tensor, act: torch.Tensor, stored: torch.Tensor, weight: torch.Tensor
