@@ -268,13 +268,15 @@ class MADDPG:
             for group in self.optimizer.param_groups
         ]
         norms = torch._foreach_norm([g for grads in groups for g in grads], 2.0)
-        zero = torch.zeros((), device=self.device)
         totals, start = [], 0
         for grads in groups:
             part = norms[start : start + len(grads)]
             start += len(grads)
-            # an empty group's norm is get_total_norm's for no tensors: zero
-            totals.append(torch.linalg.vector_norm(torch.stack(part), 2.0) if part else zero)
+            totals.append(
+                torch.linalg.vector_norm(torch.stack(part), 2.0)
+                if part
+                else torch.zeros((), device=self.device)  # get_total_norm's for no tensors
+            )
         totals = torch.stack(totals)
         for group, total in zip(self.optimizer.param_groups, totals.tolist(), strict=True):
             if not math.isfinite(total):

@@ -64,7 +64,8 @@ class JointCritic(TensorDictModuleBase):
         )
         self.rest = StackedMLP(n, num_cells[0], 1, num_cells=tuple(num_cells[1:]), slots=slots)
         self.n_obs = int(layout.obs_mask.sum())
-        # flat positions of the real (unpadded) observation entries in [N * D]
+        # flat positions of the real (unpadded) observation entries in [N * D]: the
+        # reference real_observations is tested against (a buffer, so in the loss's state)
         self.register_buffer(
             "obs_index", layout.obs_mask.reshape(-1).nonzero().squeeze(-1), persistent=False
         )

@@ -100,9 +100,8 @@ def _first(
     if critic.first._shared:
         weight, bias = weight[critic.first.slots], bias[critic.first.slots]
     n, width = weight.shape[0], weight.shape[-1]
-    rows = obs.reshape(obs.shape[0], -1).index_select(1, critic.obs_index)
-    ones = rows.new_ones(rows.shape[0], 1)
-    x = torch.cat([rows, stored.reshape(rows.shape[0], -1), ones], dim=1)
+    ones = obs.new_ones(obs.shape[0], 1)
+    x = torch.cat([*critic.real_observations(obs), stored.reshape(obs.shape[0], -1), ones], 1)
     w = torch.cat([weight, bias], dim=1).permute(0, 2, 1).reshape(n * width, -1)
     return torch.mm(w, x.t()).view(n, width, -1)
 

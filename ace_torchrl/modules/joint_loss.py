@@ -26,7 +26,7 @@ applies the same ``lerp_`` to every target parameter in one ``torch._foreach_ler
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -47,6 +47,17 @@ _OBS, _ACT, _BEHAVIOUR = (JOINT, "observation"), (JOINT, "action"), (JOINT, "beh
 
 def _leaves(params: TensorDictBase, prefix: tuple[str, ...], count: int) -> list[torch.Tensor]:
     return [params.get((*prefix, str(k))) for k in range(count)]
+
+
+class _ParamLists(NamedTuple):
+    """The loss's parameter tensors, laid out as ``_actor_params``/``_critic_params`` give
+    them; the first four are :func:`joint_losses`' parameter arguments, in its order."""
+
+    actor: tuple[list, list]
+    critic: tuple
+    target_actor: tuple[list, list]
+    target_critic: tuple
+    critic_detached: tuple  # the actor loss's critic, which that loss does not train
 
 
 class JointDDPGLoss(DDPGLoss):
@@ -111,10 +122,9 @@ class JointDDPGLoss(DDPGLoss):
     def _joint_critic(self) -> JointCritic:
         return self.value_network
 
-    def _leaf_lists(self) -> tuple[tuple, tuple, tuple, tuple, tuple]:
-        """The online and target actor and critic parameters as tensor lists: actor,
-        critic, target actor, target critic (:meth:`_actor_params`/:meth:`_critic_params`),
-        and the critic's detached (the actor loss's critic, which it does not train).
+    def _leaf_lists(self) -> _ParamLists:
+        """The online and target actor and critic parameters as tensor lists, and the
+        critic's detached (:class:`_ParamLists`).
 
         Read from the ``TensorDictParams`` once, then reused: the optimiser and
         ``SoftUpdate`` change these tensors in place, and ``load_state_dict`` copies into
@@ -131,7 +141,7 @@ class JointDDPGLoss(DDPGLoss):
                 [p.detach() for p in rest_w],
                 [p.detach() for p in rest_b],
             )
-            lists = self.__dict__["_cache_leaf_lists"] = (
+            lists = self.__dict__["_cache_leaf_lists"] = _ParamLists(
                 self._actor_params(self.actor_network_params),
                 critic,
                 self._actor_params(self.target_actor_network_params),
@@ -194,9 +204,9 @@ class JointDDPGLoss(DDPGLoss):
         actor, critic = self._joint_actor, self._joint_critic
         with torch.no_grad():
             next_obs = nxt.get(_OBS)
-            _, _, target_actor, target_critic, _ = self._leaf_lists()
-            next_act = actor.functional(next_obs, *target_actor)
-            w, b, rest_w, rest_b = target_critic
+            params = self._leaf_lists()
+            next_act = actor.functional(next_obs, *params.target_actor)
+            w, b, rest_w, rest_b = params.target_critic
             h = critic.first_layer(next_obs, next_act, w, b)
             next_value = critic.head(h, rest_w, rest_b, inplace=True)
             next_value = next_value.reshape(*next_obs.shape[:-1], 1)
@@ -265,7 +275,7 @@ class JointDDPGLoss(DDPGLoss):
             nxt.get(_OBS),
             reward,
             terminated,
-            *self._leaf_lists()[:4],
+            *self._leaf_lists()[:4],  # actor, critic, target actor, target critic
         )
         self._joint_actor.last_preactivation = pre  # [N, A, B]: MADDPG's regulariser reads it
         td_error = (pred - target).pow(2)
@@ -303,7 +313,7 @@ class JointDDPGLoss(DDPGLoss):
         obs, act = tensordict.get(_OBS), tensordict.get(_ACT)
         behaviour = tensordict.get(_BEHAVIOUR, None)
         stored = act if behaviour is None else behaviour
-        w, b, rest_w, rest_b = self._leaf_lists()[1]
+        w, b, rest_w, rest_b = self._leaf_lists().critic
         first = critic.first_layer(obs.detach(), stored.detach(), w, b)
         self._first_cache = (self._cache_key(obs, stored, w, b), first.detach())
         h = critic.own_action_correction(first, act.detach(), stored.detach(), w)
@@ -345,9 +355,9 @@ class JointDDPGLoss(DDPGLoss):
         actor, critic = self._joint_actor, self._joint_critic
         obs = tensordict.get(_OBS).detach()
         behaviour = tensordict.get(_BEHAVIOUR, None)
-        actor_params, _, _, _, detached_critic = self._leaf_lists()
-        act = actor.functional(obs, *actor_params)
-        w, b, rest_w, rest_b = detached_critic  # the critic is not trained by this loss
+        params = self._leaf_lists()
+        act = actor.functional(obs, *params.actor)
+        w, b, rest_w, rest_b = params.critic_detached  # this loss does not train the critic
         cached, self._first_cache = self._first_cache, None
         if behaviour is None:  # every agent's action from the current actors
             h = critic.first_layer(obs, act, w, b)
