@@ -203,6 +203,23 @@ class TestJointActorAndPolicy:
         pre = actor.last_preactivation.transpose(0, 1)
         assert torch.equal(y, -2.0 + torch.tensor(5.0) * (torch.tanh(pre) + 1) * 0.5)
 
+    def test_the_strided_observations_give_the_contiguous_copys_values_and_gradients(self):
+        # the actor reads [B, N, D] observations as a [N, B, D] view, without a copy
+        torch.manual_seed(0)
+        actor = JointActor(LAYOUT)
+        obs = torch.randn(256, 6, 24)
+        y = actor(obs)
+        y.pow(2).sum().backward()
+        grads = [p.grad.clone() for p in actor.parameters()]
+        actor.zero_grad()
+        x = obs.transpose(0, 1).contiguous()
+        pre = actor.mlp(x)
+        ref = actor.low + actor.scale * (torch.tanh(pre).transpose(0, 1) + 1) * 0.5
+        ref.pow(2).sum().backward()
+        assert torch.equal(y, ref)
+        for grad, p in zip(grads, actor.parameters(), strict=True):
+            assert torch.equal(grad, p.grad)
+
     def test_bounds_follow_the_layout(self):
         layout = JointLayout({"adversary": (3, 24, 5), "agent": (3, 22, 5)}, 0.0, 1.0)
         y = JointActor(layout)(torch.randn(64, 6, 24) * 10)

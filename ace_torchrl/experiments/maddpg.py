@@ -28,6 +28,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import ValueEstimators
 
+from ace_torchrl.experiments._optim import fused_adam_step, zero_grad
 from ace_torchrl.modules import (
     JOINT,
     JointActor,
@@ -246,10 +247,11 @@ class MADDPG:
             reg = self.actor.last_preactivation.pow(2).mean()
             out.set("actor_reg", reg.detach())
             loss = loss + self.actor_reg * reg
-        self.optimizer.zero_grad(set_to_none=True)
+        zero_grad(self.optimizer)  # zero_grad(set_to_none=True)
         loss.backward()
         self._clip_gradients()
-        self.optimizer.step()
+        if not fused_adam_step(self.optimizer):  # Adam.step's own kernel calls, directly
+            self.optimizer.step()
         self.updater.step()
         return out
 

@@ -277,7 +277,9 @@ class JointActor(nn.Module):
     ) -> torch.Tensor:
         """The actions with the given parameters (laid out as ``mlp.weights``/``mlp.biases``)."""
         lead = obs.shape[:-2]
-        x = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1).contiguous()  # [N, B, D]
+        # [N, B, D] as a strided view: the first layer's baddbmm reads it as it is, which is
+        # the same product as on a contiguous copy without the copy
+        x = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)
         pre = self.mlp.functional(x, weights, biases)
         #: the pre-``tanh`` outputs of the last call (MADDPG's actor regulariser reads them)
         self.last_preactivation = pre
