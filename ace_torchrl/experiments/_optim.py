@@ -7,7 +7,7 @@ wrappers, ``_init_group``'s per-parameter checks, grouping the tensors by device
 ``torch._foreach_add_`` on the step counters and ``torch._fused_adam_`` on each group's
 parameters, gradients and moments, in the same order and with the same arguments, so the
 parameters and the optimiser's state come out bit for bit the same
-(``tests/test_maddpg.py``). Anything it does not cover (hooks, a learning-rate scheduler's
+(``tests/test_optim.py``). Anything it does not cover (hooks, a learning-rate scheduler's
 patched ``step``, AMSGrad, ``maximize``, tensor learning rates, mixed devices or dtypes, a
 parameter whose state is not initialised yet) is left to ``Adam.step`` itself.
 """
