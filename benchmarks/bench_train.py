@@ -46,6 +46,12 @@ critics over all agents as ours). Reported:
   ``update_flops``, which is an upper bound: the update skips products the model counts,
   gradients nothing reads and work its passes share). ``own_floor_update_ms`` is those FLOPs at ``matmul_gflops`` and
   ``update_over_own_floor`` is ``ours_update_ms`` over it: the stricter floor of the two.
+* ``update_kernels_ms``: every operator of one update and its share of one sampling call
+  (``update_kernel_ops`` of them: products, elementwise kernels, reductions, copies, views,
+  Adam, the soft update), replayed alone in order on copies of their recorded operands, in
+  the same alternating rounds (``update_kernels``): the kernels without Python, TensorDict
+  or autograd around them. ``kernels_over_floor`` (and ``paired_kernels_over_floor``, round
+  by round) is it over the floor: a floor for any change that keeps these kernels.
 
 And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation
 --method ma-d --seed 0 --no-progress keep_checkpoints=false`` (30,000 episodes, the 1e6
@@ -73,10 +79,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -96,6 +100,13 @@ from floors import (  # noqa: E402 (after the path insert)
     run_floor_s,
     update_flops,
 )
+from fresh_runs import (  # noqa: E402 (after the path insert)
+    OURS_LOOP,
+    REFERENCE_LOOP,
+    cold_compile_s,
+    paper_scale_run,
+    run_json,
+)
 
 PAPER_STEPS = 750_000
 
@@ -107,6 +118,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     in the same rounds; how many products one update runs, and the compile's seconds."""
     sys.path.insert(0, str(HERE))
     from torchrl_reference import ReferenceMADDPG
+    from update_kernels import Replay, record_kernels
     from update_matmuls import flops, record_matmuls, replay
 
     from ace_torchrl.data import PackTransitions, RowGatherStorage, ScreenedReplayBuffer
@@ -140,6 +152,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
         "ours": [],
         "reference": [],
         "matmuls": [],
+        "kernels": [],
         "compiled": [],
         "gflops": [],
     }
@@ -157,14 +170,27 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     calls = record_matmuls(lambda: agent.update(sample))
     products = replay(calls)
     products()
+    # every operator of one update and of one sampling call, replayed on their operands
+    update_ops = Replay(record_kernels(lambda: agent.update(sample)))
+    sampling_ops = Replay(record_kernels(lambda: list(minibatches(rb, SAMPLE_CHUNK, batch))))
+    n_ops = len(update_ops.calls) + len(sampling_ops.calls) / SAMPLE_CHUNK
+
+    def kernels() -> None:  # what ours() runs, without the framework around the kernels
+        sampling_ops()
+        for _ in range(SAMPLE_CHUNK):
+            update_ops()
+
+    kernels.reset = lambda: (update_ops.reset(), sampling_ops.reset())
+    kernels()
     runs = [
         ("ours", ours, SAMPLE_CHUNK, 1),
         ("reference", ref.update, 2, 2),
         ("matmuls", products, SAMPLE_CHUNK, SAMPLE_CHUNK),
+        ("kernels", kernels, SAMPLE_CHUNK, 1),
     ]
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
-    paired: dict[str, list[float]] = {"ours": [], "compiled": []}  # over their floors
+    paired: dict[str, list[float]] = {"ours": [], "compiled": [], "kernels": []}  # over floors
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
         # measured before and after each contender too, for per-round ratios to the floor
@@ -177,6 +203,8 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
                 fn()
             ms = (time.perf_counter() - start) / n * 1e3
             times[name].append(ms)
+            if hasattr(fn, "reset"):
+                fn.reset()  # outside the timed region
             after = matmul_gflops(operands)
             if name in paired:
                 paired[name].append(ms / floor_update_ms(batch, (before + after) / 2))
@@ -187,134 +215,17 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     out["paired"] = {
         "update_over_floor": statistics.median(paired["ours"]),
         "update_speedup": statistics.median(speedups),
+        "kernels_over_floor": statistics.median(paired["kernels"]),
     }
     if paired["compiled"]:
         out["paired"]["compiled_update_over_floor"] = statistics.median(paired["compiled"])
-    return {**out, "products": len(calls), "product_flops": flops(calls), "compile_s": compile_s}
-
-
-# The whole loops run in fresh processes so that their memory and caches are their own.
-_OURS = """
-import json, resource, sys, time, torch
-torch.set_num_threads({threads})
-from ace_torchrl.experiments import TrainConfig, Run
-run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
-                      batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False,
-                      eval_every=0, checkpoint_every=0, keep_checkpoints=False))
-start = time.perf_counter()
-result = run.run()
-wall = result.summary["wall_s"]
-rows = [l.split(",") for l in open({run_dir!r} + "/metrics.csv").read().splitlines()]
-head = rows[0]
-rates = [float(r[head.index("env_steps_per_s")]) for r in rows[1:]]
-print(json.dumps({{"env_steps": run.env_steps, "wall_s": wall, "updates": run.updates,
-                  "collect_steps_per_s": sorted(rates)[len(rates) // 2],
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
-"""
-
-_REFERENCE = """
-import json, sys, torch
-torch.set_num_threads({threads})
-sys.path.insert(0, {here!r})
-from torchrl_reference import run
-from ace_torchrl.envs import make_tag_env
-env = make_tag_env("vmas", num_envs={num_envs}, seed=0)
-print(json.dumps(run(env, {steps}, batch_size={batch}, buffer_size={buffer})))
-"""
-
-
-def _subprocess(code: str, env: dict | None = None) -> dict:
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
-    )
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-# A machine's first compiled run: the first update's compile with an empty inductor cache.
-_COLD = """
-import json, sys, time, torch
-torch.set_num_threads({threads})
-sys.path.insert(0, {here!r})
-from profile_update import build
-from ace_torchrl.experiments.runner import minibatches
-agent, rb = build({num_envs}, {batch}, compile=True)
-sample = next(iter(minibatches(rb, 1, {batch})))
-start = time.perf_counter()
-agent.update(sample)
-print(json.dumps({{"compile_cold_s": time.perf_counter() - start}}))
-"""
-
-
-def cold_compile_s(num_envs: int, batch: int, threads: int, cache: str | None = None) -> float:
-    """Seconds of the first ``compile=True`` update in a fresh process with an empty
-    inductor cache (what a machine's first compiled run pays; later runs find the cache).
-
-    ``cache``: the inductor cache directory to use (default: a new temporary one).
-    """
-    code = _COLD.format(threads=threads, here=str(HERE), num_envs=num_envs, batch=batch)
-    if cache is not None:
-        return _subprocess(code, dict(os.environ, TORCHINDUCTOR_CACHE_DIR=cache))["compile_cold_s"]
-    with tempfile.TemporaryDirectory() as tmp:
-        return cold_compile_s(num_envs, batch, threads, tmp)
-
-
-# The paper-scale run: the CLI's own entry point in a fresh process, which reports its peak
-# RSS last (after the run and its final evaluation).
-_PAPER = """
-import json, resource, sys
-from ace_torchrl.experiments.cli import main
-code = main({argv!r})
-print(json.dumps({{"code": code,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
-"""
-
-
-def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> dict:
-    """A real ``ace-torchrl train`` run of ma-d on the ablation preset; wall, RSS, counts.
-
-    ``keep``: a run directory to write (and keep) the run in, instead of a temporary one.
-    """
-    with tempfile.TemporaryDirectory() as tmp:
-        run_dir = Path(keep) if keep else Path(tmp) / "run"
-        argv = ["train", "--preset", "ablation", "--method", "ma-d", "--seed", "0"]
-        argv += ["--no-progress", "--run-dir", str(run_dir), *extra, "keep_checkpoints=false"]
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-        start = time.perf_counter()
-        out = subprocess.run(
-            [sys.executable, "-c", _PAPER.format(argv=argv)],
-            capture_output=True,
-            text=True,
-            check=True,
-            env=env,
-        )
-        wall = time.perf_counter() - start
-        info = json.loads(out.stdout.strip().splitlines()[-1])
-        if info["code"] != 0:
-            raise RuntimeError(f"the paper-scale run failed: {out.stderr[-2000:]}")
-        summary = json.loads((run_dir / "summary.json").read_text())
-        eval_steps = _eval_env_steps(run_dir)
     return {
-        "wall_s": wall,
-        "train_s": summary["wall_s"],
-        "peak_rss_mb": info["peak_rss_mb"],
-        "updates": summary["updates"],
-        "env_steps": summary["env_steps"],
-        "episodes": summary["episodes"],
-        "eval_env_steps": eval_steps,
+        **out,
+        "products": len(calls),
+        "product_flops": flops(calls),
+        "kernel_ops": n_ops,
+        "compile_s": compile_s,
     }
-
-
-def _eval_env_steps(run_dir: Path) -> int:
-    """Env steps the run's evaluations made: each curve point and the final cross-play
-    (every pairing) is one episode in each of ``eval_episodes`` worlds."""
-    import csv
-
-    from ace_torchrl.experiments.evaluation import PAIRINGS
-
-    config = json.loads((run_dir / "config.json").read_text())
-    with open(run_dir / "metrics.csv", newline="") as f:
-        points = sum(1 for row in csv.DictReader(f) if row.get("eval_TT_hunters"))
-    return (points + len(PAIRINGS)) * config["eval_episodes"] * config["max_steps"]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -366,8 +277,8 @@ def main(argv: list[str] | None = None) -> dict:
     pairs = []  # whole loops in pairs, ours then the reference: their speed drifts too
     for _ in range(args.loop_rounds):
         with tempfile.TemporaryDirectory() as tmp:
-            ours = _subprocess(
-                _OURS.format(
+            ours = run_json(
+                OURS_LOOP.format(
                     threads=args.threads,
                     episodes=steps // 25,
                     num_envs=args.num_envs,
@@ -376,8 +287,8 @@ def main(argv: list[str] | None = None) -> dict:
                     run_dir=str(Path(tmp) / "run"),
                 )
             )
-        ref = _subprocess(
-            _REFERENCE.format(
+        ref = run_json(
+            REFERENCE_LOOP.format(
                 threads=args.threads,
                 here=str(HERE),
                 num_envs=args.num_envs,
@@ -442,6 +353,9 @@ def main(argv: list[str] | None = None) -> dict:
         "update_matmuls": times["products"],
         "matmuls_over_floor": round(matmuls_ms / floor_ms, 2),
         "update_matmuls_gflop": round(times["product_flops"] / 1e9, 3),
+        "update_kernels_ms": round(times["kernels"], 2),
+        "update_kernel_ops": round(times["kernel_ops"], 1),
+        "kernels_over_floor": round(times["kernels"] / floor_ms, 2),
         "own_floor_update_ms": round(own_floor_ms, 2),
         "update_over_own_floor": round(ours_ms / own_floor_ms, 2),
         **{f"paired_{k}": round(v, 2) for k, v in times["paired"].items()},

@@ -162,6 +162,50 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     _assert_rounded_ratio(result, "update_over_own_floor", "ours_update_ms", "own_floor_update_ms")
     assert result["update_over_own_floor"] >= result["update_over_floor"]
     _assert_rounded_ratio(result, "matmuls_over_floor", "update_matmuls_ms", "flop_floor_update_ms")
+    # every operator of the update (and its share of a sampling call), replayed alone
+    assert result["update_kernels_ms"] > 0
+    assert result["update_kernel_ops"] > 4 * result["update_matmuls"]
+    _assert_rounded_ratio(result, "kernels_over_floor", "update_kernels_ms", "flop_floor_update_ms")
+    assert result["paired_kernels_over_floor"] > 0
+    assert 1 / 3 < result["paired_kernels_over_floor"] / result["kernels_over_floor"] < 3
+
+
+def test_kernel_replay_runs_the_recorded_operators_on_their_operands_and_resets_writes():
+    kernels = runpy.run_path(str(BENCH / "update_kernels.py"))
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(5, 3)
+    opt = torch.optim.SGD(linear.parameters(), lr=0.5)
+    x = torch.randn(4, 5).expand(2, 4, 5)  # an expanded (overlapping) operand is copied as is
+
+    def step():
+        opt.zero_grad()
+        torch.relu_(linear(x)).sum().backward()
+        opt.step()
+
+    calls = kernels["record_kernels"](step)
+    names = [func.__name__ for func, _, _ in calls]
+    # forward, backward and the optimiser's in-place update, in order
+    assert names.index("relu_.default") < names.index("threshold_backward.default")
+    assert any(n.startswith("_foreach_add_") or n == "add_.Tensor" for n in names)
+    operands = [a for _, args, _ in calls for a in args if isinstance(a, torch.Tensor)]
+    assert any(0 in a.stride() for a in operands)  # the expanded input kept its layout
+    # an operand an earlier operator produced is that operator's output, not a copy
+    relu_input = next(args[0] for f, args, _ in calls if f.__name__ == "relu_.default")
+    assert isinstance(relu_input, kernels["_Ref"])
+    assert relu_input.call < names.index("relu_.default")  # the bias add before it
+    assert names[relu_input.call] == "add.Tensor"
+    replay = kernels["Replay"](calls)
+    recorded = kernels["record_kernels"](replay)
+    assert [func for func, _, _ in recorded] == [func for func, _, _ in calls]
+    # the replay writes into its own copies, never into the model's tensors
+    weight = linear.weight.detach().clone()
+    replay()
+    assert torch.equal(linear.weight, weight)
+    # the copies it wrote into drift with each replay; reset puts them back
+    written = [t for t in replay._pristine]
+    assert written and any(not torch.equal(t, p) for t, p in written)
+    replay.reset()
+    assert all(torch.equal(t, p) for t, p in written)
 
 
 @pytest.mark.parametrize("flag", ["--rounds", "--loop-rounds"])
