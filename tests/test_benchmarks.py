@@ -141,13 +141,18 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     )
     _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
     # the same ratios round by round (each round's floor measured around its update): they
-    # measure what the ratios of medians do, so they agree within the rounds' spread
+    # measure what the ratios of medians do, so they agree within the rounds' spread. With one
+    # round, the whole ratio's floor is the rate measured once at the round's start. Under
+    # `make test`, two suites share the 2 cores and that rate can differ from the one around a
+    # contender seconds later by over 3x (5.86 against 19.07 in test-low, 2026-12-22). A
+    # wrong unit or batch in the floor is off by 16x or more.
     for paired, whole in (
         ("paired_update_over_floor", "update_over_floor"),
         ("paired_compiled_update_over_floor", "compiled_update_over_floor"),
         ("paired_update_speedup", "update_speedup"),
+        ("paired_kernels_over_floor", "kernels_over_floor"),
     ):
-        assert result[paired] > 0 and 1 / 3 < result[paired] / result[whole] < 3, paired
+        assert result[paired] > 0 and 1 / 8 < result[paired] / result[whole] < 8, paired
     # the update's products alone, timed; whether they take fewer ms than the whole update is
     # a timing claim (docs/performance.md, an idle machine), not one a contended CI can test
     assert result["update_matmuls_ms"] > 0
@@ -166,8 +171,6 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["update_kernels_ms"] > 0
     assert result["update_kernel_ops"] > 4 * result["update_matmuls"]
     _assert_rounded_ratio(result, "kernels_over_floor", "update_kernels_ms", "flop_floor_update_ms")
-    assert result["paired_kernels_over_floor"] > 0
-    assert 1 / 3 < result["paired_kernels_over_floor"] / result["kernels_over_floor"] < 3
 
 
 def test_kernel_replay_runs_the_recorded_operators_on_their_operands_and_resets_writes():
