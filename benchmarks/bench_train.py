@@ -48,9 +48,9 @@ critics over all agents as ours). Reported:
   ``update_over_own_floor`` is ``ours_update_ms`` over it: the stricter floor of the two.
 * ``update_kernels_ms``: every operator of one update and its share of one sampling call
   (``update_kernel_ops`` of them: products, elementwise kernels, reductions, copies, views,
-  Adam, the soft update), replayed alone in order on copies of their recorded operands, in
-  the same alternating rounds (``update_kernels``): the kernels without Python, TensorDict
-  or autograd around them. ``kernels_over_floor`` (and ``paired_kernels_over_floor``, round
+  Adam, the soft update), replayed alone in order, each on its producers' replayed outputs
+  or on one recorded copy of an outside operand, in the same alternating rounds
+  (``update_kernels``): the kernels without Python, TensorDict or autograd around them. ``kernels_over_floor`` (and ``paired_kernels_over_floor``, round
   by round) is it over the floor: a floor for any change that keeps these kernels.
 
 And a real paper-scale run, not a projection: ``ace-torchrl train --preset ablation

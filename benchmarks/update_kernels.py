@@ -43,8 +43,6 @@ def _copy(value: Any) -> Any:
     """A tensor's copy with its exact layout (expanded and overlapping views included)."""
     if not isinstance(value, torch.Tensor):
         return value
-    if value.numel() == 0:
-        return torch.empty_strided(value.shape, value.stride(), dtype=value.dtype)
     return _span(value).clone().as_strided(value.shape, value.stride())
 
 
@@ -152,7 +150,7 @@ class Replay:
         for ref, i in last.items():
             self._drop[i].append(ref)
         self._used = set(last)
-        written = {id(t): t for c in calls for t in _written(*c) if isinstance(t, torch.Tensor)}
+        written = {id(t): t for c in calls for t in _written(*c)}
         self._pristine = [(_span(t), _span(t).clone()) for t in written.values()]
 
     def __call__(self) -> None:
