@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 
 import pytest
@@ -12,8 +13,16 @@ import torch
 from conftest import TINY_RUN
 
 from ace_torchrl.experiments import ConfigError, Run
+from ace_torchrl.experiments import sweep as sweep_module
 from ace_torchrl.experiments.cli import main
-from ace_torchrl.experiments.sweep import parse_methods, parse_seeds, plan, run_sweep
+from ace_torchrl.experiments.sweep import (
+    RUN_MEMORY_MB,
+    parse_methods,
+    parse_seeds,
+    plan,
+    resolve_workers,
+    run_sweep,
+)
 
 # Every run of these sweeps: 60 ablation episodes (change at 20) with 10 worlds, ~2 s each.
 TINY = {**TINY_RUN, "checkpoint_every": 20}
@@ -133,9 +142,9 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
         assert summary["episodes"] == 60 and summary["changes"] == [{"phase": 1, "episode": 20}]
         assert _episodes(j.run_dir) == [10, 20, 30, 40, 50, 60]  # the resume continued the rows
         assert summary["peak_rss_mb"] > 100
-        # what set its floating-point order: one worker on this machine gets every core
+        # what set its floating-point order: one worker gets every core this process may use
         platform = summary["platform"]
-        assert platform["torch_threads"] == max(1, os.cpu_count() or 1)
+        assert platform["torch_threads"] == sweep_module.usable_cores()
         assert platform["torch"] == torch.__version__ and platform["cpu_capability"]
     # one worker, yet each run had a process of its own (its memory returned when it ended)
     assert done[0].result["pid"] != done[1].result["pid"]
@@ -172,8 +181,37 @@ def test_bad_executor_and_workers(tmp_path):
     jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
     with pytest.raises(ConfigError, match="executor must be one of"):
         run_sweep(jobs, executor="dask")
-    with pytest.raises(ConfigError, match="workers must be >= 1"):
-        run_sweep(jobs, workers=0)
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ConfigError, match="workers must be >= 1"):
+            run_sweep(jobs, workers=bad)
+
+
+@pytest.mark.parametrize(
+    ("workers", "cores", "memory_mb", "expected"),
+    [
+        (None, 2, 24_000, (2, 1)),  # one worker per core, one torch thread each
+        (None, 16, 24_000, (9, 1)),  # memory for 9 runs of RUN_MEMORY_MB
+        (None, 16, 10_000, (4, 4)),  # the cores left over go to each run's threads
+        (None, 4, 1_000, (1, 4)),  # at least one worker, however little memory
+        (None, 3, None, (3, 1)),  # memory unknown: one per core
+        (1, 8, 1_000, (1, 8)),  # an explicit count is taken as given
+        (3, 8, 24_000, (3, 2)),
+        (12, 8, 24_000, (12, 1)),
+    ],
+)
+def test_resolve_workers(workers, cores, memory_mb, expected, monkeypatch):
+    if memory_mb is None:  # what a system without /proc/meminfo reports
+        monkeypatch.setattr(sweep_module, "available_memory_mb", lambda: None)
+    assert RUN_MEMORY_MB == 2500
+    assert resolve_workers(workers, cores=cores, memory_mb=memory_mb) == expected
+
+
+def test_resolve_workers_reads_this_machine():
+    cores, memory = sweep_module.usable_cores(), sweep_module.available_memory_mb()
+    assert 1 <= cores <= (os.cpu_count() or 1)
+    assert memory is None or memory > 0
+    workers, threads = resolve_workers(None)
+    assert 1 <= workers <= cores and threads == max(1, cores // workers)
 
 
 def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
@@ -184,6 +222,13 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
     code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args])
     out, err = capfd.readouterr()  # the file descriptors: the spawned worker's lines too
     assert code == 0 and "1 runs, 0 already finished, 1 to run" in out and "ma-d/seed0: ok" in out
+    # the workers and threads it chose (the available memory may move between two reads,
+    # so the printed pair is checked against the rule, not against a second resolve)
+    chosen = re.search(r"; (\d+) worker\(s\), (\d+) torch thread\(s\) each", out)
+    assert chosen, out
+    workers, threads = map(int, chosen.groups())
+    assert 1 <= workers <= sweep_module.usable_cores()
+    assert threads == max(1, sweep_module.usable_cores() // workers)
     assert "Initialized LazyTensorStorage" not in out + err
     assert main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0", *args]) == 0
     assert "ma-d/seed0: skipped" in capfd.readouterr().out
@@ -197,6 +242,7 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-d", "--seeds", "2-1"], "the range '2-1' is empty"),
         (["--methods", "ma-q", "--seeds", "0"], "'ma-q' is not a method"),
         (["--methods", "ma-d", "--seeds", "0", "batch_size=-1"], "batch_size"),
+        (["--methods", "ma-d", "--seeds", "0", "--workers", "0"], "workers must be >= 1"),
     ],
 )
 def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):

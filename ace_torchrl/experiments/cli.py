@@ -144,18 +144,20 @@ def _print_summary(summary: dict) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from ace_torchrl.experiments.sweep import plan, run_sweep
+    from ace_torchrl.experiments.sweep import plan, resolve_workers, run_sweep
 
     options = parse_overrides(args.overrides)
     options.update(backend=args.backend, logger=args.logger)
     if args.episodes is not None:
         options["episodes"] = args.episodes
     jobs = plan(args.preset, args.methods, args.seeds, args.runs_dir, **options)
+    workers, threads = resolve_workers(args.workers)
     todo = sum(j.action != "skip" for j in jobs)
-    print(f"sweep: {len(jobs)} runs, {len(jobs) - todo} already finished, {todo} to run")
-    jobs = run_sweep(
-        jobs, executor=args.executor, workers=args.workers, ray_address=args.ray_address
-    )
+    line = f"sweep: {len(jobs)} runs, {len(jobs) - todo} already finished, {todo} to run"
+    if args.executor == "local":
+        line += f"; {workers} worker(s), {threads} torch thread(s) each"
+    print(line)
+    jobs = run_sweep(jobs, executor=args.executor, workers=workers, ray_address=args.ray_address)
     failed = [j for j in jobs if not j.result.get("ok")]
     for j in jobs:
         state = (

@@ -23,9 +23,22 @@ from typing import Any
 
 from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides, validate
 
-__all__ = ["EXECUTORS", "Job", "parse_methods", "parse_seeds", "plan", "run_sweep"]
+__all__ = [
+    "EXECUTORS",
+    "RUN_MEMORY_MB",
+    "Job",
+    "parse_methods",
+    "parse_seeds",
+    "plan",
+    "resolve_workers",
+    "run_sweep",
+]
 
 EXECUTORS = ("local", "ray")
+
+#: Memory the default worker count sets aside per run: a paper-scale run (30,000 episodes,
+#: the 1e6-transition buffer) peaks at 1.76-2.02 GB RSS (``docs/performance.md``).
+RUN_MEMORY_MB = 2500
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -154,6 +167,62 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
         }
 
 
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the OS reports one (a
+    container's or ``taskset``'s limit), else ``os.cpu_count()``."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # no affinity call on this OS (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def available_memory_mb() -> int | None:
+    """The memory the system can give new processes now (``MemAvailable`` in
+    ``/proc/meminfo``), in MiB; ``None`` where the OS does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) // 1024
+    except OSError:
+        pass
+    return None
+
+
+def resolve_workers(
+    workers: int | None,
+    *,
+    cores: int | None = None,
+    memory_mb: int | None = None,
+) -> tuple[int, int]:
+    """``(workers, torch threads per run)`` for a local sweep.
+
+    ``workers=None`` picks one worker per core, each run with one torch thread, as many as
+    ``memory_mb`` (default: :func:`available_memory_mb`) holds at :data:`RUN_MEMORY_MB` a run,
+    and at least one. Runs share no work, and one thread per run is the cheaper way to spend
+    the cores: on 2 cores a two-run paper-scale sweep took 276 s with two one-thread workers
+    against 348 s with one two-thread worker, with bit-identical results
+    (``docs/performance.md``). An explicit ``workers`` is taken as given. The threads are
+    ``cores // workers`` (default cores: :func:`usable_cores`).
+
+    Examples:
+        >>> resolve_workers(None, cores=8, memory_mb=64_000)
+        (8, 1)
+        >>> resolve_workers(None, cores=8, memory_mb=6_000)  # memory for two runs
+        (2, 4)
+        >>> resolve_workers(1, cores=8, memory_mb=64_000)
+        (1, 8)
+    """
+    cores = usable_cores() if cores is None else cores
+    if workers is None:
+        memory_mb = available_memory_mb() if memory_mb is None else memory_mb
+        workers = cores if memory_mb is None else min(cores, memory_mb // RUN_MEMORY_MB)
+        workers = max(1, workers)
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ConfigError(f"workers must be >= 1 (an int), got {workers!r}")
+    return workers, max(1, cores // workers)
+
+
 def run_sweep(
     jobs: Sequence[Job],
     *,
@@ -163,19 +232,14 @@ def run_sweep(
 ) -> list[Job]:
     """Run the jobs that are not finished; returns them with ``result`` filled in.
 
-    ``local``: a process pool of ``workers`` (default: one per two cores, at least one),
-    each run with ``cores // workers`` torch threads. ``ray``: one Ray task per run
-    (``ray.init()`` locally, or ``ray_address`` for a cluster; ``pip install
-    ace-torchrl[ray]``).
+    ``local``: a process pool of ``workers`` (default: :func:`resolve_workers`'s, one per
+    core as memory allows), each run with ``cores // workers`` torch threads. ``ray``: one
+    Ray task per run (``ray.init()`` locally, or ``ray_address`` for a cluster; ``pip
+    install ace-torchrl[ray]``).
     """
     if executor not in EXECUTORS:
         raise ConfigError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
-    cores = os.cpu_count() or 1
-    if workers is None:
-        workers = max(1, cores // 2)
-    if not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
-    threads = max(1, cores // workers)
+    workers, threads = resolve_workers(workers)
     todo = [j for j in jobs if j.action != "skip"]
     for job in jobs:
         if job.action == "skip":
