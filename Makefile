@@ -146,6 +146,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_envs.py --json
 	$(PY) benchmarks/bench_samplers.py --json
 	$(PY) benchmarks/bench_train.py --json
+	$(PY) benchmarks/bench_threads.py --json
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

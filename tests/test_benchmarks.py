@@ -69,6 +69,35 @@ def test_inductor_relu_benchmark_times_both_patterns(capsys):
     )
 
 
+def test_threads_benchmark_times_the_update_on_every_core_on_one_and_side_by_side(capsys):
+    args = ["--num-envs", "8", "--capacity", "3000", "--batch", "64", "--updates", "2"]
+    result = _run("bench_threads.py", [*args, "--rounds", "1"], capsys)
+    assert result["threads"] == 2 and result["rounds"] == 1
+    for key in ("update", "one_thread_update", "side_by_side_update", "sample"):
+        assert result[f"{key}_ms"] > 0, key
+    # one round: each ratio is its round's, whose floor is the reported one
+    for key in ("update", "one_thread_update", "side_by_side_update"):
+        _assert_rounded_ratio(result, f"{key}_over_floor", f"{key}_ms", "flop_floor_update_ms")
+    _assert_rounded_ratio(result, "side_by_side_speedup", "update_ms", "side_by_side_update_ms")
+    _assert_rounded_ratio(result, "sample_share", "sample_ms", "update_ms")
+
+
+def test_threads_benchmark_reports_a_dead_worker_and_refuses_bad_input(capsys):
+    bench = runpy.run_path(str(BENCH / "bench_threads.py"), run_name="bench")
+    side = bench["SideBySide"](1, num_envs=0, capacity=100, updates=1, batch=8)
+    with pytest.raises(RuntimeError, match=r"(?s)a worker died.*--num-envs must be at least 1"):
+        side.wait_ready()  # it refused num_envs=0 and exited: its error, not a hang
+    side.close()
+    for argv, message in [
+        (["--rounds", "0"], "--rounds must be at least 1, got 0"),
+        (["--capacity", "8", "--batch", "64"], "--capacity must be at least --batch (64), got 8"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            bench["main"](argv)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+
+
 def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     result = _run(
         "bench_train.py",
