@@ -86,12 +86,13 @@ class SideBySide:
     def wait_ready(self) -> None:
         """Block until every worker has built its agent and buffer and warmed up."""
         for proc in self.procs:
-            self._reply(proc)
+            self._wait(proc)
 
-    def _reply(self, proc: subprocess.Popen) -> str:
+    def _wait(self, proc: subprocess.Popen) -> None:
+        """Read ``proc``'s output up to its next ``BENCH`` line; raise if it died first."""
         for line in proc.stdout:
-            if line.startswith(b"BENCH "):
-                return line[6:].decode().strip()
+            if line.startswith(b"BENCH"):
+                return
         log = self.logs[self.procs.index(proc)]
         log.seek(0)
         raise RuntimeError(f"a worker died (exit {proc.wait()}):\n{log.read().decode()[-3000:]}")
@@ -102,7 +103,7 @@ class SideBySide:
             proc.stdin.write(b"go\n")
             proc.stdin.flush()
         for proc in self.procs:
-            self._reply(proc)
+            self._wait(proc)
         return time.perf_counter() - start
 
     def close(self) -> None:
@@ -127,10 +128,9 @@ def _worker(args: argparse.Namespace) -> None:
     rb = fill_buffer(env, agent, args.capacity, args.batch)
     hot_path(agent, rb, args.updates, args.batch)  # warm-up
     print("BENCH ready", flush=True)
-    for _ in sys.stdin:
-        start = time.perf_counter()
+    for _ in sys.stdin:  # one round per line; the caller times the rounds
         hot_path(agent, rb, args.updates, args.batch)
-        print(f"BENCH {time.perf_counter() - start}", flush=True)
+        print("BENCH done", flush=True)
 
 
 def _ms(fn: Callable[[], None], updates: int) -> float:
@@ -148,13 +148,15 @@ def _measure(args: argparse.Namespace, side: SideBySide) -> dict:
     rb = fill_buffer(env, agent, args.capacity, batch)
     side.wait_ready()
     operands = floor_operands(batch)
+    # name: (this process's torch threads, ms per update)
     contenders = {
-        "update": lambda: _ms(lambda: hot_path(agent, rb, n, batch), n),
-        "one_thread_update": lambda: _ms(lambda: hot_path(agent, rb, n, batch), n),
-        "side_by_side_update": lambda: side() / (n * args.threads) * 1e3,
-        "sample": lambda: _ms(lambda: list(minibatches(rb, n, batch)), n),
+        "update": (args.threads, lambda: _ms(lambda: hot_path(agent, rb, n, batch), n)),
+        "one_thread_update": (1, lambda: _ms(lambda: hot_path(agent, rb, n, batch), n)),
+        "side_by_side_update": (args.threads, lambda: side() / (n * args.threads) * 1e3),
+        "sample": (args.threads, lambda: _ms(lambda: list(minibatches(rb, n, batch)), n)),
     }
-    for fn in contenders.values():  # warm-up
+    for threads, fn in contenders.values():  # warm-up
+        torch.set_num_threads(threads)
         fn()
     times: dict[str, list[float]] = {k: [] for k in (*contenders, "gflops")}
     ratios: dict[str, list[float]] = {k: [] for k in contenders if k != "sample"}
@@ -162,8 +164,8 @@ def _measure(args: argparse.Namespace, side: SideBySide) -> dict:
     for _ in range(args.rounds):
         before = matmul_gflops(operands)
         round_ms = {}
-        for name, fn in contenders.items():
-            torch.set_num_threads(1 if name == "one_thread_update" else args.threads)
+        for name, (threads, fn) in contenders.items():
+            torch.set_num_threads(threads)
             round_ms[name] = fn()
         torch.set_num_threads(args.threads)
         after = matmul_gflops(operands)
