@@ -37,7 +37,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from floors import floor_operands, floor_update_ms, matmul_gflops
+from floors import floor_operands, floor_update_ms, matmul_gflops, rate_figure
 
 from ace_torchrl.data import PackTransitions, RowGatherStorage, ScreenedReplayBuffer
 from ace_torchrl.envs import make_tag_env
@@ -182,7 +182,7 @@ def _measure(args: argparse.Namespace, side: SideBySide) -> dict:
         "batch": batch,
         "capacity": args.capacity,
         "rounds": args.rounds,
-        "matmul_gflops": round(med["gflops"], 1),
+        "matmul_gflops": rate_figure(med["gflops"]),
         "flop_floor_update_ms": round(floor_update_ms(batch, med["gflops"]), 3),
         **{f"{k}_ms": round(med[k], 3) for k in contenders},
         **{f"{k}_over_floor": round(statistics.median(v), 3) for k, v in ratios.items()},

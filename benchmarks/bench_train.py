@@ -16,8 +16,9 @@ critics over all agents as ours). Reported:
   agent (sample, losses, backward, optimisers, soft update), medians over rounds that
   alternate between the two in one process (machine noise hits both alike);
 * ``flop_floor_update_ms``: the update's matrix-product FLOPs at the float32 matrix-product
-  rate measured on the update's own shapes (``matmul_gflops``: the median over the same
-  alternating rounds, as this VM's rate drifts by tens of percent within minutes;
+  rate measured on the update's own shapes (``matmul_gflops``: the median of every
+  measurement in the same alternating rounds, at each round's start and after each
+  contender, as this VM's rate drifts by tens of percent within minutes;
   ``benchmarks/floors.py``);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
   step, one update per 100 steps, the loop's other overhead per step);
@@ -97,6 +98,7 @@ from floors import (  # noqa: E402 (after the path insert)
     floor_operands,
     floor_update_ms,
     matmul_gflops,
+    rate_figure,
     run_floor_s,
     update_flops,
 )
@@ -194,7 +196,9 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
         # measured before and after each contender too, for per-round ratios to the floor
-        # (the VM flips between speeds within seconds; a ratio of medians mixes them)
+        # (the VM flips between speeds within seconds; a ratio of medians mixes them), and
+        # the whole ratios' floor is the median of every measurement: one stalled measurement
+        # (two OpenMP threads on a core another process holds ran 230x slow) cannot set it
         before = matmul_gflops(operands)
         times["gflops"].append(before)
         for name, fn, n, calls_n in runs:
@@ -206,6 +210,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
             if hasattr(fn, "reset"):
                 fn.reset()  # outside the timed region
             after = matmul_gflops(operands)
+            times["gflops"].append(after)
             if name in paired:
                 paired[name].append(ms / floor_update_ms(batch, (before + after) / 2))
             before = after
@@ -335,7 +340,7 @@ def main(argv: list[str] | None = None) -> dict:
         "reference_update_ms": round(ref_ms, 2),
         "update_speedup": round(ref_ms / ours_ms, 2),
         "flop_floor_update_ms": round(floor_ms, 2),
-        "matmul_gflops": round(gflops, 1),
+        "matmul_gflops": rate_figure(gflops),
         "update_gflop": round(update_flops(args.batch) / 1e9, 3),
         "num_envs": args.num_envs,
         "update_every": 100,
@@ -379,7 +384,7 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_eval_env_steps=paper["eval_env_steps"],
             paper_scale_episodes=paper["episodes"],
             vmas_raw_env_steps_per_s=round(raw_rate, 1),
-            paper_scale_matmul_gflops=round(paper_gflops, 1),
+            paper_scale_matmul_gflops=rate_figure(paper_gflops),
             paper_scale_floor_s=round(floor_s, 3),
             floor_ratio=round(paper["wall_s"] / floor_s, 2),
         )
@@ -389,7 +394,7 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_compiled_train_s=round(compiled_paper["train_s"], 1),
             paper_scale_compiled_peak_rss_mb=round(compiled_paper["peak_rss_mb"], 1),
             paper_scale_compiled_updates=compiled_paper["updates"],
-            paper_scale_compiled_matmul_gflops=round(c_gflops, 1),
+            paper_scale_compiled_matmul_gflops=rate_figure(c_gflops),
             paper_scale_compiled_vmas_raw_env_steps_per_s=round(c_raw, 1),
             paper_scale_compiled_floor_s=round(compiled_floor_s, 3),
             compiled_floor_ratio=round(compiled_paper["wall_s"] / compiled_floor_s, 2),

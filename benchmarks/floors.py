@@ -41,6 +41,12 @@ def matmul_gflops(operands: Operands, repeats: int = 3) -> float:
     return flops / best / 1e9
 
 
+def rate_figure(gflops: float) -> float:
+    """``gflops`` to four significant digits, for the JSON: a rate a stalled VM cut to 0.6
+    GFLOP/s keeps the precision of one at 120 (a decimal place alone would lose 8%)."""
+    return float(f"{gflops:.4g}")
+
+
 def update_flops(
     batch: int, obs: int = 24, act: int = 2, hidden: int = 64, n: int = 6, critic_in: int = 150
 ) -> float:

@@ -103,7 +103,7 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         "bench_train.py",
         [
             *("--num-envs", "20", "--steps", "1000", "--buffer", "5000", "--batch", "64"),
-            *("--rounds", "1", "--loop-rounds", "2"),
+            *("--rounds", "3", "--loop-rounds", "2"),
             "--no-cold-compile",  # an empty inductor cache compiles for 20-75 s: the slow test
             "--paper-args",
             # the default 2x64 networks and batch 64, as the update timing above: the compiled
@@ -170,11 +170,13 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     )
     _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
     # the same ratios round by round (each round's floor measured around its update): they
-    # measure what the ratios of medians do, so they agree within the rounds' spread. With one
-    # round, the whole ratio's floor is the rate measured once at the round's start. Under
-    # `make test`, two suites share the 2 cores and that rate can differ from the one around a
-    # contender seconds later by over 3x (5.86 against 19.07 in test-low, 2026-12-22). A
-    # wrong unit or batch in the floor is off by 16x or more.
+    # measure what the ratios of medians do, so they agree within the rounds' spread. Under
+    # `make test`, two suites share the 2 cores: a rate measured seconds from another differed
+    # over 3x (5.86 against 19.07 in test-low), and once a measurement stalled 230x (CI,
+    # 2026-12-22, with the whole ratio's floor then one measurement at the first round's
+    # start). Three rounds, and the whole ratios' floor the median of all 18 measurements,
+    # keep one stall out of both sides. A wrong unit or batch in the floor is off by 16x or
+    # more.
     for paired, whole in (
         ("paired_update_over_floor", "update_over_floor"),
         ("paired_compiled_update_over_floor", "compiled_update_over_floor"),
