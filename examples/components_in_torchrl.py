@@ -16,11 +16,11 @@ import argparse
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage
 from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP, ProbabilisticActor, TanhDelta
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from ace_torchrl.compat import Collector  # torchrl's, with one keyword on every release
 from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
 from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
@@ -109,7 +109,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     )
     buffer = ScreenedReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=256)
     collector = Collector(
-        env, policy, frames_per_batch=args.num_envs * 25, total_frames=args.episodes * 25
+        env,
+        policy,
+        frames_per_batch=args.num_envs * 25,
+        total_frames=args.episodes * 25,
+        auto_register_policy_transforms=False,  # no recurrent module: no InitTracker needed
     )
     hook = EnvChangeHook(
         preset.schedule,

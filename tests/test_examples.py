@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import runpy
+import warnings
 from pathlib import Path
 
 import pytest
@@ -35,7 +36,9 @@ def test_dynamic_env_demo(tmp_path, capsys, backend):
 
 def test_components_in_torchrl(capsys):
     namespace = runpy.run_path(str(EXAMPLES / "components_in_torchrl.py"), run_name="example")
-    last = namespace["main"](["--episodes", "60", "--num-envs", "10"])
+    with warnings.catch_warnings():  # torchrl 0.15's collector warns about unset transforms
+        warnings.filterwarnings("error", message=".*auto_register_policy_transforms")
+        last = namespace["main"](["--episodes", "60", "--num-envs", "10"])
     out = capsys.readouterr().out
     assert "phase 1  screening True" in out  # the hook fired and ES started
     assert set(last) == {"adversary", "agent"}
