@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import pickle
+import warnings
 
 import pytest
 import torch
@@ -165,6 +166,17 @@ def test_the_agent_uses_the_direct_path():
     agent, _, _ = build(aw=False, prioritized=False)
     assert isinstance(agent.ddpg, JointDDPGLoss) and agent.ddpg._direct()
     assert isinstance(agent.updater, JointSoftUpdate)
+
+
+def test_the_loss_declares_ddpglosss_networks_without_warnings():
+    # torchrl 0.11 warns "The name actor_network wasn't part of the annotations" for every
+    # network name missing from the loss class's own annotations, once per agent built
+    networks = {n for n in DDPGLoss.__annotations__ if n.endswith(("_network", "_params"))}
+    assert len(networks) == 6 and networks <= set(JointDDPGLoss.__annotations__)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        build(aw=False, prioritized=False)
+    assert not [w for w in caught if "annotations" in str(w.message)]
 
 
 @pytest.mark.parametrize(

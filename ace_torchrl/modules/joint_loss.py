@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, dispatch
+from tensordict.nn import TensorDictModule, TensorDictParams, dispatch
 from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import TD0Estimator
@@ -91,12 +91,21 @@ class JointDDPGLoss(DDPGLoss):
         ...                  "next": {"joint": {"observation": torch.randn(8, 6, 24),
         ...                                     "reward": torch.ones(8, 6, 1),
         ...                                     "done": flags, "terminated": flags}}}, [8])
+        >>> updater = JointSoftUpdate(loss, tau=0.01)
         >>> out = loss(td)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_value']
-        >>> updater = JointSoftUpdate(loss, tau=0.01)
         >>> updater.step()
     """
+
+    # DDPGLoss's networks, declared again: torchrl 0.11's ``convert_to_functional`` warns
+    # about every module name missing from the loss class's *own* annotations
+    actor_network: TensorDictModule
+    value_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    value_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
 
     def __init__(
         self, actor: JointActor, critic: JointCritic, *, compile: bool = False, **kwargs: Any
