@@ -15,12 +15,17 @@ from __future__ import annotations
 import warnings
 
 import pytest
+from torchrl.objectives import LossModule
 
 from ace_torchrl import compat
 
 _CAN_SAMPLE = "torchrl < 0.14: a plain TorchRL buffer has no can_sample()"
 _ENSEMBLE = 'torchrl < 0.14: ReplayBufferEnsemble has no p="sampleable"'
 _EXTENSION = "torchrl's C++ extension (PrioritizedSampler) does not load with this torch"
+_WEIGHTS = (
+    "torchrl < 0.14: the reference, DDPGLoss itself, refuses a [B] priority weight on the "
+    "[B, N] per-agent loss (JointDDPGLoss spreads it, as torchrl >= 0.14 does)"
+)
 
 # node-id prefix -> (the feature is missing, reason)
 SKIPS: dict[str, tuple[bool, str]] = {
@@ -61,8 +66,8 @@ SKIPS: dict[str, tuple[bool, str]] = {
         _EXTENSION,
     ),
     "tests/test_equivalence.py::test_losses_gradients_and_parameters_match_the_generic_update[per]": (
-        not compat.HAS_TORCHRL_EXTENSION,
-        _EXTENSION,
+        not hasattr(LossModule, "_reduce_loss"),
+        _WEIGHTS,
     ),
     "tests/test_examples.py::test_sampler_benchmark_runs_and_prints_its_json": (
         not compat.HAS_TORCHRL_EXTENSION,

@@ -179,6 +179,23 @@ def test_the_loss_declares_ddpglosss_networks_without_warnings():
     assert not [w for w in caught if "annotations" in str(w.message)]
 
 
+def test_a_samples_priority_weight_weights_each_of_its_agents_losses():
+    # as torchrl >= 0.14's _reduce_loss spreads a [B] weight over a [B, N] loss; torchrl
+    # 0.11's _reduce refused the shapes (ValueError), so a prioritized agent could not update
+    agent, _, batch = build(aw=False, prioritized=True)
+    loss = agent.ddpg
+    loss.reduction = "none"
+    per_agent = loss(batch.clone().exclude("priority_weight"))
+    loss.reduction = "mean"
+    weighted = loss(batch.clone())
+    w = batch.get("priority_weight")[:, None].expand(256, 6)
+    for key in ("loss_value", "loss_actor"):
+        assert per_agent[key].shape == (256, 6)
+        expected = (per_agent[key] * w).sum() / w.sum()
+        torch.testing.assert_close(weighted[key], expected, **LOSS_TOL)
+        assert not torch.allclose(weighted[key], per_agent[key].mean(), rtol=1e-3)
+
+
 @pytest.mark.parametrize(
     "aw, prioritized", [(False, False), (True, False), (False, True)], ids=["ddpg", "aw", "per"]
 )

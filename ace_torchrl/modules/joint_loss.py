@@ -349,11 +349,20 @@ class JointDDPGLoss(DDPGLoss):
         self, loss: torch.Tensor, tensordict: TensorDictBase, weights: torch.Tensor | None
     ) -> torch.Tensor:
         """The loss reduced as ``DDPGLoss`` reduces it (torchrl >= 0.14 has ``_reduce_loss``,
-        which also honours loss masks; older releases reduce with ``utils._reduce``)."""
+        which also honours loss masks; older releases reduce with ``utils._reduce``).
+
+        On older releases a sample's priority weight (``[B]``) is spread over its agents'
+        losses (``[B, N]``) as ``_reduce_loss`` spreads it; their ``_reduce`` refuses the shapes.
+        """
         if hasattr(type(self), "_reduce_loss"):
             return self._reduce_loss(loss, tensordict=tensordict, weights=weights)
         from torchrl.objectives.utils import _reduce
 
+        if weights is not None and weights.shape != loss.shape:
+            while weights.ndim > loss.ndim and weights.shape[-1] == 1:
+                weights = weights.squeeze(-1)
+            weights = weights.reshape(weights.shape + (1,) * (loss.ndim - weights.ndim))
+            weights = weights.expand_as(loss)
         return _reduce(loss, self.reduction, weights=weights)
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
