@@ -30,7 +30,10 @@ critics over all agents as ours). Reported:
   round's update is priced at the matrix-product rate measured right before and right after
   it (their mean), and the reference's update ran right before ours. This VM flips between
   speeds within seconds (87 and 148 GFLOP/s in one minute), and a ratio of medians can pair
-  a fast round's update with a slow round's floor;
+  a fast round's update with a slow round's floor. ``update_rounds`` gives what they are
+  computed from: per contender (``ours``, ``reference``, ``matmuls``, ``kernels``,
+  ``compiled``), each of the ``rounds`` rounds' ms and the rates measured right before and
+  right after it;
 * ``ours_compiled_update_ms``: the same update with ``compile=True`` (the losses under
   ``torch.compile``, ``ace_torchrl.modules.joint_fused``), in the same alternating rounds,
   after its compile (``compile_s``, in this process: a warm inductor cache makes it
@@ -193,6 +196,8 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
     paired: dict[str, list[float]] = {"ours": [], "compiled": [], "kernels": []}  # over floors
+    # each round's figures as measured: a contender's ms and the rates right before and after
+    per_round: dict[str, dict[str, list]] = {name: {"ms": [], "gflops": []} for name, *_ in runs}
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
         # measured before and after each contender too, for per-round ratios to the floor
@@ -211,6 +216,8 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
                 fn.reset()  # outside the timed region
             after = matmul_gflops(operands)
             times["gflops"].append(after)
+            per_round[name]["ms"].append(ms)
+            per_round[name]["gflops"].append([before, after])
             if name in paired:
                 paired[name].append(ms / floor_update_ms(batch, (before + after) / 2))
             before = after
@@ -226,6 +233,7 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
         out["paired"]["compiled_update_over_floor"] = statistics.median(paired["compiled"])
     return {
         **out,
+        "per_round": per_round,
         "products": len(calls),
         "product_flops": flops(calls),
         "kernel_ops": n_ops,
@@ -364,6 +372,14 @@ def main(argv: list[str] | None = None) -> dict:
         "own_floor_update_ms": round(own_floor_ms, 2),
         "update_over_own_floor": round(ours_ms / own_floor_ms, 2),
         **{f"paired_{k}": round(v, 2) for k, v in times["paired"].items()},
+        "rounds": args.rounds,
+        "update_rounds": {
+            name: {
+                "ms": [round(ms, 3) for ms in r["ms"]],
+                "gflops": [[rate_figure(b), rate_figure(a)] for b, a in r["gflops"]],
+            }
+            for name, r in times["per_round"].items()
+        },
     }
     if "compiled" in times:
         result.update(

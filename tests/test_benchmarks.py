@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import runpy
+import statistics
 from pathlib import Path
 
 import pytest
@@ -169,21 +170,40 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
         rel=0.05,
     )
     _assert_rounded_ratio(result, "update_over_floor", "ours_update_ms", "flop_floor_update_ms")
-    # the same ratios round by round (each round's floor measured around its update): they
-    # measure what the ratios of medians do, so they agree within the rounds' spread. Under
-    # `make test`, two suites share the 2 cores: a rate measured seconds from another differed
-    # over 3x (5.86 against 19.07 in test-low), and once a measurement stalled 230x (CI,
-    # 2026-12-22, with the whole ratio's floor then one measurement at the first round's
-    # start). Three rounds, and the whole ratios' floor the median of all 18 measurements,
-    # keep one stall out of both sides. A wrong unit or batch in the floor is off by 16x or
-    # more.
-    for paired, whole in (
-        ("paired_update_over_floor", "update_over_floor"),
-        ("paired_compiled_update_over_floor", "compiled_update_over_floor"),
-        ("paired_update_speedup", "update_speedup"),
-        ("paired_kernels_over_floor", "kernels_over_floor"),
+    # the same ratios round by round, recomputed from the rounds' own figures: each round's
+    # contender over the floor at the mean of the rates measured right before and after it,
+    # and the reference over ours in the same round. Comparing the paired ratios with the
+    # whole ones instead would test the machine: under `make test` two suites share the 2
+    # cores, and with three rounds the two disagreed 8.5x (update_speedup 0.25, paired 2.13)
+    rounds = result["update_rounds"]
+    assert result["rounds"] == 3
+    names = {"ours", "reference", "matmuls", "kernels", "compiled"}
+    assert set(rounds) == names and all(
+        len(r["ms"]) == len(r["gflops"]) == 3 for r in rounds.values()
+    )
+    assert statistics.median(rounds["ours"]["ms"]) == pytest.approx(
+        result["ours_update_ms"], abs=0.01
+    )
+
+    def over_floor(name: str) -> float:
+        r = rounds[name]
+        floors = [result["update_gflop"] / ((b + a) / 2) * 1e3 for b, a in r["gflops"]]
+        return statistics.median(ms / f for ms, f in zip(r["ms"], floors, strict=True))
+
+    for paired, expected in (
+        ("paired_update_over_floor", over_floor("ours")),
+        ("paired_compiled_update_over_floor", over_floor("compiled")),
+        ("paired_kernels_over_floor", over_floor("kernels")),
+        (
+            "paired_update_speedup",
+            statistics.median(
+                r / o for r, o in zip(rounds["reference"]["ms"], rounds["ours"]["ms"], strict=True)
+            ),
+        ),
     ):
-        assert result[paired] > 0 and 1 / 8 < result[paired] / result[whole] < 8, paired
+        assert result[paired] > 0
+        assert result[paired] == pytest.approx(expected, rel=0.02, abs=0.01), paired
+    _assert_rounded_ratio(result, "update_speedup", "reference_update_ms", "ours_update_ms")
     # the update's products alone, timed; whether they take fewer ms than the whole update is
     # a timing claim (docs/performance.md, an idle machine), not one a contended CI can test
     assert result["update_matmuls_ms"] > 0
