@@ -195,9 +195,8 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
     ]
     if fused is not None:
         runs.append(("compiled", ours_compiled, SAMPLE_CHUNK, 1))
-    paired: dict[str, list[float]] = {"ours": [], "compiled": [], "kernels": []}  # over floors
-    # each round's figures as measured: a contender's ms and the rates right before and after
-    per_round: dict[str, dict[str, list]] = {name: {"ms": [], "gflops": []} for name, *_ in runs}
+    # the rates measured right before and right after each contender's round
+    brackets: dict[str, list[tuple[float, float]]] = {name: [] for name, *_ in runs}
     for _ in range(rounds):
         # the floor's matrix-product rate, in the same rounds: the VM's rate drifts. It is
         # measured before and after each contender too, for per-round ratios to the floor
@@ -216,24 +215,28 @@ def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = Tru
                 fn.reset()  # outside the timed region
             after = matmul_gflops(operands)
             times["gflops"].append(after)
-            per_round[name]["ms"].append(ms)
-            per_round[name]["gflops"].append([before, after])
-            if name in paired:
-                paired[name].append(ms / floor_update_ms(batch, (before + after) / 2))
+            brackets[name].append((before, after))
             before = after
     out = {k: statistics.median(v) for k, v in times.items() if v}
+
+    def paired_over_floor(name: str) -> float:  # each round at the mean of the rates around it
+        measured = zip(times[name], brackets[name], strict=True)
+        return statistics.median(
+            ms / floor_update_ms(batch, (b + a) / 2) for ms, (b, a) in measured
+        )
+
     # the reference over ours, round by round (the two ran back to back)
     speedups = [r / o for r, o in zip(times["reference"], times["ours"], strict=True)]
     out["paired"] = {
-        "update_over_floor": statistics.median(paired["ours"]),
+        "update_over_floor": paired_over_floor("ours"),
         "update_speedup": statistics.median(speedups),
-        "kernels_over_floor": statistics.median(paired["kernels"]),
+        "kernels_over_floor": paired_over_floor("kernels"),
     }
-    if paired["compiled"]:
-        out["paired"]["compiled_update_over_floor"] = statistics.median(paired["compiled"])
+    if fused is not None:
+        out["paired"]["compiled_update_over_floor"] = paired_over_floor("compiled")
     return {
         **out,
-        "per_round": per_round,
+        "per_round": {name: {"ms": times[name], "gflops": brackets[name]} for name in brackets},
         "products": len(calls),
         "product_flops": flops(calls),
         "kernel_ops": n_ops,
