@@ -143,6 +143,19 @@ class TestMultiprocessWrites:
         assert _run_writers(rb, n=1) == ["ok"]
         assert sampler.window_size == 20 and (rb.sample()["tag"] == 1).all()
 
+    @pytest.mark.parametrize("method", ["fork", "spawn"])
+    def test_a_compilable_storage_keeps_other_processes_writes_out_of_the_window(self, method):
+        """A ``compilable=True`` storage's length and rows stay private to each process, though
+        TorchRL's ``_fork_safe()`` answers True for it: a write there, while screening, is
+        refused rather than entering a window the owner would draw old rows from."""
+        storage = LazyTensorStorage(200, compilable=True)
+        rb = ScreenedReplayBuffer(storage=storage, batch_size=8, min_window=1)
+        rb.extend(items(100, 0))
+        rb.mark_change()
+        answers = _run_writers(rb, n=1, method=method)
+        assert answers[0].startswith("RuntimeError"), answers
+        assert not rb.sampler.is_shared and rb.window_size == 0 and not rb.can_sample()
+
     def test_sharing_needs_a_bounded_capacity(self):
         with pytest.raises(ValueError, match="capacity=None"):
             ChangePointSampler().share_memory_()

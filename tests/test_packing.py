@@ -109,3 +109,23 @@ def test_joint_layout_padding_masks_drop_the_observation_padding():
     for key in joint.keys(True, True):
         assert torch.equal(out.get(key), joint.get(key)), key
     assert out[JOINT, "observation"].shape == (20, 6, 24)
+
+
+def test_one_item_by_int_index_with_scalar_leaves():
+    """``rb[1]`` returns the item without a batch dimension, as ``rb[[1]][0]``; per-item
+    scalars (a reward of shape ``[]``, a flag) unpack too."""
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=PackTransitions())
+    gen = torch.Generator().manual_seed(0)
+    data = TensorDict(
+        {
+            "obs": torch.randn(4, 3, generator=gen),
+            "reward": torch.randn(4, generator=gen),
+            "done": torch.tensor([True, False, True, False]),
+        },
+        [4],
+    )
+    rb.extend(data)
+    one, row = rb[1], rb[[1]][0]
+    assert one.batch_size == () and one["reward"].shape == () and one["done"].shape == ()
+    for key in ("obs", "reward", "done"):
+        assert torch.equal(one[key], row[key]) and torch.equal(one[key], data[1][key])

@@ -263,3 +263,54 @@ class TestBadInput:
         sampler.mark_change()
         with pytest.raises(ValueError, match="ndim=1"):
             sampler.extend(torch.zeros(4, 2, dtype=torch.long))
+
+
+def test_a_key_given_as_a_one_element_tuple_is_a_field_not_slots():
+    """TorchRL reads ``rb[("tag",)] = ...`` as the key ``"tag"``: every item's field."""
+    rb = make_rb(capacity=20, min_window=1)
+    rb.extend(data(20, 0))
+    rb.mark_change()
+    rb[("tag",)] = torch.ones(20)
+    assert rb.window_size == 0 and (rb.storage.get(torch.arange(20))["tag"] == 1).all()
+    rb[(torch.tensor([3, 4]),)] = data(2, 5)  # (slots,) are slots
+    assert rb.window_size == 2 and (rb.sample(8)["tag"] == 5).all()
+
+
+def test_a_capacity_read_from_the_storage_follows_a_new_storage():
+    """``capacity=None`` reads the storage's; a new, larger storage is read again, as
+    RandomSampler takes any storage. A capacity passed by the user still has to match."""
+    sampler = ChangePointSampler(min_window=1)
+    small, large = LazyTensorStorage(10), LazyTensorStorage(20)
+    small.set(torch.arange(5), data(5, 0))
+    large.set(torch.arange(15), data(15, 1))
+    sampler.sample(small, 2)
+    assert sampler.capacity == 10
+    index, _ = sampler.sample(large, 64)
+    assert sampler.capacity == 20 and int(index.max()) >= 10
+    fixed = ChangePointSampler(10, min_window=1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(20), sampler=fixed, batch_size=2)
+    rb.extend(data(5, 0))
+    with pytest.raises(ValueError, match=r"capacity=10\) does not match"):
+        rb.sample()
+
+
+def test_a_failed_check_fails_the_same_way_on_every_call():
+    """TorchRL's _init consumes the components it was given: a second call must not build
+    default ones and report those."""
+    rb = ScreenedReplayBuffer(
+        storage=LazyTensorStorage(10),
+        sampler=ChangePointSampler(capacity=5),
+        delayed_init=True,
+        batch_size=2,
+    )
+    for _ in range(2):
+        with pytest.raises(ValueError, match=r"capacity=5\) does not match"):
+            rb.extend(data(3, 0))
+
+
+def test_an_empty_draw_from_an_empty_window():
+    """``sample(0)`` is an empty batch, as RandomSampler's, even right after a change."""
+    rb = make_rb(capacity=20, batch=None)
+    rb.extend(data(20, 0))
+    rb.mark_change()
+    assert rb.sample(0).batch_size == (0,)

@@ -50,6 +50,31 @@ def test_get_is_lazy_tensor_storages(n, index):
     assert_same(filled(RowGatherStorage, n).get(index), filled(LazyTensorStorage, n).get(index))
 
 
+def test_nested_groups_keep_their_own_batch_dimensions():
+    """A MARL buffer's ``"agents"`` group is ``[n, n_agents]``: sampled, ``[k, n_agents]``."""
+    gen = torch.Generator().manual_seed(1)
+    data = TensorDict(
+        {
+            "agents": TensorDict({"obs": torch.randn(30, 3, 4, generator=gen)}, [30, 3]),
+            "next": {"agents": TensorDict({"r": torch.randn(30, 3, 1, generator=gen)}, [30, 3])},
+            "t": torch.arange(30),
+        },
+        [30],
+    )
+    index = torch.tensor([5, 0, 3, 5])
+    out = {}
+    for cls in (RowGatherStorage, LazyTensorStorage):
+        storage = cls(50)
+        storage.set(torch.arange(30), data)
+        out[cls] = storage.get(index)
+    assert out[RowGatherStorage]["agents"].batch_size == (4, 3)
+    assert out[RowGatherStorage]["next", "agents"].batch_size == (4, 3)
+    assert_same(out[RowGatherStorage], out[LazyTensorStorage])
+    for key in ("agents", ("next", "agents")):
+        a, b = out[RowGatherStorage].get(key), out[LazyTensorStorage].get(key)
+        assert a.batch_size == b.batch_size
+
+
 def test_rows_past_the_filled_length_raise_as_in_torchrl():
     with pytest.raises(IndexError):  # the reference behaviour
         filled(LazyTensorStorage).get(torch.tensor([40]))

@@ -62,6 +62,8 @@ os.register_at_fork(before=_share_before_fork)
 def _content_shared(storage: Any) -> bool:
     """Whether another process sees this tensor storage's writes: TorchRL's ``_fork_safe()``
     where it has one (0.15), else the same test: every CPU leaf memory-mapped or shared."""
+    if getattr(storage, "_compilable", False):
+        return False  # its length and content stay private to each process (TorchRL 0.15)
     fork_safe = getattr(storage, "_fork_safe", None)
     if fork_safe is not None:
         return bool(fork_safe())
@@ -124,6 +126,8 @@ class WindowState:
             return
         if getattr(storage, "_storage", None) is None or self._capacity >= 2**31:
             return  # not a tensor storage (a ListStorage cannot be shared)
+        if getattr(storage, "_compilable", False):
+            return  # a compilable storage's writes stay in the process that makes them
         if spawn or _content_shared(storage):
             self.share_memory_()
 
@@ -171,7 +175,7 @@ class WindowState:
         window = _first_occurrences(window[window >= 0])
         self._end_screening()
         if capacity > 0 and self._capacity is None:
-            self._capacity = capacity
+            self._capacity, self._capacity_learned = capacity, True
         self._m[_CHANGES] = int(state_dict.get("num_changes", 0))
         if bool(state_dict.get("screening", False)):
             changes = self.num_changes

@@ -164,7 +164,7 @@ class PackTransitions(Transform):
         for (key, shape, dtype), size in zip(self._layout, sizes, strict=True):
             numel = math.prod(shape)
             if dtype == torch.bool and self._bitpack:
-                value = bits[..., bit : bit + numel].reshape(*lead, *shape)
+                value = bits[..., bit : bit + numel].reshape((*lead, *shape))
                 bit += numel
             else:
                 value = packed[..., start : start + size]
@@ -173,7 +173,7 @@ class PackTransitions(Transform):
                     full = value.new_zeros(*lead, numel)
                     full[..., real.to(full.device)] = value
                     value = full
-                value = value.reshape(*lead, *shape)
+                value = value.reshape((*lead, *shape))
                 if dtype == torch.bool:
                     value = value > 0.5
                 elif dtype != torch.float32:

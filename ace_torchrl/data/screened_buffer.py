@@ -92,6 +92,9 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
     def _init(self) -> None:
         if self._initialized:
             return
+        failed = self.__dict__.get("_init_error")
+        if failed is not None:  # TorchRL's _init consumed the components: the same error again
+            raise failed
         super()._init()
         try:
             if not isinstance(self._sampler, ChangePointSampler):
@@ -99,8 +102,9 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
             self._sampler._see(self._storage)  # capacity, ndim, shared_init
             if self.shared:
                 self._sampler.share_memory_()
-        except Exception:
+        except Exception as error:
             self._initialized = False
+            self._init_error = error
             raise
 
     def _ensure_init(self) -> None:
@@ -131,10 +135,10 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
 
     def __setitem__(self, index: Any, value: Any) -> None:
         super().__setitem__(index, value)
-        if isinstance(index, str) or (isinstance(index, tuple) and len(index) != 1):
-            return  # a key (or key path): one field of every item, not new transitions
-        if isinstance(index, tuple):
-            index = index[0]
+        if isinstance(index, tuple) and len(index) == 1 and not isinstance(index[0], str):
+            index = index[0]  # (slots,): the slots
+        if isinstance(index, (str, tuple)):
+            return  # a key or key path (TorchRL reads ("x",) as one): one field of every item
         with self._replay_lock, self._write_lock:
             if self._sampler.screening:
                 self._sampler.extend(self._written_slots(index))

@@ -152,6 +152,7 @@ class ChangePointSampler(WindowState, Sampler):
         screened_key: NestedKey | None = None,
     ) -> None:
         self._capacity = _check_positive(capacity, "capacity")
+        self._capacity_learned = False  # read from a storage: a new storage may change it
         self._min_window = _check_positive(min_window, "min_window")
         self._screened_key = screened_key
         self._meta = _new_meta()
@@ -352,8 +353,9 @@ class ChangePointSampler(WindowState, Sampler):
         self._device = torch.device("cpu" if device in (None, "auto") else device)
         if self._ndim == 1:
             max_size = int(storage.max_size)
-            if self._capacity is None:
-                self._learn_capacity(max_size)
+            learned = getattr(self, "_capacity_learned", False) and not self._shared
+            if self._capacity is None or (learned and self._capacity != max_size):
+                self._learn_capacity(max_size)  # a new storage (set_storage): its capacity
             elif self._capacity != max_size:
                 raise ValueError(
                     f"ChangePointSampler(capacity={self._capacity}) does not match the storage "
@@ -367,7 +369,7 @@ class ChangePointSampler(WindowState, Sampler):
         self._storage_ref = weakref.ref(storage)
 
     def _learn_capacity(self, capacity: int) -> None:
-        self._capacity = capacity
+        self._capacity, self._capacity_learned = capacity, True
         n = self.window_size
         top = int(self._window[:n].max()) if n else -1
         if top >= capacity:
@@ -428,7 +430,9 @@ class ChangePointSampler(WindowState, Sampler):
                 "more before sampling: the buffer's can_sample() is False until then, so a "
                 "training loop can skip its update steps (or lower min_window)."
             )
-        if start >= 0:  # one run of slots: draw inside it directly
+        if batch_size == 0:  # as RandomSampler: an empty draw, even from an empty window
+            index = torch.empty(0, dtype=torch.long)
+        elif start >= 0:  # one run of slots: draw inside it directly
             index = torch.randint(start, start + n, (batch_size,), generator=self._rng)
             if self._capacity is not None and start + n > self._capacity:
                 index.remainder_(self._capacity)

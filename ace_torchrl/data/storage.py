@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict import is_tensor_collection
+from tensordict import TensorDict, is_tensor_collection
 from torchrl.data import LazyTensorStorage
 
 __all__ = ["RowGatherStorage"]
@@ -26,7 +26,8 @@ class RowGatherStorage(LazyTensorStorage):
 
     Everything else (construction, writing, ``state_dict``, checkpointers, other indices:
     ints, slices, tuples, negative entries, storages with more than one batch dimension or
-    non-tensor leaves) is TorchRL's ``LazyTensorStorage``. An index at or past the filled
+    non-tensor leaves) is TorchRL's ``LazyTensorStorage``. Nested tensordicts keep their
+    own batch dimensions, as in ``storage[index]``. An index at or past the filled
     length raises, as TorchRL's does.
 
     Examples:
@@ -54,7 +55,24 @@ class RowGatherStorage(LazyTensorStorage):
                 if not self._is_full:  # the filled rows only, as TorchRL's get
                     storage = storage[: self._len_along_dim0]
                 index = index.to(storage.device) if storage.device is not None else index
-                return storage.apply(
-                    lambda t: t.index_select(0, index), batch_size=index.shape, call_on_nested=False
-                )
+                if all(type(t) is torch.Tensor for t in storage.values()):
+                    return storage.apply(
+                        lambda t: t.index_select(0, index),
+                        batch_size=index.shape,
+                        call_on_nested=False,
+                    )
+                if all(
+                    type(t) is TensorDict for t in storage.values(True) if is_tensor_collection(t)
+                ):
+                    return _gather(storage, index)
         return super().get(index)
+
+
+def _gather(td: TensorDict, index: torch.Tensor) -> TensorDict:
+    """``td[index]`` by ``index_select``, each nested tensordict keeping its own batch
+    dimensions after the first (``apply(batch_size=...)`` would give them the root's)."""
+    out = {
+        key: _gather(value, index) if is_tensor_collection(value) else value.index_select(0, index)
+        for key, value in td.items()
+    }
+    return TensorDict(out, batch_size=(*index.shape, *td.batch_size[1:]), device=td.device)
