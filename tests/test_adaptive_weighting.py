@@ -180,6 +180,65 @@ class TestAdaptiveWeightingLoss:
             "weight_redrawn_frac",
         } <= set(out.keys())
 
+    @pytest.mark.parametrize("case", ["mask", "priority", "mask+priority", "sum", "none"])
+    def test_unit_weights_give_the_wrapped_losss_own_actor_loss(self, case, monkeypatch):
+        """With every weight 1, AW's actor loss is the wrapped loss's, however that reduces:
+        a loss mask, prioritized replay's weights, ``reduction="sum"`` or ``"none"``."""
+        ddpg = single_agent_ddpg()
+        ddpg.reduction = {"sum": "sum", "none": "none"}.get(case, "mean")
+        aw = AdaptiveWeightingLoss(ddpg, m=1)
+        aw.on_change()
+        aw.benchmark.add_episodes([torch.tensor([0.0])])
+        monkeypatch.setattr(
+            aw, "_weights", lambda r: (torch.ones_like(r), torch.zeros_like(r, dtype=torch.bool))
+        )
+        td = single_agent_batch(8)
+        if "mask" in case:
+            td["collector", "mask"] = torch.tensor([True] * 4 + [False] * 4)
+        if "priority" in case:
+            td["priority_weight"] = torch.tensor([0.1] * 4 + [1.0] * 4)
+        ref, _ = ddpg.loss_actor(td.clone())
+        out = aw(td.clone())
+        assert out["aw_active"].item() == 1.0
+        torch.testing.assert_close(out["loss_actor"], ref, rtol=1e-6, atol=1e-7)
+
+    def test_weights_and_priority_weights_multiply(self):
+        """``sum(w * p * l) / sum(p)``: AW's weight on prioritized replay's weighted mean."""
+        ddpg = single_agent_ddpg()
+        aw = AdaptiveWeightingLoss(ddpg, mode="robust", m=2)
+        aw.on_change()
+        aw.benchmark.add_episodes([torch.tensor([0.2, -0.2]), torch.tensor([0.5, 0.0])])
+        td = single_agent_batch()
+        td["priority_weight"] = torch.linspace(0.1, 1.0, 32)
+        plain = copy.deepcopy(ddpg)
+        plain.use_prioritized_weights = False
+        plain.reduction = "none"
+        per_sample, _ = plain.loss_actor(td.clone())
+        w = aw.weights(td["next", "reward"].squeeze(-1))
+        p = td["priority_weight"]
+        torch.testing.assert_close(
+            aw(td.clone())["loss_actor"], (w * p * per_sample).sum() / p.sum()
+        )
+
+    @pytest.mark.parametrize("shape", [(4, 1), (4,)])
+    @pytest.mark.parametrize("n_agents", [3, 4])  # B != N and B == N
+    def test_a_shared_reward_lines_up_with_the_samples_not_the_agents(self, shape, n_agents):
+        """Per-agent losses are ``[B, N]``; a reward of ``[B, 1]`` or ``[B]`` is each sample's,
+        for all of its agents (not each agent's across samples)."""
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=1)
+        reward = torch.arange(1.0, 5.0)
+        td = TensorDict({"next": {"reward": reward.reshape(shape)}}, [4])
+        got = aw._sample_rewards(td, torch.Size([4, n_agents]))
+        torch.testing.assert_close(got, reward[:, None].expand(4, n_agents))
+
+    def test_a_per_agent_reward_stays_per_agent(self):
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=1)
+        reward = torch.arange(12.0).reshape(4, 3, 1)
+        td = TensorDict({"next": {"reward": reward}}, [4])
+        torch.testing.assert_close(aw._sample_rewards(td, torch.Size([4, 3])), reward.squeeze(-1))
+        with pytest.raises(ValueError, match="does not match the per-sample actor loss"):
+            aw._sample_rewards(td, torch.Size([4, 4]))
+
     def test_never_touches_priority_weight(self):
         ddpg = single_agent_ddpg()
         ddpg.use_prioritized_weights = False

@@ -5,6 +5,7 @@ BenchMARL 1.5.2 needs torchrl < 0.12, so these run in the low-end venv (`make te
 
 from __future__ import annotations
 
+import math
 import runpy
 import subprocess
 import sys
@@ -160,6 +161,67 @@ class TestOneChange:
         assert "env_steps_per_s" in capsys.readouterr().out
 
 
+class TestAwStop:
+    def test_each_aw_group_has_a_detector_fed_since_the_change(self, finished):
+        experiment, callback, _ = finished
+        assert experiment.algorithm.aw_stop == "steady"
+        assert set(callback.aw_detectors) == set(experiment.group_map)
+        for group, detector in callback.aw_detectors.items():
+            assert detector.since == 8  # reset at the change
+            assert detector._ep == [12.0, 16.0, 20.0, 24.0], group  # the 4 post-change batches
+            assert all(math.isfinite(y) for y in detector._y)
+            assert not detector.converged  # 16 episodes: far from its 5,000-episode hold
+
+    def test_a_settled_curve_switches_its_groups_aw_off(self, tmp_path):
+        experiment, callback = _tiny(tmp_path)
+        experiment.config.max_n_frames = 12 * 25  # to the change (episode 8) and one more
+        experiment.run()
+        (group, other) = sorted(experiment.group_map)
+        assert experiment.losses[group].active and experiment.losses[other].active
+        callback.aw_detectors[group].converged = True  # as OnlineSteadyState reports it
+        batch = experiment.replay_buffers[group].sample()
+        assert experiment.losses[group](batch)["aw_active"].item() == 0.0
+        assert not experiment.losses[group].active and experiment.losses[other].active
+        state = {}
+        callback.on_state_dict(state)
+        assert state["ace_aw_detectors"][group]["converged"]
+        experiment.close()
+
+    def test_never_keeps_aw_to_the_next_change(self, tmp_path):
+        built, _ = _tiny(tmp_path)
+        algorithm = MaddpgAceConfig(**{**vars(built.algorithm_config), "aw_stop": "never"})
+        callback = EnvChangeCallback()
+        experiment = Experiment(
+            task=built.task,
+            algorithm_config=algorithm,
+            model_config=built.model_config,
+            seed=0,
+            config=built.config,
+            callbacks=[callback],
+        )
+        assert callback.aw_detectors == {}
+        assert all(loss.stop_criterion is None for loss in experiment.losses.values())
+        for e in (built, experiment):
+            e.close()
+
+    def test_a_bad_value_is_named(self):
+        with pytest.raises(ValueError, match="aw_stop must be one of"):
+            MaddpgAceConfig(aw_stop="soon")
+
+    def test_collect_with_grad_is_refused(self, tmp_path):
+        experiment, _ = _tiny(tmp_path)
+        experiment.config.collect_with_grad = True
+        with pytest.raises(ValueError, match="collect_with_grad=true"):
+            Experiment(
+                task=experiment.task,
+                algorithm_config=experiment.algorithm_config,
+                model_config=experiment.model_config,
+                seed=0,
+                config=experiment.config,
+                callbacks=[EnvChangeCallback()],
+            )
+
+
 class TestCheckpoint:
     def test_round_trip_restores_es_aw_and_the_phase(self, finished):
         experiment, callback, _ = finished
@@ -181,6 +243,9 @@ class TestCheckpoint:
             for k, v in a.state_dict().items():
                 if isinstance(v, torch.Tensor):
                     assert torch.equal(v, b.state_dict()[k]), k
+            assert (
+                again.aw_detectors[group].state_dict() == callback.aw_detectors[group].state_dict()
+            )
         assert (restored.collector.env.rollout(2)["phase"] == 1).all()  # the env's phase too
         restored.close()
 

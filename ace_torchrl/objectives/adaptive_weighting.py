@@ -324,7 +324,7 @@ class AdaptiveWeightingLoss(LossModule):
             reward = self._sample_rewards(tensordict, per_sample.shape)
             w, redrawn = self._weights(reward)
             w = w.to(per_sample.dtype)
-            loss_actor = (w * per_sample).mean()
+            loss_actor = self._reduce_weighted(w * per_sample, tensordict)
             w_mean, w_abs = w.mean().detach(), w.abs().mean().detach()
             redrawn_frac = redrawn.float().mean()
         metadata.update(meta_actor)
@@ -350,8 +350,10 @@ class AdaptiveWeightingLoss(LossModule):
         """The sampled transitions' rewards, aligned with the per-sample actor losses."""
         key = unravel_key(("next", self.tensor_keys.reward))
         reward = tensordict.get(key).detach()
-        if reward.shape != shape and reward.shape[-1:] == (1,):
-            reward = reward.squeeze(-1)
+        while reward.ndim > len(shape) and reward.shape[-1] == 1:
+            reward = reward.squeeze(-1)  # [B, 1] for a loss of [B]
+        if reward.ndim < len(shape):  # a shared [B] reward for per-agent losses [B, N]
+            reward = reward.reshape(reward.shape + (1,) * (len(shape) - reward.ndim))
         if reward.shape != shape:
             try:
                 reward = reward.expand(shape)
@@ -362,6 +364,38 @@ class AdaptiveWeightingLoss(LossModule):
                     "set_keys(reward=...) to the group's reward"
                 ) from None
         return reward
+
+    def _reduce_weighted(self, weighted: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """``weighted`` (the unreduced actor loss, times AW's weights) reduced as the wrapped
+        loss reduces its own: with unit weights, exactly its actor loss.
+
+        The unreduced loss already holds the loss mask (masked samples are 0) and the priority
+        weights; a ``"mean"`` divides by what the wrapped loss divides by, the masked samples'
+        priority weights summed (their count without priorities, all samples without a mask).
+        """
+        reduction = self.loss.reduction
+        if reduction == "none":
+            return weighted
+        total = weighted.sum()
+        if reduction == "sum":
+            return total
+        priority = self.loss._maybe_get_priority_weight(tensordict)
+        masks = self.loss._loss_mask_keys() if hasattr(self.loss, "_loss_mask_keys") else ()
+        if priority is None and all(tensordict.get(k, None) is None for k in masks):
+            return weighted.mean()  # the common case, as before: the plain mean
+        ones = torch.ones_like(weighted)
+        if hasattr(self.loss, "_reduce_loss"):  # torchrl >= 0.14: masks and priority weights
+            count = self.loss._reduce_loss(
+                ones, tensordict=tensordict, reduction="sum", weights=priority
+            )
+        elif priority is not None:  # older releases: priority weights only
+            while priority.ndim > ones.ndim and priority.shape[-1] == 1:
+                priority = priority.squeeze(-1)
+            priority = priority.reshape(priority.shape + (1,) * (ones.ndim - priority.ndim))
+            count = priority.expand_as(ones).sum()
+        else:
+            count = ones.sum()
+        return total / count.clamp_min(torch.finfo(total.dtype).tiny)
 
     def _per_sample_actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The wrapped loss's actor loss, unreduced (its own code, reduction ``"none"``)."""

@@ -32,7 +32,10 @@ from ace_torchrl.objectives import (
     RewardBenchmark,
 )
 
-__all__ = ["MaddpgAce", "MaddpgAceConfig"]
+__all__ = ["AW_STOPS", "MaddpgAce", "MaddpgAceConfig"]
+
+#: when a group's AW switches off before ``aw_max_duration`` (see :class:`MaddpgAce`)
+AW_STOPS = ("steady", "never")
 
 
 class MaddpgAce(Maddpg):
@@ -48,8 +51,13 @@ class MaddpgAce(Maddpg):
         aw_mode: one of :data:`~ace_torchrl.objectives.AW_MODES`.
         aw_reward: the ``rew_i`` AW weighs by, one of :data:`~ace_torchrl.objectives.AW_REWARDS`.
         aw_m: episodes per benchmark refresh (the paper's ``m``).
-        aw_max_duration: AW switches off this many episodes after a change (``None``: at the
-            next change only).
+        aw_max_duration: AW switches off at the latest this many episodes after a change
+            (``None``: no limit).
+        aw_stop: ``"steady"``: each group's AW switches off once its team's episode-reward
+            curve has settled since the change (:class:`~ace_torchrl.metrics.OnlineSteadyState`,
+            fed by :class:`~ace_torchrl.integrations.benchmarl.EnvChangeCallback`, as the
+            runner's ``aw_stop="steady"``); ``"never"``: only ``aw_max_duration`` or the next
+            change ends it.
         **kwargs: BenchMARL's MADDPG options and ``experiment``.
     """
 
@@ -62,6 +70,7 @@ class MaddpgAce(Maddpg):
         aw_reward: str,
         aw_m: int,
         aw_max_duration: int | None,
+        aw_stop: str = "steady",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
@@ -72,6 +81,7 @@ class MaddpgAce(Maddpg):
         self.aw_reward = aw_reward
         self.aw_m = aw_m
         self.aw_max_duration = aw_max_duration
+        self.aw_stop = aw_stop
         self._check()
 
     def _check(self) -> None:
@@ -164,6 +174,7 @@ class MaddpgAceConfig(MaddpgConfig):
     aw_reward: str = DEFAULT_AW_REWARD
     aw_m: int = 100
     aw_max_duration: int | None = None
+    aw_stop: str = "steady"
 
     def __post_init__(self) -> None:
         if self.aw_mode not in AW_MODES:
@@ -172,6 +183,8 @@ class MaddpgAceConfig(MaddpgConfig):
             raise ValueError(
                 f"maddpg_ace: aw_reward must be one of {AW_REWARDS}, got {self.aw_reward!r}"
             )
+        if self.aw_stop not in AW_STOPS:
+            raise ValueError(f"maddpg_ace: aw_stop must be one of {AW_STOPS}, got {self.aw_stop!r}")
         for name in ("aw_m", "min_window", "aw_max_duration"):
             value = getattr(self, name)
             if value is None and name != "aw_m":

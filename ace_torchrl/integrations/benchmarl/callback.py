@@ -13,15 +13,18 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from benchmarl.experiment.callback import Callback
 from tensordict import TensorDictBase
 
-from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
+from ace_torchrl.metrics import OnlineSteadyState
+from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys, episode_values
 from ace_torchrl.trainers import EnvChangeHook
 
 __all__ = ["EnvChangeCallback"]
 
 _STATE_KEY = "ace_env_change"
+_DETECTORS_KEY = "ace_aw_detectors"
 
 
 class _Envs:
@@ -41,13 +44,17 @@ class EnvChangeCallback(Callback):
 
     At each change every group's buffer that screens (``mark_change``) and every AW loss
     (``on_change``) is told. Each batch's finished episodes feed the AW losses' benchmarks
-    (with the return-to-go/episode-return keys written first where ``aw_reward`` needs them).
+    (with the return-to-go/episode-return keys written first where ``aw_reward`` needs them)
+    and, with ``maddpg_ace``'s ``aw_stop="steady"``, one
+    :class:`~ace_torchrl.metrics.OnlineSteadyState` per AW group on its team's mean episode
+    reward: that group's AW switches off once the curve has settled since the change.
     The schedule comes from the task (:meth:`AceTagClass.schedule`) or is given here. The
     fired changes are saved in BenchMARL's checkpoint (the ES and AW state is in the
     buffers' and losses' own state) and restored with it.
 
     Before training, a schedule whose change falls outside the experiment's frames is
-    refused, naming the change.
+    refused, naming the change, and so is ``collect_with_grad=true`` (its rollouts carry on
+    from the last step, so a change could not take effect at the next batch).
 
     Args:
         schedule: a :class:`~ace_torchrl.envs.ChangeSchedule` (default: the task's).
@@ -64,6 +71,8 @@ class EnvChangeCallback(Callback):
         self.schedule = schedule
         self.hook: EnvChangeHook | None = None
         self._trained: set[str] = set()
+        #: per AW group with aw_stop="steady": has its team's curve settled since the change?
+        self.aw_detectors: dict[str, OnlineSteadyState] = {}
 
     # ---------------------------------------------------------------- set-up
     def on_setup(self) -> None:
@@ -87,13 +96,36 @@ class EnvChangeCallback(Callback):
                     "episodes): raise experiment.max_n_frames or set the task's episodes to "
                     "the experiment's"
                 )
+        if exp.config.collect_with_grad:
+            raise ValueError(
+                "EnvChangeCallback: experiment.collect_with_grad=true collects without a "
+                "collector, continuing each rollout from its last step, so a change could "
+                "not be played from the next batch on: set experiment.collect_with_grad=false"
+            )
         env = exp.collector.env
+        self._set_up_aw_stop()
         self.hook = EnvChangeHook(
             schedule,
             _Envs(env, exp.test_env),
             on_change=[self._tell],
             collector=exp.collector,
         )
+
+    def _set_up_aw_stop(self) -> None:
+        if getattr(self.experiment.algorithm, "aw_stop", "never") != "steady":
+            return
+        for group, loss in self._aw_losses().items():
+            detector = self.aw_detectors[group] = OnlineSteadyState()
+            loss.stop_criterion = lambda d=detector: d.converged
+
+    def _feed_aw_detectors(self, batch: TensorDictBase) -> None:
+        """Each AW group's team return (summed over the episode, averaged over the agents and
+        over the batch's finished episodes), at the episode count, as the runner feeds it."""
+        for group, detector in self.aw_detectors.items():
+            returns = episode_values(batch, ("next", group, "episode_reward"), per_episode=True)
+            if returns:
+                mean = torch.stack([r.mean() for r in returns]).mean()
+                detector.update(self.hook.episodes, float(mean))
 
     def _ready(self) -> EnvChangeHook:
         if self.hook is None:
@@ -107,6 +139,7 @@ class EnvChangeCallback(Callback):
     def on_batch_collected(self, batch: TensorDictBase) -> None:
         self._ready().count(batch)
         self._trained.clear()
+        self._feed_aw_detectors(batch)
         losses = self._aw_losses()
         if not losses:
             return
@@ -126,6 +159,8 @@ class EnvChangeCallback(Callback):
                 buffer.mark_change()
         for loss in self._aw_losses().values():
             loss.on_change()
+        for detector in self.aw_detectors.values():
+            detector.reset(episodes)
 
     def _aw_losses(self) -> dict[str, AdaptiveWeightingLoss]:
         return {
@@ -137,6 +172,7 @@ class EnvChangeCallback(Callback):
     # ----------------------------------------------------------- checkpoints
     def on_state_dict(self, state_dict: dict[str, Any]) -> None:
         state_dict[_STATE_KEY] = self._ready().state_dict()
+        state_dict[_DETECTORS_KEY] = {g: d.state_dict() for g, d in self.aw_detectors.items()}
 
     def on_load_state_dict(self, state_dict: dict[str, Any]) -> None:
         hook = self._ready()
@@ -146,6 +182,10 @@ class EnvChangeCallback(Callback):
                 "without this callback"
             )
         hook.load_state_dict(state_dict[_STATE_KEY])
+        saved = state_dict.get(_DETECTORS_KEY, {})  # absent from checkpoints before aw_stop
+        for group, detector in self.aw_detectors.items():
+            if group in saved:
+                detector.load_state_dict(saved[group])
 
     def __getstate__(self) -> dict[str, Any]:
         # BenchMARL pickles its callbacks beside the checkpoints: keep only the settings.

@@ -15,4 +15,5 @@ adaptive_weighting: True # Adaptive Weighting of the actor loss after a change
 aw_mode: "robust"        # paper_signed | one_plus | robust
 aw_reward: "return_to_go" # step | return_to_go | episode_return
 aw_m: 100                # episodes per benchmark refresh
-aw_max_duration: null    # episodes after a change until AW switches off (null: until the next change)
+aw_max_duration: null    # AW switches off at the latest this many episodes after a change (null: no limit)
+aw_stop: "steady"        # steady: a group's AW switches off once its team's curve settles; never
