@@ -78,6 +78,15 @@ def test_train_writes_the_run_directory_and_prints_phases(tmp_path, capsys):
         (["aw_mode=softmax"], "aw_mode='softmax' is not allowed"),
         (["noise=brownian"], "noise='brownian' is not allowed"),
         (["--device", "tpu"], "device='tpu' is not allowed"),
+        (["--device", "cuda:x"], "device='cuda:x' is not allowed"),
+        (["lr_actor=inf"], "lr_actor=inf is not allowed: a finite number > 0"),
+        (["noise_sigma_init=inf"], "noise_sigma_init=inf is not allowed"),
+        (["max_grad_norm=inf"], "max_grad_norm=inf is not allowed"),
+        (
+            ["batch_size=64", "buffer_size=400", "learning_starts=500"],
+            "learning_starts=500 is not allowed: at most buffer_size=400",
+        ),
+        (["wandb_project=a/b"], "wandb_project='a/b' is not allowed"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, words):
@@ -124,3 +133,24 @@ def test_an_explicit_torchrl_logging_level_is_kept(tmp_path, torchrl_level, monk
     torchrl_level.setLevel(logging.INFO)
     assert main(["train", "--run-dir", str(tmp_path / "run"), *TINY]) == 0
     assert torchrl_level.isEnabledFor(logging.INFO)
+
+
+def test_key_value_pairs_may_sit_between_options(tmp_path):
+    """``train a=1 --seed 2 b=2``: every pair is read, wherever it sits among the options."""
+    run_dir = tmp_path / "run"
+    head, rest = TINY[:5], TINY[5:]  # --episodes 60 --num-envs 10 --no-progress | key=value ...
+    argv = ["train", rest[0], "--run-dir", str(run_dir), *rest[1:3], "--seed", "2", *rest[3:]]
+    assert main([*argv, *head]) == 0
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["seed"] == 2 and config["batch_size"] == 64 and config["num_cells"] == [16, 16]
+    assert config["eval_every"] == 20 and config["episodes"] == 60
+
+
+def test_an_env_error_is_not_blamed_on_env_options(tmp_path, capsys, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    code = main(["train", "--run-dir", str(tmp_path / "run"), "--device", "cuda", *TINY])
+    err = capsys.readouterr().err
+    assert code == 2 and "device='cuda' was asked for but CUDA is not available" in err
+    assert "env_options" not in err

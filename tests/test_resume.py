@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -199,6 +200,21 @@ def test_resume_refuses_a_changed_config_or_schema(tmp_path):
         Run.resume(tmp_path / "nothing")
 
 
+def test_resume_finds_a_run_by_another_spelling_or_after_a_move(tmp_path, monkeypatch):
+    """The run is where it is now: a relative path, or a copied tree, resumes it."""
+    run_dir = tmp_path / "runs" / "run"
+    cfg = config(run_dir, episodes=120, checkpoint_every=30)
+    kill_child(cfg, wait_for="checkpoints/ckpt-000000030/COMPLETE")
+    monkeypatch.chdir(tmp_path)
+    run = Run.resume("runs/run")
+    assert run.episodes >= 30 and run.config.run_dir == "runs/run"
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(tmp_path / "runs", moved)
+    summary = Run.resume(moved / "run").run().summary
+    assert summary["episodes"] == 120 and (moved / "run" / "summary.json").exists()
+    assert not (run_dir / "summary.json").exists()  # the original is left as it was
+
+
 def test_resume_without_a_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
     kill_child(config(run_dir), wait_for="metrics.csv")
@@ -307,3 +323,46 @@ def test_unwritable_run_dir_is_refused_before_anything(tmp_path):
     blocker.write_text("")
     with pytest.raises(ConfigError, match="is not writable"):
         Run(config(blocker / "run"))
+
+
+class _FakeLogger:
+    """Stands in for the wandb logger: records what the run gives it."""
+
+    def __init__(self, seen: list, **kwargs) -> None:
+        self.seen, self.finished = seen, 0
+        seen.append(self)
+        self.kwargs = kwargs
+
+    def log_metrics(self, metrics, step=None) -> None:
+        pass
+
+    def log_scalar(self, name, value, step=None) -> None:
+        pass
+
+    def finish(self) -> None:
+        self.finished += 1
+
+
+def test_a_resumed_wandb_run_continues_the_same_wandb_run(tmp_path, monkeypatch):
+    """One wandb run id per run directory, made at its start and passed on every resume
+    (TorchRL's WandbLogger resumes with ``resume="allow"``); each logger is finished, a
+    finished run's too."""
+    import ace_torchrl.experiments.runner as runner_module
+
+    seen: list[_FakeLogger] = []
+    monkeypatch.setattr(
+        runner_module,
+        "make_logger",
+        lambda kind, run_dir, name, **kw: _FakeLogger(seen, kind=kind, **kw),
+    )
+    run_dir = tmp_path / "run"
+    Run(config(run_dir, logger="wandb")).run()
+    Run.resume(run_dir).run()  # a finished run: nothing to train, its logger finished
+    ids = [logger.kwargs["run_id"] for logger in seen]
+    assert len(ids) == 2 and ids[0] == ids[1] and len(ids[0]) >= 8
+    assert (run_dir / "wandb_run_id").read_text().strip() == ids[0]
+    assert [logger.finished for logger in seen] == [1, 1]
+    Run(config(tmp_path / "other", logger="wandb"))
+    assert seen[-1].kwargs["run_id"] != ids[0]  # another run, another id
+    Run(config(tmp_path / "csv"))
+    assert seen[-1].kwargs["run_id"] is None  # no wandb: no id

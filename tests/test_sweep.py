@@ -243,6 +243,15 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-q", "--seeds", "0"], "'ma-q' is not a method"),
         (["--methods", "ma-d", "--seeds", "0", "batch_size=-1"], "batch_size"),
         (["--methods", "ma-d", "--seeds", "0", "--workers", "0"], "workers must be >= 1"),
+        (
+            ["--methods", "ma-d", "--seeds", "0", "seed=3"],
+            "['seed'] given as an option of every run",
+        ),
+        (["--methods", "ma-d", "--seeds", "0", "run_dir=/tmp/x"], "run_dir: --runs-dir"),
+        (["--methods", "ma-d:method=es", "--seeds", "0"], "an option of method 'ma-d-es'"),
+        (["--methods", "ma-d", "--seeds", "0", "backend=mpe"], "use the --option form (--backend)"),
+        (["--methods", "ma-d", "--seeds", "0", "logger=wandb"], "(--logger)"),
+        (["--methods", "ma-d", "--seeds", "0", "episodes=60"], "(--episodes)"),
     ],
 )
 def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):

@@ -89,7 +89,22 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument(
         "--overwrite", action="store_true", help="replace records that differ (reruns)"
     )
+    parser.commands = {"train": train, "sweep": sweep}  # key=value between options: see main
     return parser
+
+
+def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``parse_args``, with ``train``'s and ``sweep``'s key=value pairs allowed anywhere among
+    their options (``train a=1 --seed 2 b=2``), as ``parse_intermixed_args`` allows; that
+    cannot run on a parser with subcommands, so the subcommand's parser reads its own part."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args, _ = parser.parse_known_args(argv)
+    command = parser.commands.get(args.command)
+    if command is None:
+        return parser.parse_args(argv)
+    out = command.parse_intermixed_args(argv[argv.index(args.command) + 1 :])
+    out.command = args.command
+    return out
 
 
 def _config(args: argparse.Namespace) -> TrainConfig:
@@ -119,6 +134,9 @@ def _config(args: argparse.Namespace) -> TrainConfig:
 #: The ``train`` option that sets a config field, where it is not ``--<field-with-dashes>``.
 _OPTION_OF = {"progress": "--no-progress"}
 
+#: The config fields ``sweep`` sets from its own options.
+_SWEEP_OPTION_OF = {"backend": "--backend", "logger": "--logger", "episodes": "--episodes"}
+
 
 def _print_summary(summary: dict) -> None:
     print(
@@ -147,6 +165,10 @@ def _sweep(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.sweep import plan, resolve_workers, run_sweep
 
     options = parse_overrides(args.overrides)
+    clash = sorted(set(options) & set(_SWEEP_OPTION_OF))
+    if clash:
+        flags = ", ".join(_SWEEP_OPTION_OF[k] for k in clash)
+        raise ConfigError(f"{clash} given as key=value; use the --option form ({flags})")
     options.update(backend=args.backend, logger=args.logger)
     if args.episodes is not None:
         options["episodes"] = args.episodes
@@ -220,7 +242,7 @@ def _export_records(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
     quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported

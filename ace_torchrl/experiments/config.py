@@ -13,6 +13,8 @@ import dataclasses
 import difflib
 import itertools
 import json
+import math
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -223,8 +225,13 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+#: characters wandb refuses in a project name
+_WANDB_FORBIDDEN = "/\\#?%:"
+
+
 def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A finite int or float (not a bool): ``inf`` and ``nan`` are refused with the field."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -283,14 +290,14 @@ def validate(cfg: TrainConfig) -> None:
     )
     for name in ("lr_actor", "lr_critic"):
         value = getattr(cfg, name)
-        _require(_is_num(value) and value > 0, name, value, "a number > 0")
+        _require(_is_num(value) and value > 0, name, value, "a finite number > 0")
     _require(_is_num(cfg.gamma) and 0 < cfg.gamma <= 1, "gamma", cfg.gamma, "a number in (0, 1]")
     _require(_is_num(cfg.tau) and 0 < cfg.tau <= 1, "tau", cfg.tau, "a number in (0, 1]")
     _require(
         _is_num(cfg.max_grad_norm) and cfg.max_grad_norm >= 0,
         "max_grad_norm",
         cfg.max_grad_norm,
-        "a number >= 0 (0: no clipping)",
+        "a finite number >= 0 (0: no clipping)",
     )
     _require(
         cfg.batch_size <= cfg.buffer_size,
@@ -298,10 +305,31 @@ def validate(cfg: TrainConfig) -> None:
         cfg.batch_size,
         f"at most buffer_size={cfg.buffer_size}",
     )
+    _require(
+        cfg.learning_starts <= cfg.buffer_size,
+        "learning_starts",
+        cfg.learning_starts,
+        f"at most buffer_size={cfg.buffer_size} (the buffer never holds more: no update would run)",
+    )
+    _require(
+        isinstance(cfg.wandb_project, str)
+        and 0 < len(cfg.wandb_project) <= 128
+        and not set(cfg.wandb_project) & set(_WANDB_FORBIDDEN),
+        "wandb_project",
+        cfg.wandb_project,
+        f"a name of 1-128 characters without any of {_WANDB_FORBIDDEN!r} (wandb's rule)",
+    )
+    _require(
+        cfg.wandb_group is None
+        or (isinstance(cfg.wandb_group, str) and len(cfg.wandb_group) <= 128),
+        "wandb_group",
+        cfg.wandb_group,
+        "None or a name of at most 128 characters",
+    )
     _require(cfg.noise in ("gaussian", "ou"), "noise", cfg.noise, "'gaussian' or 'ou'")
     for name in ("noise_sigma_init", "noise_sigma_end"):
         value = getattr(cfg, name)
-        _require(_is_num(value) and value >= 0, name, value, "a number >= 0")
+        _require(_is_num(value) and value >= 0, name, value, "a finite number >= 0")
     _require(
         _is_num(cfg.noise_anneal_fraction) and 0 < cfg.noise_anneal_fraction <= 1,
         "noise_anneal_fraction",
@@ -366,7 +394,7 @@ def validate(cfg: TrainConfig) -> None:
                 "logger='tensorboard' needs the tensorboard package: pip install tensorboard"
             )
     _require(
-        isinstance(cfg.device, str) and (cfg.device == "cpu" or cfg.device.startswith("cuda")),
+        isinstance(cfg.device, str) and re.fullmatch(r"cpu|cuda(:\d+)?", cfg.device) is not None,
         "device",
         cfg.device,
         "'cpu', 'cuda' or 'cuda:N'",

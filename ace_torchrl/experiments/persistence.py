@@ -145,7 +145,9 @@ class Persistence:
         if ckpt is None:
             raise ConfigError(f"{str(run_dir)!r} has no complete checkpoint to resume from")
         state = torch.load(ckpt / "state.pt", weights_only=False)
-        changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
+        changed = sorted(  # run_dir: where the run is now (spelt otherwise, or moved)
+            k for k, v in config.to_dict().items() if k != "run_dir" and state["config"].get(k) != v
+        )
         if changed:
             detail = ", ".join(
                 f"{k}: {state['config'].get(k)!r} -> {getattr(config, k)!r}" for k in changed

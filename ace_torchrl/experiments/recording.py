@@ -13,13 +13,14 @@ import logging
 import math
 import os
 import socket
+import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.config import ConfigError
 
-__all__ = ["LOGGERS", "MetricsCSV", "SafeLogger", "make_logger", "wandb_online"]
+__all__ = ["LOGGERS", "MetricsCSV", "SafeLogger", "make_logger", "wandb_online", "wandb_run_id"]
 
 _log = logging.getLogger("ace_torchrl")
 
@@ -132,6 +133,19 @@ def wandb_online(timeout: float = 2.0) -> bool:
     return True
 
 
+def wandb_run_id(run_dir: Path) -> str:
+    """The wandb run id of the run in ``run_dir``: made at its start, kept in its
+    ``wandb_run_id`` file (written atomically), the same on every resume."""
+    path = Path(run_dir) / "wandb_run_id"
+    if path.exists():
+        return path.read_text().strip()
+    run_id = uuid.uuid4().hex[:12]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(run_id + "\n")
+    os.replace(tmp, path)
+    return run_id
+
+
 def make_logger(
     kind: str,
     run_dir: Path,
@@ -141,8 +155,14 @@ def make_logger(
     group: str | None = None,
     job_type: str | None = None,
     config: Mapping[str, Any] | None = None,
+    run_id: str | None = None,
 ) -> SafeLogger | None:
-    """The TorchRL logger for ``kind`` (``None`` for ``"csv"``: metrics.csv suffices)."""
+    """The TorchRL logger for ``kind`` (``None`` for ``"csv"``: metrics.csv suffices).
+
+    ``run_id`` is wandb's run id: a resumed run passes its first one (:func:`wandb_run_id`),
+    so that its history continues the same wandb run (TorchRL's ``WandbLogger`` resumes
+    with ``resume="allow"``).
+    """
     if kind not in LOGGERS:
         raise ConfigError(f"logger must be one of {list(LOGGERS)}, got {kind!r}")
     if kind == "csv":
@@ -174,6 +194,7 @@ def make_logger(
                 exp_name,
                 offline=offline,
                 save_dir=str(run_dir),
+                id=run_id,
                 project=project,
                 group=group,
                 job_type=job_type,

@@ -54,7 +54,7 @@ from ace_torchrl.experiments.persistence import (
     TrainingError,
     restore_signal_handlers,
 )
-from ace_torchrl.experiments.recording import MetricsCSV, make_logger
+from ace_torchrl.experiments.recording import MetricsCSV, make_logger, wandb_run_id
 from ace_torchrl.experiments.run_records import (
     METRIC_COLUMNS,
     Records,
@@ -218,6 +218,7 @@ class Run(Persistence, ChangeActions, Records):
             group=cfg.wandb_group or cfg.preset,
             job_type=cfg.method,
             config=cfg.to_dict(),
+            run_id=wandb_run_id(self.run_dir) if cfg.logger == "wandb" else None,
         )
         self.hook = EnvChangeHook(
             self.schedule,
@@ -260,8 +261,8 @@ class Run(Persistence, ChangeActions, Records):
                 max_steps=cfg.max_steps,
                 **{**REWARDS[cfg.reward], **cfg.env_options},
             )
-        except ValueError as err:  # an env option make_tag_env refuses
-            raise ConfigError(f"env_options: {err}") from None
+        except ValueError as err:  # an option make_tag_env refuses
+            raise ConfigError(f"env_options: {err}" if cfg.env_options else str(err)) from None
 
     def _prepare_run_dir(self) -> Path:
         cfg = self.config
@@ -336,6 +337,8 @@ class Run(Persistence, ChangeActions, Records):
         summary_path = self.run_dir / "summary.json"
         try:
             if self.episodes >= total and summary_path.exists():  # resumed after its end
+                if self.logger is not None:
+                    self.logger.finish()
                 return RunResult(self.run_dir, json.loads(summary_path.read_text()))
             for batch in self.collector:
                 collect_s = time.perf_counter() - last  # policy + env steps for this batch

@@ -116,9 +116,11 @@ def plan(
     """
     from ace_torchrl.experiments.checkpoint import latest_checkpoint
 
+    _refuse_sweep_fields(options, "an option of every run")
     jobs = []
     group = options.pop("wandb_group", None) or preset
     for label, method, overrides in parse_methods(methods):
+        _refuse_sweep_fields(overrides, f"an option of method {label!r}")
         for seed in parse_seeds(seeds):
             run_dir = Path(runs_dir) / preset / label / f"seed{seed}"
             config = TrainConfig(
@@ -139,6 +141,23 @@ def plan(
                 action = "train"
             jobs.append(Job(run_dir, config, action, label))
     return jobs
+
+
+#: The fields a sweep sets for each run itself, and the sweep option that sets them.
+SWEEP_FIELDS = {
+    "preset": "--preset",
+    "method": "--methods",
+    "seed": "--seeds",
+    "run_dir": "--runs-dir",
+    "progress": "none: a sweep's runs have no progress bar",
+}
+
+
+def _refuse_sweep_fields(options: dict[str, Any], where: str) -> None:
+    clash = sorted(set(options) & set(SWEEP_FIELDS))
+    if clash:
+        how = "; ".join(f"{k}: {SWEEP_FIELDS[k]}" for k in clash)
+        raise ConfigError(f"{clash} given as {where}, but the sweep sets them per run ({how})")
 
 
 def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any]:
