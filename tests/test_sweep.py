@@ -165,6 +165,21 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
     assert done[1].result["ok"] and (done[1].run_dir / "summary.json").exists()
 
 
+def _die(action, config, threads):
+    """A worker that dies as one killed for memory does."""
+    os._exit(137)
+
+
+def test_a_dead_worker_does_not_lose_the_sweep(tmp_path, monkeypatch):
+    """A worker killed mid-run (out of memory) breaks the process pool: every job still gets
+    a result, the dead one's says what happened, and the sweep returns instead of raising."""
+    monkeypatch.setattr(sweep_module, "_execute", _die)
+    jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    (done,) = run_sweep(jobs, executor="local", workers=1)
+    assert not done.result["ok"]
+    assert "BrokenProcessPool" in done.result["error"] and "rerun the sweep" in done.result["error"]
+
+
 def test_ray_executor_on_tiny_runs(tmp_path):
     pytest.importorskip("ray", reason="the ray extra is not installed")
     jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)

@@ -242,6 +242,16 @@ def resolve_workers(
     return workers, max(1, cores // workers)
 
 
+def _lost(err: BaseException) -> dict[str, Any]:
+    """The result of a job whose worker process died: the sweep goes on and says so."""
+    return {
+        "ok": False,
+        "error": f"{type(err).__name__}: {err} (its worker process died, e.g. killed for "
+        "memory; rerun the sweep to resume it from its last checkpoint)",
+        "traceback": "".join(traceback.format_exception(err)),
+    }
+
+
 def run_sweep(
     jobs: Sequence[Job],
     *,
@@ -275,7 +285,10 @@ def run_sweep(
                 pool.submit(_execute, j.action, j.config.to_dict(), threads): j for j in todo
             }
             for future in as_completed(futures):
-                futures[future].result = future.result()
+                try:
+                    futures[future].result = future.result()
+                except Exception as err:  # the worker died (killed for memory, a crash)
+                    futures[future].result = _lost(err)
     else:
         try:
             import ray
@@ -287,8 +300,11 @@ def run_sweep(
         try:
             remote = ray.remote(num_cpus=threads)(_execute)
             refs = [remote.remote(j.action, j.config.to_dict(), threads) for j in todo]
-            for job, result in zip(todo, ray.get(refs), strict=True):
-                job.result = result
+            for job, ref in zip(todo, refs, strict=True):
+                try:
+                    job.result = ray.get(ref)
+                except Exception as err:  # the task's worker died
+                    job.result = _lost(err)
         finally:
             if started:
                 ray.shutdown()
