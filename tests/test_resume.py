@@ -168,6 +168,10 @@ def test_finished_runs_can_drop_their_checkpoints(tmp_path):
     run_dir = tmp_path / "run"
     Run(config(run_dir, keep_checkpoints=False)).run()
     assert (run_dir / "summary.json").exists() and not (run_dir / "checkpoints").exists()
+    with pytest.raises(ConfigError, match=r"is a finished run .* nothing to resume"):
+        Run.resume(run_dir)
+    with pytest.raises(ConfigError, match=r"already holds a run .*: resume it with"):
+        Run(config(run_dir))
 
 
 def test_resuming_a_finished_run_changes_nothing(tmp_path):
@@ -218,7 +222,7 @@ def test_resume_finds_a_run_by_another_spelling_or_after_a_move(tmp_path, monkey
 def test_resume_without_a_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
     kill_child(config(run_dir), wait_for="metrics.csv")
-    with pytest.raises(ConfigError, match="no complete checkpoint"):
+    with pytest.raises(ConfigError, match=r"no complete checkpoint .* delete the directory"):
         Run.resume(run_dir)
 
 

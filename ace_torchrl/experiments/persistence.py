@@ -143,7 +143,15 @@ class Persistence:
         clean_temporary(run_dir)
         ckpt = latest_checkpoint(run_dir)
         if ckpt is None:
-            raise ConfigError(f"{str(run_dir)!r} has no complete checkpoint to resume from")
+            if (run_dir / "summary.json").exists():
+                raise ConfigError(
+                    f"{str(run_dir)!r} is a finished run (summary.json) that kept no "
+                    "checkpoint (keep_checkpoints=false): there is nothing to resume"
+                )
+            raise ConfigError(
+                f"{str(run_dir)!r} has no complete checkpoint to resume from (the run stopped "
+                "before its first one): delete the directory and train it again"
+            )
         state = torch.load(ckpt / "state.pt", weights_only=False)
         changed = sorted(  # run_dir: where the run is now (spelt otherwise, or moved)
             k for k, v in config.to_dict().items() if k != "run_dir" and state["config"].get(k) != v

@@ -273,7 +273,8 @@ class Run(Persistence, ChangeActions, Records):
         )
         if (run_dir / "metrics.csv").exists():
             raise ConfigError(
-                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv); choose another"
+                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
+                f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
             )
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
