@@ -239,6 +239,20 @@ class TestAdaptiveWeightingLoss:
         with pytest.raises(ValueError, match="does not match the per-sample actor loss"):
             aw._sample_rewards(td, torch.Size([4, 4]))
 
+    def test_apply_visits_every_module_once(self):
+        """``named_children`` lists the targets for SoftUpdate; ``apply`` (an initialiser, say)
+        must still reach each module once, as on the wrapped loss."""
+        ddpg = single_agent_ddpg()
+        aw = AdaptiveWeightingLoss(ddpg, m=1)
+        seen: list[int] = []
+        aw.apply(lambda m: seen.append(id(m)))
+        assert len(seen) == len(set(seen))
+        inner: list[int] = []
+        ddpg.apply(lambda m: inner.append(id(m)))
+        assert set(inner) <= set(seen) and len(seen) == len(inner) + 1  # + the wrapper
+        names = [name for name, _ in aw.named_children()]
+        assert "target_actor_network_params" in names  # SoftUpdate still finds them
+
     def test_never_touches_priority_weight(self):
         ddpg = single_agent_ddpg()
         ddpg.use_prioritized_weights = False

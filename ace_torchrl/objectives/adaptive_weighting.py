@@ -225,6 +225,12 @@ class AdaptiveWeightingLoss(LossModule):
             if isinstance(target, nn.Module):
                 yield name, target
 
+    def children(self) -> Iterator[nn.Module]:
+        """The real children only: ``apply``, ``to``/``_apply`` and ``train`` reach the targets
+        once, through the wrapped loss (``named_children`` lists them a second time)."""
+        for _, module in super().named_children():
+            yield module
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         return  # AW has no value estimator of its own; the wrapped loss keeps its keys
 
