@@ -100,7 +100,12 @@ class BenchmarkStats:
 
     @classmethod
     def of(cls, values: torch.Tensor) -> BenchmarkStats:
-        """The statistics of a 1-D tensor of ``rew_i`` values (non-finite ones ignored)."""
+        """The statistics of a 1-D tensor of ``rew_i`` values (non-finite ones ignored).
+
+        The medians are ``torch.median``'s: for an even count, the lower of the two middle
+        values (not their mean). A benchmark holds thousands of values (``m`` episodes of
+        steps), where the two differ by one value's gap.
+        """
         v = values.reshape(-1).double()
         v = v[torch.isfinite(v)]
         if v.numel() == 0:
