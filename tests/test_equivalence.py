@@ -305,6 +305,23 @@ def test_the_first_layer_cache_never_serves_changed_inputs():
     assert not torch.allclose(changed, fresh)
 
 
+def test_the_first_layer_cache_keeps_its_inputs_memory_from_reuse():
+    """The cache's key is the inputs' addresses and versions: a later batch allocated where
+    a freed one lay would match it. The cache holds its inputs, so that cannot happen."""
+    agent, _, batch = build(aw=False, prioritized=False)
+    batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
+    loss = agent.ddpg
+    first = batch.clone()
+    loss.loss_value(first)
+    key = loss._first_cache[0]
+    ptrs = {entry[0] for entry in key[:2]}
+    del first
+    for _ in range(20):  # same-size allocations, where the allocator reuses freed memory
+        other = batch.clone()
+        assert not ptrs & {other.get(k).data_ptr() for k in other.keys(True, True)}
+        del other
+
+
 def test_a_compiled_loss_pickles_without_its_compiled_function():
     agent, _, _ = build(aw=False, prioritized=False, compile=True)
     agent.ddpg.__dict__["_compiled_losses"] = object()  # stands in for torch.compile's

@@ -119,7 +119,7 @@ class JointDDPGLoss(DDPGLoss):
             )
         module = TensorDictModule(actor, in_keys=[_OBS], out_keys=[_ACT])
         super().__init__(module, critic, **kwargs)
-        self._first_cache: tuple[tuple, torch.Tensor] | None = None
+        self._first_cache: tuple[tuple, torch.Tensor, tuple] | None = None
         self.compile = compile
 
     # ------------------------------------------------------------------ parameters
@@ -269,6 +269,7 @@ class JointDDPGLoss(DDPGLoss):
         state = super().__getstate__()
         state.pop("_compiled_losses", None)  # compiled again after unpickling
         state.pop("_cache_leaf_lists", None)  # the copy's own tensors, read again
+        state["_first_cache"] = None  # a batch's activations and inputs: not the loss's state
         return state
 
     def _fused_forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -324,7 +325,9 @@ class JointDDPGLoss(DDPGLoss):
         stored = act if behaviour is None else behaviour
         w, b, rest_w, rest_b = self._leaf_lists().critic
         first = critic.first_layer(obs.detach(), stored.detach(), w, b)
-        self._first_cache = (self._cache_key(obs, stored, w, b), first.detach())
+        # the inputs are held with their key: their memory cannot be freed and reused by
+        # another batch's tensors, which would then match the key
+        self._first_cache = (self._cache_key(obs, stored, w, b), first.detach(), (obs, stored))
         h = critic.own_action_correction(first, act.detach(), stored.detach(), w)
         q = critic.head(h, rest_w, rest_b, inplace=False)  # `first` stays for loss_actor
         pred_val = q.reshape(*obs.shape[:-1], 1).squeeze(-1)
