@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
@@ -109,3 +110,16 @@ def test_other_storages_go_through_torchrl(tmp_path):
     )
     rb2.loads(tmp_path)
     assert len(rb2) == len(rb)
+
+
+def test_more_rows_than_the_storage_holds_are_refused_by_name(tmp_path):
+    rb = _buffer(capacity=100)
+    rb.extend(_data(60))
+    rb.dumps(tmp_path)
+    small = _buffer(capacity=50)
+    with pytest.raises(
+        ValueError, match=r"holds 60 rows \(a storage of capacity 100\).*max_size=50"
+    ):
+        small.loads(tmp_path)
+    larger = _restored(rb, tmp_path / "again", 60, capacity=200)  # a larger one takes them
+    assert larger.storage.max_size == 200

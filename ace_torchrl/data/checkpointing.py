@@ -104,6 +104,11 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
             return super().loads(storage, path)  # TorchRL's own format
         meta = json.loads((path / META).read_text())
         length = meta["len"]
+        if length > storage.max_size:
+            raise ValueError(
+                f"FilledRowsCheckpointer: {path} holds {length} rows (a storage of capacity "
+                f"{meta['capacity']}), more than this storage's max_size={storage.max_size}"
+            )
         if not storage.initialized:
             if not length:
                 storage._len = 0
