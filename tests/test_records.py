@@ -51,8 +51,11 @@ def test_a_sweep_over_copied_records_runs_only_the_rest(tree, tmp_path):
     export_records(tree, out)
     fresh = tmp_path / "elsewhere"
     shutil.copytree(out, fresh / "ablation")
-    jobs = plan("ablation", "ma-d", "0-4", fresh, episodes=600, num_envs=10, eval_every=0)
+    protocol = {"episodes": 30_000, "eval_every": 500, "eval_episodes": 500, "reward": "shaped"}
+    jobs = plan("ablation", "ma-d", "0-4", fresh, num_envs=10, **protocol)
     assert [j.action for j in jobs] == ["skip"] * 4 + ["train"]
+    with pytest.raises(ConfigError, match="episodes: 30000 -> 60000"):  # not this sweep's runs
+        plan("ablation", "ma-d", "0-4", fresh, num_envs=10, **{**protocol, "episodes": 60_000})
 
 
 def test_exporting_twice_changes_nothing_and_a_rerun_is_refused(tree, tmp_path):

@@ -108,6 +108,20 @@ class TestPlan:
         actions = [j.action for j in plan("ablation", "ma-d", "0-3", tmp_path, **TINY)]
         assert actions == ["skip", "resume", "train", "train"]
 
+    def test_a_run_started_with_other_options_is_refused_not_skipped(self, tmp_path):
+        """A rerun with another --episodes (or any option that changes what a run computes)
+        would skip or resume runs that are not this sweep's; bookkeeping may differ."""
+        (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+        job.run_dir.mkdir(parents=True)
+        saved = dict(job.config.to_dict(), logger="wandb", wandb_group="other", progress=True)
+        (job.run_dir / "config.json").write_text(json.dumps(saved))
+        (job.run_dir / "summary.json").write_text("{}")
+        assert [j.action for j in plan("ablation", "ma-d", "0", tmp_path, **TINY)] == ["skip"]
+        with pytest.raises(ConfigError, match=r"other options \(episodes: 60 -> 120\).*delete it"):
+            plan("ablation", "ma-d", "0", tmp_path, **{**TINY, "episodes": 120})
+        with pytest.raises(ConfigError, match=r"num_cells: \[16, 16\] -> \[32, 32\]"):
+            plan("ablation", "ma-d", "0", tmp_path, **{**TINY, "num_cells": (32, 32)})
+
 
 def _interrupt_at(job, episode: int) -> None:
     """Run a sweep job in-process and stop it like SIGTERM would at ``episode``."""

@@ -10,6 +10,7 @@ checkpoint started again. With ``logger=wandb`` every run of a sweep shares one 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -133,6 +134,7 @@ def plan(
                 **{**options, **overrides},
             )
             validate(config)
+            _check_same_run(run_dir, config)
             if (run_dir / "summary.json").exists():
                 action = "skip"
             elif (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
@@ -141,6 +143,36 @@ def plan(
                 action = "train"
             jobs.append(Job(run_dir, config, action, label))
     return jobs
+
+
+#: Fields that do not change what a run computes: a rerun may give them other values.
+BOOKKEEPING_FIELDS = frozenset(
+    {"run_dir", "progress", "logger", "wandb_project", "wandb_group", "keep_checkpoints"}
+)
+
+
+def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
+    """Refuse to skip or resume a run that was started with other options (a rerun of the
+    sweep with another ``--episodes``, say): its results would silently not be this sweep's."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    try:
+        saved = json.loads(path.read_text())
+    except ValueError:
+        return  # not a whole config: the run is restarted or its resume refuses it
+    planned = json.loads(json.dumps(config.to_dict()))
+    changed = sorted(
+        k
+        for k, v in saved.items()
+        if k in planned and k not in BOOKKEEPING_FIELDS and planned[k] != v
+    )
+    if changed:
+        detail = ", ".join(f"{k}: {saved[k]!r} -> {planned[k]!r}" for k in changed)
+        raise ConfigError(
+            f"{run_dir} holds a run started with other options ({detail}): delete it, or "
+            "sweep into another --runs-dir"
+        )
 
 
 #: The fields a sweep sets for each run itself, and the sweep option that sets them.
