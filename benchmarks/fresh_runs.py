@@ -22,6 +22,7 @@ torch.set_num_threads({threads})
 from ace_torchrl.experiments import TrainConfig, Run
 run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
                       batch_size={batch}, buffer_size={buffer}, run_dir={run_dir!r}, progress=False,
+                      learning_starts=min(25_600, {buffer}),  # the default, or the whole buffer
                       eval_every=0, checkpoint_every=0, keep_checkpoints=False))
 start = time.perf_counter()
 result = run.run()
@@ -41,7 +42,8 @@ sys.path.insert(0, {here!r})
 from torchrl_reference import run
 from ace_torchrl.envs import make_tag_env
 env = make_tag_env("vmas", num_envs={num_envs}, seed=0)
-print(json.dumps(run(env, {steps}, batch_size={batch}, buffer_size={buffer})))
+print(json.dumps(run(env, {steps}, batch_size={batch}, buffer_size={buffer},
+                    learning_starts=min(25_600, {buffer}))))
 """
 
 
