@@ -267,13 +267,13 @@ class TestBadInput:
 
 def test_a_key_given_as_a_one_element_tuple_is_a_field_not_slots():
     """TorchRL reads ``rb[("tag",)] = ...`` as the key ``"tag"``: every item's field."""
-    rb = make_rb(capacity=20, min_window=1)
+    rb = make_rb(capacity=20, batch=8, min_window=1)
     rb.extend(data(20, 0))
     rb.mark_change()
     rb[("tag",)] = torch.ones(20)
     assert rb.window_size == 0 and (rb.storage.get(torch.arange(20))["tag"] == 1).all()
     rb[(torch.tensor([3, 4]),)] = data(2, 5)  # (slots,) are slots
-    assert rb.window_size == 2 and (rb.sample(8)["tag"] == 5).all()
+    assert rb.window_size == 2 and (rb.sample()["tag"] == 5).all()
 
 
 def test_a_capacity_read_from_the_storage_follows_a_new_storage():
