@@ -18,6 +18,8 @@ in one module:
 - :func:`WandbLogger`: torchrl 0.15's logger takes ``log_env_packages`` (and logs the
   installed packages by default); older ones pass unknown keywords on to ``wandb.init``,
   which refuses it. They never log packages, so ``False``/``None`` is accepted there.
+- :func:`expand_like`: torchrl 0.14's ``LossModule._expand_loss_mask`` (how a ``[B]``
+  weight, mask or reward reaches a ``[B, N]`` per-agent loss), for the releases before it.
 - :data:`HAS_TORCHRL_EXTENSION`: whether torchrl's C++ extension loaded. It is built
   against one torch release; torchrl 0.14 and 0.15 load it with torch 2.14, torchrl
   0.11-0.13 need an older torch than the supported 2.13-2.14. Only prioritized replay
@@ -58,6 +60,7 @@ __all__ = [
     "TensorDictPrioritizedReplayBuffer",
     "TensorDictReplayBuffer",
     "WandbLogger",
+    "expand_like",
 ]
 
 
@@ -223,3 +226,25 @@ def WandbLogger(*args: Any, log_env_packages: bool | None = None, **kwargs: Any)
             f"{'.'.join(map(str, TORCHRL_VERSION))}); pass False or leave it out"
         )
     return _WandbLogger(*args, **kwargs)
+
+
+def expand_like(tensor: Any, shape: Any) -> Any:
+    """``tensor`` (a per-sample weight, mask or reward) broadcast to a loss of ``shape`` as
+    torchrl >= 0.14's ``LossModule._expand_loss_mask`` broadcasts it: trailing singleton
+    dimensions beyond the loss's are dropped and missing ones added on the right, so a
+    ``[B]`` or ``[B, 1]`` tensor over a ``[B, N]`` loss is each sample's for all its agents.
+
+    Raises:
+        RuntimeError: the shapes cannot be matched (``torch.Tensor.expand``'s error).
+
+    Examples:
+        >>> import torch
+        >>> expand_like(torch.tensor([[1.0], [2.0]]), (2, 3)).tolist()
+        [[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]
+    """
+    ndim = len(shape)
+    while tensor.ndim > ndim and tensor.shape[-1] == 1:
+        tensor = tensor.squeeze(-1)
+    if tensor.ndim < ndim:
+        tensor = tensor.reshape(tensor.shape + (1,) * (ndim - tensor.ndim))
+    return tensor.expand(shape)

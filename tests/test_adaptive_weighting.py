@@ -54,6 +54,15 @@ def single_agent_batch(n: int = 32, seed: int = 0) -> TensorDict:
     )
 
 
+def robust_aw() -> tuple[DDPGLoss, AdaptiveWeightingLoss]:
+    """A single-agent DDPGLoss and its AW wrapper, active, with a two-episode benchmark."""
+    ddpg = single_agent_ddpg()
+    aw = AdaptiveWeightingLoss(ddpg, mode="robust", m=2)
+    aw.on_change()
+    aw.benchmark.add_episodes([torch.tensor([0.2, -0.2]), torch.tensor([0.5, 0.0])])
+    return ddpg, aw
+
+
 def grads(module) -> list[torch.Tensor]:
     return [p.grad.clone() for p in module.parameters() if p.grad is not None]
 
@@ -76,10 +85,7 @@ class TestAdaptiveWeightingLoss:
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 
     def test_active_actor_loss_is_the_weighted_mean(self):
-        ddpg = single_agent_ddpg()
-        aw = AdaptiveWeightingLoss(ddpg, mode="robust", m=2)
-        aw.on_change()
-        aw.benchmark.add_episodes([torch.tensor([0.2, -0.2]), torch.tensor([0.5, 0.0])])
+        ddpg, aw = robust_aw()
         td = single_agent_batch()
         per_sample_loss = copy.deepcopy(ddpg)
         per_sample_loss.reduction = "none"
@@ -204,10 +210,7 @@ class TestAdaptiveWeightingLoss:
 
     def test_weights_and_priority_weights_multiply(self):
         """``sum(w * p * l) / sum(p)``: AW's weight on prioritized replay's weighted mean."""
-        ddpg = single_agent_ddpg()
-        aw = AdaptiveWeightingLoss(ddpg, mode="robust", m=2)
-        aw.on_change()
-        aw.benchmark.add_episodes([torch.tensor([0.2, -0.2]), torch.tensor([0.5, 0.0])])
+        ddpg, aw = robust_aw()
         td = single_agent_batch()
         td["priority_weight"] = torch.linspace(0.1, 1.0, 32)
         plain = copy.deepcopy(ddpg)

@@ -124,18 +124,23 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     if args.checkpoint_every is not None:
         fields["checkpoint_every"] = args.checkpoint_every
     overrides = parse_overrides(args.overrides)
+    _refuse_option_fields(overrides, fields)
+    return TrainConfig(**fields, **overrides)
+
+
+def _refuse_option_fields(overrides: dict, fields: Sequence[str]) -> None:
+    """Refuse a key=value for a field that the command sets from one of its options."""
     clash = sorted(set(overrides) & set(fields))
     if clash:
         flags = ", ".join(_OPTION_OF.get(k, "--" + k.replace("_", "-")) for k in clash)
         raise ConfigError(f"{clash} given as key=value; use the --option form ({flags})")
-    return TrainConfig(**fields, **overrides)
 
 
-#: The ``train`` option that sets a config field, where it is not ``--<field-with-dashes>``.
+#: The option that sets a config field, where it is not ``--<field-with-dashes>``.
 _OPTION_OF = {"progress": "--no-progress"}
 
 #: The config fields ``sweep`` sets from its own options.
-_SWEEP_OPTION_OF = {"backend": "--backend", "logger": "--logger", "episodes": "--episodes"}
+_SWEEP_OPTION_FIELDS = ("backend", "logger", "episodes")
 
 
 def _print_summary(summary: dict) -> None:
@@ -165,10 +170,7 @@ def _sweep(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.sweep import plan, resolve_workers, run_sweep
 
     options = parse_overrides(args.overrides)
-    clash = sorted(set(options) & set(_SWEEP_OPTION_OF))
-    if clash:
-        flags = ", ".join(_SWEEP_OPTION_OF[k] for k in clash)
-        raise ConfigError(f"{clash} given as key=value; use the --option form ({flags})")
+    _refuse_option_fields(options, _SWEEP_OPTION_FIELDS)
     options.update(backend=args.backend, logger=args.logger)
     if args.episodes is not None:
         options["episodes"] = args.episodes

@@ -36,6 +36,7 @@ from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import TD0Estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
+from ace_torchrl.compat import expand_like
 from ace_torchrl.modules.joint import JOINT, JointActor
 from ace_torchrl.modules.joint_critic import JointCritic
 from ace_torchrl.modules.joint_fused import joint_losses
@@ -362,10 +363,7 @@ class JointDDPGLoss(DDPGLoss):
         from torchrl.objectives.utils import _reduce
 
         if weights is not None and weights.shape != loss.shape:
-            while weights.ndim > loss.ndim and weights.shape[-1] == 1:
-                weights = weights.squeeze(-1)
-            weights = weights.reshape(weights.shape + (1,) * (loss.ndim - weights.ndim))
-            weights = weights.expand_as(loss)
+            weights = expand_like(weights, loss.shape)
         return _reduce(loss, self.reduction, weights=weights)
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:

@@ -24,6 +24,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.objectives import DDPGLoss, LossModule
 
+from ace_torchrl.compat import expand_like
 from ace_torchrl.objectives.benchmark import RewardBenchmark, TeamRewardBenchmarks
 from ace_torchrl.objectives.weights import (
     AW_MODES,
@@ -356,13 +357,9 @@ class AdaptiveWeightingLoss(LossModule):
         """The sampled transitions' rewards, aligned with the per-sample actor losses."""
         key = unravel_key(("next", self.tensor_keys.reward))
         reward = tensordict.get(key).detach()
-        while reward.ndim > len(shape) and reward.shape[-1] == 1:
-            reward = reward.squeeze(-1)  # [B, 1] for a loss of [B]
-        if reward.ndim < len(shape):  # a shared [B] reward for per-agent losses [B, N]
-            reward = reward.reshape(reward.shape + (1,) * (len(shape) - reward.ndim))
         if reward.shape != shape:
-            try:
-                reward = reward.expand(shape)
+            try:  # [B, 1] for [B]; a shared [B] or [B, 1] for per-agent [B, N]
+                reward = expand_like(reward, shape)
             except RuntimeError:
                 raise ValueError(
                     f"reward at {key} has shape {tuple(reward.shape)}, which does not match the "
@@ -382,25 +379,19 @@ class AdaptiveWeightingLoss(LossModule):
         reduction = self.loss.reduction
         if reduction == "none":
             return weighted
-        total = weighted.sum()
         if reduction == "sum":
-            return total
+            return weighted.sum()
         priority = self.loss._maybe_get_priority_weight(tensordict)
         masks = self.loss._loss_mask_keys() if hasattr(self.loss, "_loss_mask_keys") else ()
         if priority is None and all(tensordict.get(k, None) is None for k in masks):
             return weighted.mean()  # the common case, as before: the plain mean
-        ones = torch.ones_like(weighted)
         if hasattr(self.loss, "_reduce_loss"):  # torchrl >= 0.14: masks and priority weights
             count = self.loss._reduce_loss(
-                ones, tensordict=tensordict, reduction="sum", weights=priority
+                torch.ones_like(weighted), tensordict=tensordict, reduction="sum", weights=priority
             )
-        elif priority is not None:  # older releases: priority weights only
-            while priority.ndim > ones.ndim and priority.shape[-1] == 1:
-                priority = priority.squeeze(-1)
-            priority = priority.reshape(priority.shape + (1,) * (ones.ndim - priority.ndim))
-            count = priority.expand_as(ones).sum()
-        else:
-            count = ones.sum()
+        else:  # older releases: priority weights only (no masks)
+            count = expand_like(priority, weighted.shape).sum()
+        total = weighted.sum()
         return total / count.clamp_min(torch.finfo(total.dtype).tiny)
 
     def _per_sample_actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:

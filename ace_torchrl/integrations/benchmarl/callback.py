@@ -123,9 +123,8 @@ class EnvChangeCallback(Callback):
         over the batch's finished episodes), at the episode count, as the runner feeds it."""
         for group, detector in self.aw_detectors.items():
             returns = episode_values(batch, ("next", group, "episode_reward"), per_episode=True)
-            if returns:
-                mean = torch.stack([r.mean() for r in returns]).mean()
-                detector.update(self.hook.episodes, float(mean))
+            if returns:  # one [n_agents] tensor per episode
+                detector.update(self.hook.episodes, float(torch.stack(returns).mean()))
 
     def _ready(self) -> EnvChangeHook:
         if self.hook is None:
