@@ -278,6 +278,23 @@ class TestAdaptiveWeightingLoss:
         td = single_agent_batch()
         torch.testing.assert_close(other(td.clone())["loss_value"], aw(td.clone())["loss_value"])
 
+    def test_redraws_use_the_own_generator_on_any_device(self):
+        # a reward off the CPU (meta stands in for CUDA here) is redrawn from the loss's own
+        # CPU generator: the seed reaches the draws, which a checkpoint's state resumes
+        def seeded() -> AdaptiveWeightingLoss:
+            aw = AdaptiveWeightingLoss(single_agent_ddpg(), mode="one_plus", m=2, seed=7)
+            aw.on_change()
+            aw.benchmark.add_episodes([torch.tensor([1.0]), torch.tensor([3.0])])
+            return aw
+
+        reward = -torch.ones(64)  # all redrawn
+        on_cpu, off_cpu = seeded(), seeded()
+        on_cpu.weights(reward)
+        w = off_cpu.weights(reward.to("meta"))
+        assert w.device.type == "meta" and w.shape == reward.shape
+        assert torch.equal(off_cpu._generator.get_state(), on_cpu._generator.get_state())
+        assert not torch.equal(off_cpu._generator.get_state(), seeded()._generator.get_state())
+
     def test_multi_agent_group_with_soft_update(self):
         env = make_tag_env("vmas", num_envs=16, seed=0)
         ddpg = group_ddpg_loss(env, "agent")

@@ -27,6 +27,7 @@ from ace_torchrl.integrations.benchmarl import (
     EnvChangeCallback,
     MaddpgAceConfig,
 )
+from ace_torchrl.integrations.benchmarl.algorithm import group_seed
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "benchmarl_ace.py"
 NUM_ENVS, EPISODES = 4, 24  # 6 iterations of one episode per world; the change at episode 8
@@ -150,6 +151,12 @@ class TestOneChange:
             assert active == [0.0, 0.0, 1.0, 1.0, 1.0, 1.0], group
             assert experiment.losses[group].active
             assert experiment.losses[group].benchmark.num_changes == 1
+
+    def test_each_group_redraws_from_its_own_stream(self, finished):
+        experiment, _, _ = finished
+        seeds = [experiment.losses[g]._generator.initial_seed() for g in experiment.group_map]
+        assert len(seeds) == 2 and seeds[0] != seeds[1]  # not the same draws for both teams
+        assert seeds == [group_seed(experiment.seed, k) for k in range(2)]
 
     def test_example_summary(self, tmp_path, capsys):
         summary = _example()["main"](

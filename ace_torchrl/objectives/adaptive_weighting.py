@@ -277,7 +277,8 @@ class AdaptiveWeightingLoss(LossModule):
 
         Unit weights when no benchmark exists yet (see
         :class:`~ace_torchrl.objectives.RewardBenchmark`). The redraws use this loss's own
-        generator.
+        (CPU) generator on every device, so ``seed`` gives the same redraws on CPU and CUDA
+        and a checkpoint's generator state resumes them on either.
         """
         return self._weights(reward)[0]
 
@@ -286,7 +287,7 @@ class AdaptiveWeightingLoss(LossModule):
         if stats is None:
             ones = torch.ones_like(reward, dtype=torch.float32)
             return ones, torch.zeros_like(ones, dtype=torch.bool)
-        gen = self._generator if reward.device.type == "cpu" else None
+        gen = self._generator  # a CPU generator: the redraws are moved to reward's device
         if not isinstance(stats.mean, torch.Tensor):
             return adaptive_weights(reward, stats, self.mode, eps=self.eps, generator=gen)
         dev = reward.device

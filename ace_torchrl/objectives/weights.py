@@ -161,7 +161,10 @@ def adaptive_weights(
         bad = ~torch.isfinite(raw) | (denom == 0)
         high = (raw > 1) | (bad & (diff > 0))
         low = (raw < -1) | (bad & (diff < 0))
-        u = torch.rand(reward.shape, generator=generator, device=reward.device)
+        # drawn where the generator lives (a CPU generator for a CUDA reward too), then moved:
+        # the same seed gives the same redraws on every device
+        gen_device = generator.device if generator is not None else reward.device
+        u = torch.rand(reward.shape, generator=generator, device=gen_device).to(reward.device)
         w = torch.where(bad, torch.zeros_like(raw), raw)
         w = torch.where(high, u, w)
         w = torch.where(low, -u, w)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from benchmarl.algorithms import Maddpg, MaddpgConfig
 from benchmarl.algorithms.common import Algorithm
 from tensordict.nn import TensorDictModule
@@ -32,7 +33,7 @@ from ace_torchrl.objectives import (
     RewardBenchmark,
 )
 
-__all__ = ["AW_STOPS", "MaddpgAce", "MaddpgAceConfig"]
+__all__ = ["AW_STOPS", "MaddpgAce", "MaddpgAceConfig", "group_seed"]
 
 #: when a group's AW switches off before ``aw_max_duration`` (see :class:`MaddpgAce`)
 AW_STOPS = ("steady", "never")
@@ -139,10 +140,22 @@ class MaddpgAce(Maddpg):
             mode=self.aw_mode,
             benchmark=RewardBenchmark(self.aw_m, reward=self.aw_reward),
             max_duration=self.aw_max_duration,
-            seed=self.experiment.seed,
+            seed=group_seed(self.experiment.seed, list(self.group_map).index(group)),
         )
         aw.set_keys(reward=(group, REWARD_KEYS[self.aw_reward]))
         return aw, use_target
+
+
+def group_seed(seed: int, index: int) -> int:
+    """The AW seed of the ``index``-th group of an experiment seeded ``seed``: independent
+    streams per group (numpy's ``SeedSequence``), so two groups' redraws are not the same
+    draws, and every seed's streams differ from every other seed's.
+
+    Examples:
+        >>> group_seed(0, 0) == group_seed(0, 0), group_seed(0, 0) == group_seed(0, 1)
+        (True, False)
+    """
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
 @dataclass
