@@ -129,3 +129,49 @@ def test_one_item_by_int_index_with_scalar_leaves():
     assert one.batch_size == () and one["reward"].shape == () and one["done"].shape == ()
     for key in ("obs", "reward", "done"):
         assert torch.equal(one[key], row[key]) and torch.equal(one[key], data[1][key])
+
+
+def test_float64_leaves_round_trip_exactly_in_float64_rows():
+    rb = buffer()
+    data = transitions(20)
+    data["obs"] = data["obs"].double() / 3  # no float32 holds these exactly
+    data["phase"][1] = 2**24 + 1  # nor this integer
+    rb.extend(data)
+    assert rb.storage._storage["packed"].dtype == torch.float64  # float32 before: rounded
+    out = rb.transform(rb.storage.get(torch.arange(20)))
+    for key in data.keys(True, True):
+        assert out.get(key).dtype == data.get(key).dtype, key
+        assert torch.equal(out.get(key), data.get(key)), key
+    restored = PackTransitions()
+    restored.load_state_dict(rb.transform[0].state_dict())
+    assert torch.equal(restored(rb.storage.get(torch.arange(20)))["obs"], data["obs"])
+
+
+def test_leaves_a_row_cannot_hold_are_refused_before_anything_is_stored():
+    rb = buffer()
+    data = transitions(4)
+    data["obs"] = data["obs"].to(torch.complex64)
+    with pytest.raises(TypeError, match=r"'obs' is torch\.complex64"):
+        rb.extend(data)
+    assert len(rb) == 0
+    rb = buffer()
+    data = transitions(4)
+    data["phase"][1] = 2**24 + 1  # the first integer float32 rounds
+    with pytest.raises(ValueError, match=r"'phase' holds an integer beyond 16777216"):
+        rb.extend(data)
+    assert len(rb) == 0
+    data["phase"][1] = 2**24  # still exact
+    rb.extend(data)
+    assert rb.transform(rb.storage.get(torch.arange(4)))["phase"][1].item() == 2**24
+
+
+def test_an_extend_with_other_leaves_than_the_first_is_refused():
+    rb = buffer()
+    rb.extend(transitions(4))
+    extra = transitions(4)
+    extra["next", "truncated"] = torch.zeros(4, 1, dtype=torch.bool)
+    with pytest.raises(KeyError, match=r"new: \[\('next', 'truncated'\)\]"):
+        rb.extend(extra)  # silently dropped before
+    with pytest.raises(KeyError, match=r"missing: \['phase'\]"):
+        rb.extend(transitions(4).exclude("phase"))
+    assert len(rb) == 4

@@ -3,7 +3,7 @@
 A replay buffer samples by indexing every leaf of its storage; a MADDPG transition has about
 ten leaves, and at batch 1024 those gathers cost ~1 ms per update. :class:`PackTransitions`
 is a TorchRL replay-buffer transform: ``extend`` packs every leaf into one float32 row
-(``inv``), ``sample`` unpacks the gathered rows back into the original keys, shapes and
+(float64 when a leaf is float64; ``inv``), ``sample`` unpacks the gathered rows back into the original keys, shapes and
 dtypes as views (``forward``). The buffer, its sampler and its state mechanisms are
 untouched.
 """
@@ -21,14 +21,21 @@ from torchrl.envs.transforms import Transform
 __all__ = ["PackTransitions"]
 
 
+def _wide_int(dtype: torch.dtype) -> bool:
+    """An integer dtype with values float32 cannot hold exactly (beyond 2**24)."""
+    return not dtype.is_floating_point and dtype != torch.bool and dtype.itemsize > 2
+
+
 class PackTransitions(Transform):
-    """Pack a tensordict's leaves into ``packed_key`` (float32) and back.
+    """Pack a tensordict's leaves into ``packed_key`` (float32 rows) and back.
 
     The layout (keys, trailing shapes, dtypes) is learned from the first ``extend`` and kept
     in the transform's state (``state_dict``), so a buffer restored with ``loads`` or
-    ``load_state_dict`` unpacks correctly. Integer leaves round-trip exactly while they fit
-    float32's 24-bit mantissa (phases, step counts). Boolean leaves (done flags) are stored
-    as bits, 24 to a float, exactly.
+    ``load_state_dict`` unpacks correctly; every later ``extend`` must have the same leaves.
+    The rows are float32, or float64 when a leaf is float64, so every float leaf round-trips
+    exactly. Integer leaves do while they fit the row's mantissa (2**24 for float32 rows:
+    phases, step counts); a larger one is refused, and so are complex leaves. Boolean leaves
+    (done flags) are stored as bits, 24 to a float, exactly.
 
     Args:
         packed_key: where the packed row lives in the storage.
@@ -73,13 +80,23 @@ class PackTransitions(Transform):
         }
         self._layout: list[tuple[NestedKey, tuple[int, ...], torch.dtype]] | None = None
         self._bitpack = True  # False: a state saved before bit-packing (one float per flag)
+        self._row_dtype = torch.float32  # float64 when a leaf is (learned with the layout)
 
     def _learn(self, td: TensorDictBase) -> None:
         ndim = td.batch_dims
-        self._layout = [
+        layout = [
             (key, tuple(value.shape[ndim:]), value.dtype)
             for key, value in td.items(include_nested=True, leaves_only=True)
         ]
+        for key, _, dtype in layout:
+            if dtype.is_complex:
+                raise TypeError(
+                    f"PackTransitions: {key!r} is {dtype}, which a real row cannot hold; "
+                    "store it without PackTransitions"
+                )
+        wide = any(dtype == torch.float64 for _, _, dtype in layout)
+        self._row_dtype = torch.float64 if wide else torch.float32
+        self._layout = layout
         for key, mask in self._zeros.items():
             shape = next((sh for k, sh, _ in self._layout if unravel_key(k) == key), None)
             if shape is None or tuple(mask.shape) != shape:
@@ -115,6 +132,7 @@ class PackTransitions(Transform):
         if self._layout is None:
             self._learn(tensordict)
         lead = tensordict.batch_size
+        self._check_keys(tensordict)
         parts, flags = [], []
         for key, shape, dtype in self._layout:
             value = tensordict.get(key)
@@ -134,11 +152,31 @@ class PackTransitions(Transform):
                         f"PackTransitions: {key!r} is non-zero where its zeros mask says zero"
                     )
                 flat = flat.index_select(-1, real.to(flat.device))
-            parts.append(flat.to(torch.float32))
+            exact = 2**53 if self._row_dtype == torch.float64 else 2**24
+            if _wide_int(dtype) and flat.numel() and flat.abs().max() > exact:
+                raise ValueError(
+                    f"PackTransitions: {key!r} holds an integer beyond {exact}, which a "
+                    f"{self._row_dtype} row cannot hold exactly; store it without "
+                    "PackTransitions"
+                )
+            parts.append(flat.to(self._row_dtype))
         if flags:
             parts.append(self._pack_bits(torch.cat(flags, dim=-1)))
         packed = torch.cat(parts, dim=-1)
         return TensorDict({self.packed_key: packed}, batch_size=lead, device=tensordict.device)
+
+    def _check_keys(self, tensordict: TensorDictBase) -> None:
+        """Refuse leaves that the first ``extend``'s layout does not have, or lacks: they
+        would be silently dropped, or fail deep in the packing."""
+        have = {unravel_key(k) for k in tensordict.keys(include_nested=True, leaves_only=True)}
+        want = {unravel_key(k) for k, _, _ in self._layout}
+        if have != want:
+            extra, missing = sorted(have - want, key=str), sorted(want - have, key=str)
+            raise KeyError(
+                "PackTransitions: every extend must have the leaves of the first one"
+                + (f"; new: {extra}" if extra else "")
+                + (f"; missing: {missing}" if missing else "")
+            )
 
     def _pack_bits(self, bits: torch.Tensor) -> torch.Tensor:
         n = bits.shape[-1]
@@ -146,7 +184,7 @@ class PackTransitions(Transform):
         padded = torch.nn.functional.pad(bits.to(torch.int32), (0, cols * self.BITS - n))
         weights = 1 << torch.arange(self.BITS, dtype=torch.int32, device=bits.device)
         words = (padded.reshape(*bits.shape[:-1], cols, self.BITS) * weights).sum(-1)
-        return words.to(torch.float32)  # < 2**24: exact
+        return words.to(self._row_dtype)  # < 2**24: exact
 
     def _unpack_bits(self, words: torch.Tensor, n: int) -> torch.Tensor:
         shifts = torch.arange(self.BITS, dtype=torch.int32, device=words.device)
@@ -176,7 +214,7 @@ class PackTransitions(Transform):
                 value = value.reshape((*lead, *shape))
                 if dtype == torch.bool:
                     value = value > 0.5
-                elif dtype != torch.float32:
+                elif dtype != packed.dtype:
                     value = value.to(dtype)
             out.set(key, value)
             start += size
@@ -190,7 +228,8 @@ class PackTransitions(Transform):
             "layout": self._layout,
             "packed_key": self.packed_key,
             "zeros": dict(self._zeros),
-            "version": 2,
+            "row_dtype": self._row_dtype,
+            "version": 3,
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -198,3 +237,4 @@ class PackTransitions(Transform):
         self._layout = state["layout"]
         self.packed_key = state["packed_key"]
         self._zeros = dict(state.get("zeros", {}))
+        self._row_dtype = state.get("row_dtype", torch.float32)  # earlier states: float32
