@@ -64,8 +64,13 @@ class TestSteadyState:
         assert s.stable_reward is None and s.final_level is not None
         late = np.where(EP < 29_500, 5.0, 40.0)  # still moving at its last point
         assert steady_state(EP, late, change=10_000).censored
+        # too few points to judge: still counted (censored, with its final level), not
+        # dropped from the statistics as before
         short = steady_state(EP[:5], settling()[:5], change=0)
-        assert short.reason == "short" and short.k is None and not short.censored
+        assert short.reason == "short" and short.censored and short.k == EP[4]
+        assert short.final_level == pytest.approx(settling()[3:5].mean())
+        empty = steady_state(EP, settling(), change=EP[-1], end=EP[-1] + 500)
+        assert empty.censored and empty.k == 500 and empty.final_level is None
 
     def test_white_noise_around_a_level_is_settled_from_the_start(self):
         """A stationary curve is at its level throughout: k is its first point, not the

@@ -416,3 +416,49 @@ def test_the_odd_run_is_named_even_when_it_is_ma_d(tree):
     assert pairing["unpaired"] == [
         {"run": "ma-d/seed0", "against": "es/seed0", "seed": 0, "episode": 2_000, "change": CHANGE}
     ]
+
+
+def test_a_speed_verdict_is_not_drawn_from_the_side_a_censored_k_leaves_open(tmp_path):
+    # MA-S never settles on any seed: its k is the segment's length, a lower bound, so the
+    # computed speed-up is a lower bound too. Before, the paired ratio of those numbers was
+    # judged as if observed, and "contradicted" the paper's >= 23% claim.
+    root = tmp_path / "ablation"
+    ramp = np.where(EP > CHANGE, np.linspace(10, 60, len(EP)), 10.0)
+    for seed in range(5):
+        write_run(root, "ma-s", seed, ramp + seed)
+        y = np.where(EP > 28_000, 60.0, np.where(EP > CHANGE, 10.0 + (EP - CHANGE) / 500, 10.0))
+        write_run(root, "ace-d", seed, y + seed)  # settles late, after 18,000 episodes
+    speed = next(c for c in build_report(root)["claims"] if c["key"] == "speed")
+    assert speed["stat"]["censored"] == {"ace-d": [], "ma-s": [0, 1, 2, 3, 4]}
+    assert speed["stat"]["high"] < 0.23  # the bare interval says "contradicted"
+    assert speed["verdict"] == "cannot be judged"
+    assert "MA-S never settled on seed(s) [0, 1, 2, 3, 4]" in speed["reason"]
+
+
+def test_probability_of_improvement_is_paired_on_the_shared_seeds(tmp_path):
+    root = tmp_path / "ablation"
+    for seed in range(8):  # MA-D has 8 seeds, ACE-D 4, one above MA-D on each
+        write_run(root, "ma-d", seed, curve(22.0 + 10 * (seed >= 4), 2000.0, seed))
+    for seed in range(4):
+        write_run(root, "ace-d", seed, curve(27.0, 2000.0, seed))
+    row = build_report(root)["tables"][0]["teams"]["hunters"]["ace-d"]["vs_ma-d"]
+    assert row["final_level_diff"]["seeds"] == [0, 1, 2, 3]
+    assert row["prob_of_improvement"]["p"] == 1.0  # 0.5 against all 8 seeds before
+    assert row["prob_of_improvement"]["n"] == [4, 4]
+
+
+def test_a_seed_recorded_twice_is_named_never_overwritten(tmp_path):
+    root = tmp_path / "ablation"
+    for seed in range(4):
+        write_run(root, "ma-d", seed, curve(22.0, 2000.0, seed))
+    (root / "ma-d" / "seed1").rename(root / "ma-d" / "seed01")  # a second spelling ...
+    write_run(root, "ma-d", 1, curve(25.0, 2000.0, 1))  # ... beside a new seed1
+    other = write_run(root, "ma-d", 7, curve(22.0, 2000.0, 7))
+    config = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "seed": 2}))  # says seed 2
+    report = build_report(root)
+    problems = {e["run"]: e["problem"] for e in report["excluded"]}
+    assert "seed 1 is recorded by more than one run of ma-d" in problems["ma-d/seed01"]
+    assert "ma-d/seed1" in problems
+    assert problems["ma-d/seed7"] == "its directory says seed 7, its config.json seed 2"
+    assert report["seeds"]["ma-d"] == [0, 2, 3]

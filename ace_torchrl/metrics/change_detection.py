@@ -120,18 +120,22 @@ def match_detections(
 ) -> dict[str, object]:
     """Score alarms against true changes.
 
-    Each change is detected by the first alarm in ``[change, change + max_delay]``; its
+    Each change is detected by the first alarm in ``(change, change + max_delay]``; its
     delay is that alarm's episode minus the change's. Every other alarm is a false alarm.
+    An alarm *at* the change's episode is one: it was raised on the episodes that end
+    there, which the old environment played (the change fires after them).
 
     Examples:
         >>> match_detections([3000, 10500, 12000], [10000], max_delay=5000)
         {'delays': [500], 'missed': 0, 'false_alarms': 2}
+        >>> match_detections([10000], [10000], max_delay=5000)  # before the change fired
+        {'delays': [], 'missed': 1, 'false_alarms': 1}
     """
     used: set[int] = set()
     delays: list[int | None] = []
     for c in changes:
         hit = next(
-            (d for d in sorted(detections) if c <= d <= c + max_delay and d not in used), None
+            (d for d in sorted(detections) if c < d <= c + max_delay and d not in used), None
         )
         delays.append(None if hit is None else hit - c)
         if hit is not None:

@@ -145,7 +145,9 @@ def steady_state(
         tolerance: band half-width relative to ``max(|level|, span)``.
         noise: band half-width in standard deviations of the curve's noise.
         max_noise: a reference stretch noisier than ``max_noise`` of the scale: censored.
-        min_points: fewer points in the segment: "short" (no k, no final level).
+        min_points: fewer points in the segment: ``reason="short"``, censored (``k`` the
+            segment's length, not settled) with the final level of the points it has, so
+            that the seed still counts in every statistic.
 
     Examples:
         >>> import numpy as np
@@ -174,9 +176,9 @@ def steady_state(
     keep = (ep > change) & (ep <= end) & np.isfinite(y)
     ep, y = ep[keep], y[keep]
     length = end - change
-    if len(ep) < min_points:
-        return SteadyState(change, end, None, None, None, None, None, reason="short")
-    final_level = float(y[-max(1, math.ceil(final_fraction * len(y))) :].mean())
+    final_level = float(y[-max(1, math.ceil(final_fraction * len(y))) :].mean()) if len(y) else None
+    if len(ep) < min_points:  # too few points to judge: counted, as never seen to settle
+        return SteadyState(change, end, None, None, length, None, None, final_level, False, "short")
     s = smooth(y, window)
     n_ref = min(len(s), max(min_ref, math.ceil(ref * len(s))))
     span = float(s.max() - s.min())

@@ -101,7 +101,9 @@ class AdaptiveWeightingLoss(LossModule):
         m: episodes per benchmark when ``benchmark`` is not given (100).
         stop_criterion: called with no argument at each active forward; True ends AW.
         max_duration: end AW this many episodes after the change (``None``: no limit).
-        eps: the smallest benchmark spread ``"robust"`` divides by.
+        eps: the smallest benchmark spread ``"robust"`` divides by. A window of equal
+            values (spread 0, e.g. a sparse reward no episode of the window scored) then
+            gives the weights 0, 1 and 2 by the sign of ``rew_i - median``.
         seed: seeds the generator of the ``"paper_signed"`` and ``"one_plus"`` redraws.
 
     The ``rew_i`` key follows the wrapped loss's reward unless set here:

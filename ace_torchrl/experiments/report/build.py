@@ -122,13 +122,21 @@ def _method_row(per_run: dict[str, list[dict]], label: str, seg: int, team: str)
             b_level = _by_seed(per_run[base], seg, team, "final_level")
             b_k = _by_seed(per_run[base], seg, team, "k")
             b_R = _by_seed(per_run[base], seg, team, "stable_reward")
+            diff = paired_difference(level, b_level)
+            paired = diff["seeds"]  # P(> base) on the same seeds as the paired difference
+            k_rel = paired_difference(k, b_k, relative=True)
+            b_settled = _by_seed(per_run[base], seg, team, "settled")
+            k_rel["censored"] = {  # a censored k is a lower bound on the seed's time
+                label: sorted(s for s in k_rel["seeds"] if not settled.get(s)),
+                base: sorted(s for s in k_rel["seeds"] if not b_settled.get(s)),
+            }
             row[f"vs_{base}"] = {
-                "final_level_diff": paired_difference(level, b_level),
+                "final_level_diff": diff,
                 "final_level_rel": paired_difference(level, b_level, relative=True),
                 "R_rel": paired_difference(R, b_R, relative=True),
-                "k_rel": paired_difference(k, b_k, relative=True),
+                "k_rel": k_rel,
                 "prob_of_improvement": probability_of_improvement(
-                    list(level.values()), list(b_level.values())
+                    [level[s] for s in paired], [b_level[s] for s in paired]
                 ),
             }
     return row
@@ -180,9 +188,28 @@ def _claims(table: dict[str, Any], change: int) -> list[dict[str, Any]]:
         faster,
         0.23,
         "(k_MA-S - k_ACE-D) / k_MA-S on the evaluation curves, paired over seeds; a seed that "
-        "never settles counts with k = the segment's length (a lower bound: censored)",
+        "never settles counts with k = the segment's length (a lower bound: censored), so "
+        "MA-S's censored seeds only allow 'supported' and ACE-D's only 'contradicted'",
     )
+    if faster is not None:
+        _censor_speed(out[-1], faster.get("censored") or {})
     return out
+
+
+def _censor_speed(claim: dict[str, Any], censored: dict[str, list[int]]) -> None:
+    """The speed verdict where a paired seed's k is censored (the segment's length, a lower
+    bound on its time to settle). MA-S censored: the statistic is a lower bound on the true
+    one, so it can support the claim but not contradict it; ACE-D censored: an upper bound,
+    which can contradict it but not support it; both: neither."""
+    ace, mas = censored.get("ace-d", []), censored.get("ma-s", [])
+    bound_breaks = {"contradicted": mas, "supported": ace}.get(claim["verdict"])
+    if bound_breaks:
+        who = "MA-S" if claim["verdict"] == "contradicted" else "ACE-D"
+        claim["verdict"] = "cannot be judged"
+        claim["reason"] = (
+            f"{who} never settled on seed(s) {bound_breaks}: its k there is only a lower "
+            "bound, which leaves the claim open on that side"
+        )
 
 
 def _premise(per_run: dict[str, list[dict]], n_changes: int) -> dict[str, Any]:

@@ -130,7 +130,28 @@ def _read_run(path: Path, label: str) -> RunRecord:
         rec.problem = "corrupt: summary.json is not JSON"
     if rec.usable and len(rec.eval["episodes"]) == 0:
         rec.problem = "no evaluation curve (eval_every=0): the metrics need one"
+    recorded = rec.config.get("seed")
+    if isinstance(recorded, int) and not isinstance(recorded, bool):
+        if seed is not None and seed != recorded and rec.usable:
+            rec.problem = f"its directory says seed {seed}, its config.json seed {recorded}"
+        rec.seed = recorded  # the run's own record, not its directory's name
+    elif seed is None and rec.usable:
+        rec.problem = "no seed: neither its directory's name (seed<k>) nor config.json gives one"
     return rec
+
+
+def _refuse_duplicate_seeds(records: list[RunRecord]) -> None:
+    """Two usable runs of one label with one seed would overwrite each other in the report's
+    per-seed tables: every one of them is marked unusable, named (none kept silently)."""
+    by_seed: dict[tuple[str, int | None], list[RunRecord]] = {}
+    for r in records:
+        if r.usable:
+            by_seed.setdefault((r.label, r.seed), []).append(r)
+    for (label, seed), runs in by_seed.items():
+        if len(runs) > 1:
+            names = ", ".join(f"{label}/{r.path.name}" for r in runs)
+            for r in runs:
+                r.problem = f"seed {seed} is recorded by more than one run of {label}: {names}"
 
 
 def _check_protocol(records: list[RunRecord], root: Path) -> None:
@@ -174,6 +195,7 @@ def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
             f"runs directory {str(root)!r} holds no runs (expected <method>/seed<k>/)"
         )
     _check_protocol(records, root)
+    _refuse_duplicate_seeds(records)
     presets = {r.config.get("preset") for r in records if r.config}
     if not presets:
         raise ConfigError(f"no readable run in {str(root)!r}")
