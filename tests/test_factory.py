@@ -74,6 +74,9 @@ def no_build(monkeypatch):
         (dict(backend="mpe", observe_same_team=False), "unknown scenario option"),
         (dict(backend="mpe", mpe_faithful=False), "mpe_faithful=False is a VMAS option"),
         (dict(mpe_faithful="yes"), "mpe_faithful must be a bool"),
+        (dict(shape_agent_rew="False"), r"shape_agent_rew must be a bool .*'False'"),
+        (dict(prey_boundary_penalty="off"), "prey_boundary_penalty must be a bool"),
+        (dict(backend="mpe", shape_adversary_rew=0), "shape_adversary_rew must be a bool"),
         (dict(device="tpu"), "device must be"),
     ],
 )
@@ -88,6 +91,16 @@ def test_cuda_without_cuda_is_refused(no_build, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ValueError, match="CUDA is not available"):
         make_tag_env("vmas", device="cuda")
+
+
+def test_env_classes_refuse_unknown_options_and_non_bool_flags_directly():
+    # VMAS only warned "passed but not used" about a typo; "False" read as True
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['shape_agent_reward'\]"):
+        VmasTagEnv(num_envs=1, shape_agent_reward=True)
+    with pytest.raises(ValueError, match="observe_vel must be a bool"):
+        VmasTagEnv(num_envs=1, observe_vel="False")
+    with pytest.raises(ValueError, match="shape_agent_rew must be a bool"):
+        MPETagEnv(num_envs=1, shape_agent_rew="False")
 
 
 def test_default_phases_follow_the_schedule():

@@ -73,6 +73,20 @@ def test_state_round_trip_never_fires_twice():
         EnvChangeHook(ChangeSchedule(100, (50,)), Recorder()).load_state_dict(hook.state_dict())
 
 
+def test_a_resumed_hook_plays_the_first_batch_in_the_phase_it_had_reached():
+    # a collector built before the load has reset its worlds in phase 0; without a reset
+    # the first batch after the resume was played in the old phase
+    schedule = ChangeSchedule(24, (8,))
+    state = {"episodes": 12, "fired": [(1, 8)], "schedule": schedule.to_dict()}
+    env = make_tag_env("vmas", num_envs=4, seed=0, schedule=schedule)
+    collector = Collector(env, None, frames_per_batch=100, total_frames=-1)
+    hook = EnvChangeHook(schedule, env, collector=collector)
+    hook.load_state_dict(state)
+    batch = next(iter(collector))
+    assert batch["phase"].unique().tolist() == [1]
+    collector.shutdown()
+
+
 def test_bad_arguments():
     with pytest.raises(TypeError, match="schedule must be a ChangeSchedule"):
         EnvChangeHook((30,), Recorder())

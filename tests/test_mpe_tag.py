@@ -39,6 +39,16 @@ def test_world_zero_plays_exactly_what_mpe2_plays(seed):
         assert bool(td["truncated"][0]) == all(trunc_s.values()) == (t == 24)
 
 
+def test_no_two_seeds_share_a_worlds_spawns():
+    # with world seeds seed + i, run seed=1's worlds 0..6 were run seed=0's worlds 1..7
+    def spawns(seed):
+        obs = MPETagEnv([Phase()], num_envs=8, seed=seed).reset()["agent", "observation"]
+        return [tuple(world.reshape(-1).tolist()) for world in obs]
+
+    first, second = spawns(0), spawns(1)
+    assert len(set(first) | set(second)) == 16
+
+
 def test_phases_work_inside_mpe2s_own_env():
     """MPEDynamicTag is a drop-in mpe2 scenario: set_phase applies at SimpleEnv.reset()."""
     box = Region((-1.0, -1.0), (-0.5, -0.5))

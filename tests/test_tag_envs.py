@@ -128,6 +128,28 @@ def test_same_seed_same_spawns_other_seed_other_spawns(backend):
         assert not torch.allclose(a[group], c[group])
 
 
+def test_set_seed_plays_what_the_seed_builds_and_no_seed_follows_torch(backend):
+    # VMAS's constructor resets once before TorchRL's first reset: set_seed(7) then reset()
+    # used to play that construction-time draw, not what make_tag_env(seed=7) plays first
+    built = make_tag_env(backend, num_envs=4, phases=[BOXED], seed=7)
+    built.reset()
+    reseeded = make_tag_env(backend, num_envs=4, phases=[BOXED], seed=0)
+    reseeded.rollout(3)
+    reseeded.set_seed(7)
+    reseeded.reset()
+    a, b = positions(built), positions(reseeded)
+    for group in GROUPS:
+        torch.testing.assert_close(a[group], b[group])
+    # seed=None draws its spawn seed from torch's generator (on VMAS it was always 0)
+    unseeded = []
+    for torch_seed in (1, 2):
+        torch.manual_seed(torch_seed)
+        env = make_tag_env(backend, num_envs=4, phases=[BOXED])
+        env.reset()
+        unseeded.append(positions(env))
+    assert not torch.allclose(unseeded[0][GROUPS[-1]], unseeded[1][GROUPS[-1]])
+
+
 def test_bookkeeping_keys(backend):
     env = make_tag_env(backend, num_envs=3, phases=[BOXED], seed=0)
     td = env.rollout(2 * env.max_steps, break_when_any_done=False)

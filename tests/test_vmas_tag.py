@@ -165,3 +165,25 @@ def test_counts_and_shapes_follow_parameters():
     # hunters: 4 + 2*3 obstacles + 2*2 others + 2*1 prey vel = 16; prey: 4 + 6 + 4 + 0 = 14
     assert td["adversary", "observation"].shape == (2, 2, 16)
     assert td["agent", "observation"].shape == (2, 1, 14)
+
+
+def test_respawns_at_catch_follow_the_env_seed_not_torchs():
+    # VMAS draws them from torch's global generator: the same seed and actions gave another
+    # rollout under another torch.manual_seed
+    def rollout(torch_seed, respawn=True):
+        env = VmasTagEnv(num_envs=256, seed=0, mpe_faithful=True, respawn_at_catch=respawn)
+        td = env.reset()
+        gen = torch.Generator().manual_seed(5)
+        torch.manual_seed(torch_seed)
+        seen = []
+        for _ in range(25):
+            for group in ("adversary", "agent"):
+                shape = env.full_action_spec[group, "action"].shape
+                td[group, "action"] = torch.rand(shape, generator=gen) * 2 - 1
+            td = env.step(td)["next"].clone()
+            seen.append(td["agent", "observation"])
+        return torch.stack(seen)
+
+    first = rollout(1)
+    assert torch.equal(first, rollout(2))
+    assert not torch.equal(first, rollout(1, respawn=False))  # prey were caught and respawned

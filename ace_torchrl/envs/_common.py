@@ -11,8 +11,9 @@ other:
   truncation, as in mpe2 (``max_cycles``), never a termination.
 * ``"phase"`` (``[B, 1]``, int64): the phase each world is playing, constant over an episode.
 * ``(group, "done")`` and ``(group, "terminated")``: the root flags expanded to
-  ``[B, n_group, 1]``, as TorchRL's multi-agent DDPG expects (declared as observations, like
-  TorchRL's ``DoneTransform`` does, so they are not extra done keys).
+  ``[B, n_group, 1]``, as TorchRL's multi-agent DDPG expects. They are in the done spec
+  (``env.done_keys``), each equal to its root flag in every world, so TorchRL's resets
+  read the same episode ends from either.
 * ``(group, "episode_reward")``: the return so far in the current episode (TorchRL's
   ``RewardSum`` convention), and ``"step_count"`` (TorchRL's ``StepCounter`` convention).
 

@@ -138,6 +138,9 @@ def make_tag_env(
         raise ValueError(
             f"unknown scenario option(s) {unknown} for backend {backend!r}; allowed: {sorted(allowed)}"
         )
+    for name, value in sorted(scenario_options.items()):
+        if not isinstance(value, bool):  # "False" or "off" would read as True
+            raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
     if mpe_faithful is not None and not isinstance(mpe_faithful, bool):
         raise ValueError(f"mpe_faithful must be a bool or None, got {mpe_faithful!r}")
     if backend == "mpe" and mpe_faithful is False:

@@ -37,7 +37,7 @@ from ace_torchrl.envs._common import (
 from ace_torchrl.envs._mpe_batched import BatchedTag, supported
 from ace_torchrl.envs.phases import Phase, check_phases
 
-__all__ = ["MPEDynamicTag", "MPETagEnv"]
+__all__ = ["MPEDynamicTag", "MPETagEnv", "world_seeds"]
 
 _MOVE_DIM = 5  # mpe2's continuous action: [no_action, left, right, down, up] in [0, 1]
 
@@ -78,8 +78,14 @@ class MPEDynamicTag(_MPESimpleTag):
         if phases is None:
             phases = (Phase(),)
         self.phases = tuple(phases) if not isinstance(phases, Phase) else (phases,)
-        self.shape_agent_rew = bool(shape_agent_rew)
-        self.shape_adversary_rew = bool(shape_adversary_rew)
+        for name, value in (
+            ("shape_agent_rew", shape_agent_rew),
+            ("shape_adversary_rew", shape_adversary_rew),
+        ):
+            if not isinstance(value, bool):  # "False" would read as True
+                raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
+        self.shape_agent_rew = shape_agent_rew
+        self.shape_adversary_rew = shape_adversary_rew
         self._controller = PhaseController(self.phases, 0)
 
     # ------------------------------------------------------------------------ phases
@@ -186,6 +192,21 @@ def _uniform(rng: np.random.Generator, low, high, dim: int) -> np.ndarray:
     return rng.uniform(np.asarray(low), np.asarray(high))
 
 
+def world_seeds(seed: int | None, num_envs: int) -> list[int]:
+    """The seeds of ``num_envs`` worlds of a run seeded ``seed``: world 0 ``seed`` itself
+    (mpe2's own world for that seed), world ``i`` numpy's ``SeedSequence([seed, i])``. With
+    ``seed + i`` instead, run ``seed=1`` replayed run ``seed=0``'s worlds 1 to N - 1.
+
+    Examples:
+        >>> world_seeds(0, 3)[0], len(set(world_seeds(0, 4) + world_seeds(1, 4)))
+        (0, 8)
+    """
+    base = 0 if seed is None else int(seed)
+    return [base] + [
+        int(np.random.SeedSequence([base, i]).generate_state(1)[0]) for i in range(1, num_envs)
+    ]
+
+
 class MPETagEnv(PhasedTagEnvMixin, EnvBase):
     """A batch of mpe2 dynamic ``simple_tag`` worlds as one TorchRL environment.
 
@@ -193,8 +214,9 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
     :class:`~ace_torchrl.envs.VmasTagEnv` (see :mod:`ace_torchrl.envs._common`). Actions are
     mpe2's continuous ones, ``[B, n, 5]`` in ``[0, 1]`` (clipped, as mpe2's
     ``ClipOutOfBoundsWrapper`` does); the force is ``(a[2] - a[1], a[4] - a[3]) * accel``.
-    World ``i`` is seeded with ``seed + i`` (TorchRL's convention for batched envs), so world
-    0 plays exactly what ``mpe2.simple_tag_v3`` plays with the same seed.
+    World 0 is seeded with ``seed``, so it plays exactly what ``mpe2.simple_tag_v3`` plays
+    with the same seed; every other world with a seed of its own (:func:`world_seeds`), so
+    that no two runs' seeds share a world's stream.
 
     Args:
         phases: the phases (at least one).
@@ -334,8 +356,7 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         return self._active
 
     def _set_seed(self, seed: int | None) -> None:
-        base = 0 if seed is None else int(seed)
-        self._rngs = [seeding.np_random(base + i)[0] for i in range(self.num_envs)]
+        self._rngs = [seeding.np_random(s)[0] for s in world_seeds(seed, self.num_envs)]
 
     def get_rng_state(self) -> dict:
         """Every world's generator state (for exact resumes)."""

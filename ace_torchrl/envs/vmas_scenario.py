@@ -116,14 +116,48 @@ class MPEPhysicsWorld(World):
         return force, -force
 
 
+#: ``make_world``'s own options, and those it hands to VMAS's ``simple_tag``.
+_OWN_OPTIONS = frozenset({"phases", "mpe_faithful", "prey_boundary_penalty", "spawn_seed"})
+_STOCK_OPTIONS = frozenset(
+    {
+        "num_adversaries",
+        "num_good_agents",
+        "num_landmarks",
+        "shape_agent_rew",
+        "shape_adversary_rew",
+        "agents_share_rew",
+        "adversaries_share_rew",
+        "observe_same_team",
+        "observe_pos",
+        "observe_vel",
+        "bound",
+        "respawn_at_catch",
+    }
+)
+_FLAGS = frozenset(
+    {
+        "mpe_faithful",
+        "prey_boundary_penalty",
+        "shape_agent_rew",
+        "shape_adversary_rew",
+        "agents_share_rew",
+        "adversaries_share_rew",
+        "observe_same_team",
+        "observe_pos",
+        "observe_vel",
+        "respawn_at_catch",
+    }
+)
+
+
 class VmasDynamicTag(_VmasSimpleTag):
     """VMAS ``simple_tag`` whose spawn regions and bunker follow a list of :class:`Phase`.
 
     Scenario options are keyword arguments of ``make_world`` (VMAS's convention), popped
     with their defaults, the rest handed to VMAS's ``simple_tag`` (``shape_agent_rew``,
     ``shape_adversary_rew``, ``agents_share_rew``, ``adversaries_share_rew``,
-    ``observe_same_team``, ``observe_pos``, ``observe_vel``, ``respawn_at_catch``) and
-    checked as consumed.
+    ``observe_same_team``, ``observe_pos``, ``observe_vel``, ``respawn_at_catch``,
+    ``bound``). An unknown option, or a flag that is not a bool, is refused.
 
     Keyword Args (to ``make_world``):
         phases (sequence of Phase): the phases; default one whole-map phase.
@@ -151,6 +185,15 @@ class VmasDynamicTag(_VmasSimpleTag):
     """
 
     def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> World:
+        unknown = sorted(set(kwargs) - _OWN_OPTIONS - _STOCK_OPTIONS)
+        if unknown:  # VMAS's own check only warns
+            raise ValueError(
+                f"VmasDynamicTag: unknown option(s) {unknown}; allowed: "
+                f"{sorted(_OWN_OPTIONS | _STOCK_OPTIONS)}"
+            )
+        for name in sorted(_FLAGS & set(kwargs)):
+            if not isinstance(kwargs[name], bool):  # "False" would read as True
+                raise ValueError(f"{name} must be a bool (True or False), got {kwargs[name]!r}")
         phases = kwargs.pop("phases", (Phase(),))
         self.mpe_faithful = bool(kwargs.pop("mpe_faithful", False))
         self.prey_boundary_penalty = bool(kwargs.pop("prey_boundary_penalty", self.mpe_faithful))
@@ -249,6 +292,12 @@ class VmasDynamicTag(_VmasSimpleTag):
         """Reseed the spawn generator."""
         self._gen.manual_seed(int(seed))
 
+    def skip_reset_draws(self) -> None:
+        """Draw what one reset of every world draws from the spawn generator, and drop it."""
+        world = self.world
+        for _ in range(len(world.agents) + len(world.landmarks)):
+            torch.rand((world.batch_dim, world.dim_p), generator=self._gen, device=world.device)
+
     # ------------------------------------------------------------------------- reset
     def _as_mask(self, env_index: int | torch.Tensor | None) -> torch.Tensor | None:
         if env_index is None:
@@ -284,6 +333,28 @@ class VmasDynamicTag(_VmasSimpleTag):
         self._obs_cache = None
 
     # ---------------------------------------------------------------------- rewards
+    def reward(self, agent: Agent) -> torch.Tensor:
+        """VMAS ``simple_tag``'s reward; with ``respawn_at_catch`` the caught prey respawn as
+        there (uniform in the arena, at rest), drawn from the spawn generator instead of
+        torch's global one, so that the env's seed decides them."""
+        respawn = self.respawn_at_catch
+        self.respawn_at_catch = False  # VMAS's own respawn draws from the global generator
+        try:
+            rew = super().reward(agent)
+        finally:
+            self.respawn_at_catch = respawn
+        if respawn and agent is self.world.agents[0]:
+            world = self.world
+            for prey in self.good_agents():
+                for hunter in self.adversaries():
+                    caught = self.is_collision(prey, hunter)
+                    fresh = torch.empty(
+                        (world.batch_dim, world.dim_p), device=world.device, dtype=torch.float32
+                    ).uniform_(-self.bound, self.bound, generator=self._gen)
+                    prey.state.pos[caught] = fresh[caught]
+                    prey.state.vel[caught] = 0.0
+        return rew
+
     def agent_reward(self, agent: Agent) -> torch.Tensor:
         rew = super().agent_reward(agent)
         if self.prey_boundary_penalty:

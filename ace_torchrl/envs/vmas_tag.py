@@ -25,6 +25,11 @@ from ace_torchrl.envs.vmas_scenario import MPEPhysicsWorld, VmasDynamicTag, mpe_
 __all__ = ["MPEPhysicsWorld", "VmasDynamicTag", "VmasTagEnv", "mpe_boundary_penalty"]
 
 
+def _draw_seed() -> int:
+    """A spawn seed from torch's global generator (``seed=None``), as ``MPETagEnv`` draws."""
+    return int(torch.randint(0, 2**31 - 1, ()).item())
+
+
 class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
     """TorchRL's :class:`~torchrl.envs.VmasEnv` over :class:`VmasDynamicTag`.
 
@@ -42,7 +47,9 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         max_steps: episode length (25).
         mpe_faithful: mpe2's physics and rewards (see :mod:`ace_torchrl.envs.vmas_scenario`).
         continuous_actions: 2-D force actions in ``[-1, 1]`` (True) or VMAS's discrete ones.
-        seed: seeds VMAS and the spawn generator.
+        seed: seeds VMAS and the spawn generator (``None``: a spawn seed drawn from torch's
+            global generator). ``env.set_seed(s)`` then a reset plays what an env built
+            with ``seed=s`` plays first.
         device: ``"cpu"`` or ``"cuda"``.
         **scenario_kwargs: the rest of :class:`VmasDynamicTag`'s options.
 
@@ -91,6 +98,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
             num_obstacles=num_obstacles,
         )
         self._horizon = max_steps
+        spawn_seed = _draw_seed() if seed is None else seed  # seed=None: torch's generator
         super().__init__(
             VmasDynamicTag(),
             num_envs=num_envs,
@@ -101,7 +109,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
             clamp_actions=True,
             phases=phases,
             mpe_faithful=mpe_faithful,
-            spawn_seed=seed,
+            spawn_seed=spawn_seed,
             num_adversaries=num_hunters,
             num_good_agents=num_prey,
             num_landmarks=num_obstacles,
@@ -145,7 +153,11 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
 
     def _set_seed(self, seed: int | None) -> None:
         super()._set_seed(seed)
-        self.scenario.seed_spawns(0 if seed is None else seed)
+        self._scenario.seed_spawns(_draw_seed() if seed is None else seed)
+        # VMAS's constructor resets every world once, drawing from the seeded generator
+        # before TorchRL's first reset: the same draws, so that set_seed(s) then reset()
+        # plays what an env built with seed=s plays first
+        self._scenario.skip_reset_draws()
 
     def get_rng_state(self) -> dict:
         """Every random state a reset draws from (for exact resumes)."""

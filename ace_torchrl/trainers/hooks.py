@@ -152,6 +152,8 @@ class EnvChangeHook(TrainerHookBase):
         self.fired = [(int(p), int(e)) for p, e in state_dict["fired"]]
         if self.fired:  # the env must play the phase the run had reached
             self.env.set_phase(self.fired[-1][0])
+            if self.collector is not None:  # its worlds were reset in the old phase
+                self.collector.reset()
 
 
 class _PhaseLog:
