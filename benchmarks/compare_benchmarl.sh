@@ -26,7 +26,7 @@ cd "$OUT"
 BENCHMARL=$!
 /usr/bin/time -v "$PY" -m ace_torchrl.experiments.cli train --preset ablation --method ace-d \
   --episodes 3000 --no-progress --run-dir "$OUT/ours" eval_every=0 keep_checkpoints=false \
-  checkpoint_every=0 learning_starts=0 > "$OUT/ours.log" 2>&1 &
+  --checkpoint-every 0 learning_starts=0 > "$OUT/ours.log" 2>&1 &
 OURS=$!
 wait "$BENCHMARL"
 wait "$OURS"

@@ -72,6 +72,8 @@ def test_train_writes_the_run_directory_and_prints_phases(tmp_path, capsys):
         (["seed=3"], "use the --option form (--seed)"),
         (["progress=false"], "use the --option form (--no-progress)"),
         (["run_dir=/tmp/x"], "use the --option form (--run-dir)"),
+        (["num_envs=7"], "use the --option form (--num-envs)"),
+        (["checkpoint_every=-1"], "use the --option form (--checkpoint-every)"),
         (["tau"], "must look like key=value"),
         (["--episodes", "1"], "episodes=1 is not allowed"),
         (["--num-envs", "0"], "num_envs=0 is not allowed: an int >= 1"),

@@ -48,3 +48,26 @@ def test_snippets_run(page, tmp_path, monkeypatch):
     namespace: dict = {"__name__": f"docs_{page.stem}"}
     for i, code in enumerate(_blocks(page)):
         exec(compile(code, f"{page.name}[block {i}]", "exec"), namespace)
+
+
+def test_every_public_class_has_a_runnable_example():
+    """docs/api.md's promise: every class the public subpackages export (exceptions aside)
+    has a doctest (which ``--doctest-modules`` runs)."""
+    import importlib
+    import inspect
+
+    missing = []
+    for sub in ("data", "envs", "modules", "objectives", "trainers", "metrics", "experiments"):
+        module = importlib.import_module(f"ace_torchrl.{sub}")
+        for name in module.__all__:
+            obj = getattr(module, name)
+            documented = ">>>" in (getattr(obj, "__doc__", None) or "")
+            if inspect.isclass(obj) and not issubclass(obj, BaseException) and not documented:
+                missing.append(f"ace_torchrl.{sub}.{name}")
+    report = importlib.import_module("ace_torchrl.experiments.report")
+    missing += [
+        f"ace_torchrl.experiments.report.{n}"
+        for n in report.__all__
+        if inspect.isclass(getattr(report, n)) and ">>>" not in (getattr(report, n).__doc__ or "")
+    ]
+    assert not missing

@@ -276,7 +276,7 @@ def test_a_real_sigterm_is_caught(tmp_path):
         f"""
         from ace_torchrl.experiments.cli import main
         raise SystemExit(main(["train", "--run-dir", {str(run_dir)!r}, "--no-progress", "--episodes", "6000",
-                               "--num-envs", "10", "checkpoint_every=0", "batch_size=64", "buffer_size=5000",
+                               "--num-envs", "10", "--checkpoint-every", "0", "batch_size=64", "buffer_size=5000",
                                "learning_starts=300", "num_cells=16,16", "eval_episodes=8"]))
         """
     )
@@ -370,3 +370,31 @@ def test_a_resumed_wandb_run_continues_the_same_wandb_run(tmp_path, monkeypatch)
     assert seen[-1].kwargs["run_id"] != ids[0]  # another run, another id
     Run(config(tmp_path / "csv"))
     assert seen[-1].kwargs["run_id"] is None  # no wandb: no id
+
+
+def test_a_run_directory_is_run_by_one_process_at_a_time(tmp_path):
+    # before, a resume beside a live run trained it a second time, racing on its files
+    run_dir = tmp_path / "run"
+    live = Run(config(run_dir))
+    with pytest.raises(ConfigError, match=r"is in use by another process \(pid \d+\)"):
+        Run.resume(run_dir)
+    holder = subprocess.Popen(  # a lock held by another process (a sweep beside this one)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from pathlib import Path; "
+            "from ace_torchrl.experiments.checkpoint import lock_run_dir; "
+            f"lock_run_dir(Path({str(tmp_path)!r})); print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+    )
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        with pytest.raises(ConfigError, match=rf"pid {holder.pid}\)"):
+            Run(config(tmp_path))
+    finally:
+        holder.kill()
+        holder.wait()
+    summary = live.run().summary
+    resumed = Run.resume(run_dir)  # the run's end gave the lock up
+    assert comparable(resumed.run().summary) == comparable(summary)

@@ -59,6 +59,12 @@ def mpe_boundary_penalty(pos: torch.Tensor) -> torch.Tensor:
 class MPEPhysicsWorld(World):
     """A VMAS :class:`~vmas.simulator.core.World` with mpe2's integrator and contact force.
 
+    ``mpe_faithful=True`` (the default through ``make_tag_env``) runs the scenario in one:
+
+    >>> from ace_torchrl.envs import VmasTagEnv
+    >>> type(VmasTagEnv(num_envs=2, mpe_faithful=True, seed=0).scenario.world).__name__
+    'MPEPhysicsWorld'
+
     * Integration (mpe2 ``World.integrate_state``): each entity moves with its *previous*
       velocity, then the velocity is damped, gets ``force / mass * dt`` and is capped. VMAS
       moves with the *new* velocity.

@@ -16,13 +16,54 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["CheckpointError", "latest_checkpoint", "write_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "latest_checkpoint",
+    "lock_run_dir",
+    "unlock_run_dir",
+    "write_checkpoint",
+]
 
 MARKER = "COMPLETE"
 
 
 class CheckpointError(RuntimeError):
     """Writing or reading a checkpoint failed; the message says what and where."""
+
+
+def lock_run_dir(run_dir: Path) -> int | None:
+    """Hold ``run_dir``'s lock (``RUN_DIR/.lock``, an exclusive ``flock``) for this process, or
+    raise ``BlockingIOError`` naming the process that holds it. The lock ends with
+    :func:`unlock_run_dir` or with the process, however it ends. ``None`` where ``fcntl`` does
+    not exist (no lock there).
+
+    Two processes training one run directory at once (a ``resume`` beside a live run, two
+    sweeps over one tree) would otherwise both run it to the end, racing on its files.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        return None
+    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise BlockingIOError(
+            errno.EWOULDBLOCK,
+            f"{str(run_dir)!r} is in use by another process (pid {holder}): let it finish, "
+            "or stop it first",
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, str(os.getpid()).encode(), 0)
+    return fd
+
+
+def unlock_run_dir(fd: int | None) -> None:
+    """Give up a lock :func:`lock_run_dir` took (``None``: nothing to give up)."""
+    if fd is not None:
+        os.close(fd)
 
 
 def _fsync_tree(root: Path) -> None:

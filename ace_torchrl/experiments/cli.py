@@ -5,8 +5,10 @@
         [--run-dir DIR] [--checkpoint-every N] [key=value ...]
     ace-torchrl resume RUN_DIR
     ace-torchrl sweep --preset P --methods ma-s,ma-d,es,aw,ace-d --seeds 0-4 \\
-        [--executor local|ray] [--workers N] [--runs-dir DIR] [key=value ...]
+        [--executor local|ray] [--workers N] [--runs-dir DIR] [--backend vmas|mpe] \\
+        [--episodes N] [--logger csv|wandb|tensorboard] [key=value ...]
     ace-torchrl report RUNS_DIR/<preset> [--out DIR] [--beside OTHER_RUNS_DIR]
+    ace-torchrl report-index REPORTS_DIR
     ace-torchrl export-records RUNS_DIR/<preset> --out DIR [--overwrite]
 
 Exit status: 0 done; 2 bad input (one line naming the option, before anything is built or
@@ -71,7 +73,7 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("overrides", nargs="*", metavar="key=value", help="for every run")
     report = sub.add_parser("report", help="tables and figures from a tree of runs")
     report.add_argument("runs_dir", help="RUNS_DIR/<preset> (holding <method>/seed<k>/)")
-    report.add_argument("--out", default=None, help="default: RUNS_DIR/report")
+    report.add_argument("--out", default=None, help="default: RUNS_DIR/<preset>/report")
     report.add_argument(
         "--beside", default=None, help="another tree reported beside (e.g. MPE runs)"
     )
@@ -124,7 +126,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     if args.checkpoint_every is not None:
         fields["checkpoint_every"] = args.checkpoint_every
     overrides = parse_overrides(args.overrides)
-    _refuse_option_fields(overrides, fields)
+    # --num-envs and --checkpoint-every are fields only when given; as key=value, never
+    _refuse_option_fields(overrides, [*fields, "num_envs", "checkpoint_every"])
     return TrainConfig(**fields, **overrides)
 
 

@@ -66,7 +66,8 @@ class TrainConfig:
     learning_starts: int = 25_600  # transitions in the buffer before the first update
     max_grad_norm: float = 0.5
     # torch.compile the update's two losses (ace_torchrl.modules.joint_fused): the same
-    # losses, about 25% less CPU per update at paper scale, after a compile of tens of seconds
+    # losses, 9-13% less time per update at paper scale (no faster end to end), after a
+    # compile of 4-33 s (docs/cli.md)
     compile: bool = False
     noise: str = "gaussian"  # or "ou"
     noise_sigma_init: float = 0.9
@@ -241,6 +242,7 @@ def validate(cfg: TrainConfig) -> None:
     from ace_torchrl.experiments.methods import METHODS
     from ace_torchrl.experiments.recording import LOGGERS
     from ace_torchrl.objectives import AW_MODES, AW_REWARDS
+    from ace_torchrl.objectives.weights import renamed_hint
 
     _require(cfg.preset in PRESETS, "preset", cfg.preset, f"one of {sorted(PRESETS)}")
     _require(cfg.method in METHODS, "method", cfg.method, f"one of {sorted(METHODS)}")
@@ -312,6 +314,13 @@ def validate(cfg: TrainConfig) -> None:
         f"at most buffer_size={cfg.buffer_size} (the buffer never holds more: no update would run)",
     )
     _require(
+        cfg.es_min_window is None or cfg.es_min_window <= cfg.buffer_size,
+        "es_min_window",
+        cfg.es_min_window,
+        f"None or at most buffer_size={cfg.buffer_size} (the window never holds more: every "
+        "update after a change would be skipped until screening ends)",
+    )
+    _require(
         isinstance(cfg.wandb_project, str)
         and 0 < len(cfg.wandb_project) <= 128
         and not set(cfg.wandb_project) & set(_WANDB_FORBIDDEN),
@@ -331,6 +340,12 @@ def validate(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         _require(_is_num(value) and value >= 0, name, value, "a finite number >= 0")
     _require(
+        cfg.noise_sigma_end <= cfg.noise_sigma_init,
+        "noise_sigma_end",
+        cfg.noise_sigma_end,
+        f"at most noise_sigma_init={cfg.noise_sigma_init} (the noise anneals down, or stays)",
+    )
+    _require(
         _is_num(cfg.noise_anneal_fraction) and 0 < cfg.noise_anneal_fraction <= 1,
         "noise_anneal_fraction",
         cfg.noise_anneal_fraction,
@@ -340,7 +355,7 @@ def validate(cfg: TrainConfig) -> None:
         cfg.aw_mode is None or cfg.aw_mode in AW_MODES,
         "aw_mode",
         cfg.aw_mode,
-        f"one of {list(AW_MODES)} or None",
+        f"one of {list(AW_MODES)} or None{renamed_hint(cfg.aw_mode)}",
     )
     _require(
         cfg.aw_reward is None or cfg.aw_reward in AW_REWARDS,

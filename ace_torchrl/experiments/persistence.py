@@ -26,11 +26,22 @@ from ace_torchrl.experiments.checkpoint import (
     CheckpointError,
     clean_temporary,
     latest_checkpoint,
+    lock_run_dir,
+    unlock_run_dir,
     write_checkpoint,
 )
 from ace_torchrl.experiments.config import ConfigError, TrainConfig, schema_difference
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
+
+
+def _lock(run_dir: Path) -> int | None:
+    """``run_dir``'s lock (:func:`~ace_torchrl.experiments.checkpoint.lock_run_dir`), or a
+    ``ConfigError`` naming the process that runs it."""
+    try:
+        return lock_run_dir(run_dir)
+    except BlockingIOError as err:
+        raise ConfigError(err.strerror) from None
 
 
 class TrainingError(RuntimeError):
@@ -140,6 +151,17 @@ class Persistence:
             )
         saved.pop("resolved_schedule", None)
         config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
+        lock = _lock(run_dir)  # held until run() ends: nothing below races a live run
+        try:
+            run = cls._resume_locked(run_dir, config)
+        except BaseException:
+            unlock_run_dir(lock)
+            raise
+        run._run_lock = lock
+        return run
+
+    @classmethod
+    def _resume_locked(cls, run_dir: Path, config: TrainConfig) -> Persistence:
         clean_temporary(run_dir)
         ckpt = latest_checkpoint(run_dir)
         if ckpt is None:

@@ -39,6 +39,7 @@ from ace_torchrl.data import (
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
+from ace_torchrl.experiments.checkpoint import unlock_run_dir
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
@@ -52,6 +53,7 @@ from ace_torchrl.experiments.persistence import (
     Interrupted,
     Persistence,
     TrainingError,
+    _lock,
     restore_signal_handlers,
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger, wandb_run_id
@@ -86,7 +88,13 @@ __all__ = [
 
 @dataclass
 class RunResult:
-    """What :func:`train` returns: the run directory and the summary written there."""
+    """What :func:`train` returns: the run directory and the summary written there.
+
+    Examples:
+        >>> result = RunResult(Path("runs/ablation/ma-d/seed0"), {"episodes": 30_000})
+        >>> result.run_dir.name, result.summary["episodes"]
+        ('seed0', 30000)
+    """
 
     run_dir: Path
     summary: dict[str, Any]
@@ -137,7 +145,19 @@ class Run(Persistence, ChangeActions, Records):
 
     Attributes worth knowing: ``env``, ``agent`` (:class:`MADDPG`), ``buffer``, ``collector``,
     ``hook`` (:class:`~ace_torchrl.trainers.EnvChangeHook`), ``method``, ``preset``,
-    ``run_dir``.
+    ``run_dir``. While it runs, the run directory is locked: a second process that would run
+    it (a ``resume`` beside it) is refused, naming this one's pid.
+
+    Examples:
+        >>> import tempfile
+        >>> run = Run(TrainConfig(preset="ablation", method="ma-s", episodes=30, num_envs=10,
+        ...                       eval_every=10, eval_episodes=4, batch_size=32,
+        ...                       learning_starts=250, num_cells=(8, 8),
+        ...                       run_dir=tempfile.mkdtemp(), progress=False))
+        >>> run.method.on_change[0], run.schedule.change_episodes
+        ('reset_networks', (10,))
+        >>> run.run().summary["episodes"]
+        30
     """
 
     def __init__(self, config: TrainConfig, *, _resuming: bool = False) -> None:
@@ -285,6 +305,7 @@ class Run(Persistence, ChangeActions, Records):
             raise ConfigError(
                 f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
             ) from None
+        self._run_lock = _lock(run_dir)  # held until run() ends (two trains of one directory)
         self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
         resolved = cfg.to_dict()
         resolved["resolved_schedule"] = self.schedule.to_dict()
@@ -408,6 +429,7 @@ class Run(Persistence, ChangeActions, Records):
             progress.close()
             self.collector.shutdown()
             self.metrics.close()
+            unlock_run_dir(self.__dict__.pop("_run_lock", None))
         if self.logger is not None:
             self.logger.finish()
         return RunResult(self.run_dir, summary)

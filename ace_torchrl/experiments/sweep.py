@@ -22,6 +22,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from ace_torchrl.experiments.checkpoint import lock_run_dir, unlock_run_dir
 from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides, validate
 
 __all__ = [
@@ -207,7 +208,9 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
             run = Run.resume(run_dir)
         else:
             if run_dir.exists():  # died before its first checkpoint: start again
+                lock = lock_run_dir(run_dir)  # unless another process is running it
                 shutil.rmtree(run_dir)
+                unlock_run_dir(lock)
             run = Run(TrainConfig.from_dict(config))
         return {"ok": True, "summary": run.run().summary, "pid": os.getpid()}
     except Exception as err:  # one failed run never stops a sweep

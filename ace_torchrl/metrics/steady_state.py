@@ -83,9 +83,20 @@ def smooth(values: Sequence[float], window: int) -> np.ndarray:
 class SteadyState:
     """Where a segment settles.
 
-    ``start`` is the steady-state start (``None`` when censored or too short), ``k`` the
-    episodes from the change to it (the segment's length when censored), ``settled`` whether
-    the event was observed, ``final_level`` the mean of the segment's last quarter.
+    ``start`` is the steady-state start (``None`` when censored, a too short segment
+    included), ``k`` the episodes from the change to it (the segment's length when censored),
+    ``settled`` whether the event was observed, ``final_level`` the mean of the segment's
+    last quarter.
+
+    Examples:
+        >>> import numpy as np
+        >>> ep = np.arange(500, 30_001, 500)
+        >>> flat = steady_state(ep, np.full(len(ep), 5.0), change=10_000)
+        >>> flat.settled, flat.k, flat.censored
+        (True, 500, False)
+        >>> ramp = steady_state(ep, ep / 1000.0, change=10_000)
+        >>> ramp.settled, ramp.k, ramp.censored, ramp.to_dict()["reason"]
+        (False, 20000, True, 'trend')
     """
 
     change: int

@@ -299,6 +299,15 @@ class JointPolicy(TensorDictModuleBase):
     Args:
         actor: the joint actor (shared with the loss: its weights are the trained ones).
         random_groups: groups that act uniformly at random instead (for evaluation pairings).
+
+    Examples:
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> policy = JointPolicy(JointActor(layout), random_groups=["agent"])
+        >>> td = TensorDict({"adversary": {"observation": torch.zeros(4, 3, 24)},
+        ...                  "agent": {"observation": torch.zeros(4, 3, 22)}}, [4])
+        >>> out = policy(td)
+        >>> out["adversary", "action"].shape, bool(out["agent", "action"].abs().max() <= 1)
+        (torch.Size([4, 3, 2]), True)
     """
 
     def __init__(self, actor: JointActor, *, random_groups: Sequence[str] = ()) -> None:

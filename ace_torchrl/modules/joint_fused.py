@@ -1,6 +1,6 @@
 """MADDPG's two losses as one pure tensor function, laid out for ``torch.compile`` on CPU.
 
-:func:`joint_losses` computes exactly what :class:`~ace_torchrl.objectives.JointDDPGLoss`'s
+:func:`joint_losses` computes exactly what :class:`~ace_torchrl.modules.JointDDPGLoss`'s
 direct path computes (TD(0) critic regression, ``-Q_i`` actor loss with the other agents'
 stored actions), from the sampled tensors and the parameter tensors. It differs only in how
 the work is laid out, so that inductor can fuse it:
@@ -144,7 +144,7 @@ def joint_losses(
 
     ``obs``/``next_obs`` are ``[B, N, D]``, ``act`` ``[B, N, A]`` (the stored actions: the
     other agents' in the actor loss), ``reward``/``terminated`` ``[B, N, 1]``. Parameters
-    are laid out as :class:`~ace_torchrl.objectives.JointDDPGLoss`'s ``_actor_params`` and
+    are laid out as :class:`~ace_torchrl.modules.JointDDPGLoss`'s ``_actor_params`` and
     ``_critic_params`` give them.
 
     Returns ``(loss_value, loss_actor, preactivation, pred_value, target_value)``: the two

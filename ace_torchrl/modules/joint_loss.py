@@ -405,6 +405,19 @@ class JointSoftUpdate(SoftUpdate):
 
     Each target ``p'`` becomes ``p'.lerp_(p, tau)``, exactly ``SoftUpdate._step``'s update,
     for the same (source, target) pairs ``SoftUpdate`` selected in ``init_``.
+
+    Examples:
+        >>> from ace_torchrl.modules import JointActor, JointCritic, JointLayout
+        >>> layout = JointLayout({"adversary": (3, 24, 2), "agent": (3, 22, 2)}, -1.0, 1.0)
+        >>> loss = JointDDPGLoss(JointActor(layout), JointCritic(layout), delay_actor=True)
+        >>> updater = JointSoftUpdate(loss, tau=0.1)  # the targets start as the online copies
+        >>> online = loss.actor_network_params.get(("module", "mlp", "weights", "0"))
+        >>> target = loss.target_actor_network_params.get(("module", "mlp", "weights", "0"))
+        >>> with torch.no_grad():
+        ...     _ = online.add_(1.0)  # the online actor moves away from its target
+        >>> updater.step()  # the target moves a tenth of the way towards it
+        >>> bool(torch.allclose(online - target, torch.full_like(online, 0.9)))
+        True
     """
 
     def step(self) -> None:

@@ -67,14 +67,19 @@ DEFAULT_AW_REWARD: AWReward = "return_to_go"
 _RENAMED = {"paper": "paper_signed", "normalized": "robust"}
 
 
+def renamed_hint(mode: object) -> str:
+    """`` ('paper' was renamed or replaced: use 'paper_signed')`` for a mode's old name, else
+    ``""``: the hint every refusal of an AW mode ends with."""
+    if isinstance(mode, str) and mode in _RENAMED:
+        return f" ({mode!r} was renamed or replaced: use {_RENAMED[mode]!r})"
+    return ""
+
+
 def check_mode(mode: str, name: str = "mode") -> str:
     """``mode`` if it is one of :data:`AW_MODES`; ``ValueError`` naming ``name`` otherwise."""
     if mode in AW_MODES:
         return mode
-    hint = (
-        f" ({mode!r} was renamed or replaced: use {_RENAMED[mode]!r})" if mode in _RENAMED else ""
-    )
-    raise ValueError(f"{name} must be one of {list(AW_MODES)}, got {mode!r}{hint}")
+    raise ValueError(f"{name} must be one of {list(AW_MODES)}, got {mode!r}{renamed_hint(mode)}")
 
 
 def check_reward(reward: str, name: str = "reward") -> str:

@@ -56,6 +56,13 @@ class RunRecord:
     ``eval`` is the deterministic evaluation curve (``episodes``, ``hunters``, ``prey``) the
     metrics read; ``train`` the training returns under exploration noise; ``aw`` the AW
     weight quantiles per team over the run (``aw_weight_*`` columns; empty without AW).
+
+    Examples:
+        >>> rec = RunRecord(Path("runs/ablation/ma-d/seed0"), "ma-d", 0)
+        >>> rec.usable, rec.changes  # no problem recorded, no summary read yet
+        (True, [])
+        >>> RunRecord(Path("x/seed1"), "ma-d", 1, problem="partial: no summary.json").usable
+        False
     """
 
     path: Path

@@ -60,6 +60,15 @@ class MaddpgAce(Maddpg):
             runner's ``aw_stop="steady"``); ``"never"``: only ``aw_max_duration`` or the next
             change ends it.
         **kwargs: BenchMARL's MADDPG options and ``experiment``.
+
+    BenchMARL builds it from its config, inside an ``Experiment``
+    (``examples/benchmarl_ace.py`` is a complete run).
+
+    Examples:
+        >>> MaddpgAceConfig.associated_class() is MaddpgAce
+        True
+        >>> MaddpgAceConfig(screening=False, adaptive_weighting=False).on_policy()  # MA-D
+        False
     """
 
     def __init__(

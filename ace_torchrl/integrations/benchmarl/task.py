@@ -41,6 +41,12 @@ class AceTagTaskConfig:
         max_steps: the episode horizon (the paper's 25).
         reward: ``"shaped"`` or ``"sparse"``; ``None``: the preset's.
         mpe_faithful: VMAS only: mpe2's physics and prey boundary; ``None``: the preset's.
+
+    Examples:
+        >>> AceTagTaskConfig(episodes=3000).backend
+        'vmas'
+        >>> AceTagTask.ABLATION.get_task({"episodes": 3000}).config["episodes"]
+        3000
     """
 
     backend: str = "vmas"
@@ -182,7 +188,13 @@ class AceTagClass(TaskClass):
 
 
 class AceTagTask(Task):
-    """The dynamic ``simple_tag`` presets (:data:`ace_torchrl.envs.PRESETS`) as BenchMARL tasks."""
+    """The dynamic ``simple_tag`` presets (:data:`ace_torchrl.envs.PRESETS`) as BenchMARL tasks.
+
+    Examples:
+        >>> task = AceTagTask.AGENTS_BUNKER.get_from_yaml()  # conf/task/ace/agents_bunker.yaml
+        >>> task.name, sorted(task.group_map(task.get_env_fun(2, True, 0, "cpu")()))
+        ('AGENTS_BUNKER', ['adversary', 'agent'])
+    """
 
     ABLATION = None
     OBSTACLES = None
