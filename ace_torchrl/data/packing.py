@@ -3,8 +3,8 @@
 A replay buffer samples by indexing every leaf of its storage; a MADDPG transition has about
 ten leaves, and at batch 1024 those gathers cost ~1 ms per update. :class:`PackTransitions`
 is a TorchRL replay-buffer transform: ``extend`` packs every leaf into one float32 row
-(float64 when a leaf is float64; ``inv``), ``sample`` unpacks the gathered rows back into the original keys, shapes and
-dtypes as views (``forward``). The buffer, its sampler and its state mechanisms are
+(float64 when a leaf is float64; ``inv``), ``sample`` unpacks the gathered rows back into
+the original keys, shapes and dtypes as views (``forward``). The buffer, its sampler and its state mechanisms are
 untouched.
 """
 

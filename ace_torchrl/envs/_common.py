@@ -54,6 +54,29 @@ def check_int(value: object, name: str, *, minimum: int) -> int:
     return value
 
 
+def check_bool(value: object, name: str) -> bool:
+    """``value`` if it is a bool, else a ``ValueError`` naming ``name`` (a truthiness read
+    would take ``"False"`` or ``"off"`` for True)."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
+    return value
+
+
+#: VMAS ``simple_tag``'s boolean options, which ``VmasDynamicTag`` hands through.
+VMAS_TAG_FLAGS = frozenset(
+    {
+        "shape_agent_rew",
+        "shape_adversary_rew",
+        "agents_share_rew",
+        "adversaries_share_rew",
+        "observe_same_team",
+        "observe_pos",
+        "observe_vel",
+        "respawn_at_catch",
+    }
+)
+
+
 class PhaseController:
     """Which phase each sub-environment plays, and which one the next reset will start.
 

@@ -8,7 +8,7 @@ from typing import Any, Literal
 import torch
 from torchrl.envs import EnvBase
 
-from ace_torchrl.envs._common import check_int
+from ace_torchrl.envs._common import VMAS_TAG_FLAGS, check_bool, check_int
 from ace_torchrl.envs.phases import ChangeSchedule, Phase, check_phases
 
 __all__ = ["BACKENDS", "make_tag_env"]
@@ -16,20 +16,7 @@ __all__ = ["BACKENDS", "make_tag_env"]
 #: The simulators :func:`make_tag_env` can build.
 BACKENDS: tuple[str, ...] = ("vmas", "mpe")
 
-_VMAS_OPTIONS = frozenset(
-    {
-        "shape_agent_rew",
-        "shape_adversary_rew",
-        "agents_share_rew",
-        "adversaries_share_rew",
-        "observe_same_team",
-        "observe_pos",
-        "observe_vel",
-        "respawn_at_catch",
-        "prey_boundary_penalty",
-        "continuous_actions",
-    }
-)
+_VMAS_OPTIONS = VMAS_TAG_FLAGS | {"prey_boundary_penalty", "continuous_actions"}
 _MPE_OPTIONS = frozenset({"shape_agent_rew", "shape_adversary_rew", "vectorized"})
 
 
@@ -138,9 +125,8 @@ def make_tag_env(
         raise ValueError(
             f"unknown scenario option(s) {unknown} for backend {backend!r}; allowed: {sorted(allowed)}"
         )
-    for name, value in sorted(scenario_options.items()):
-        if not isinstance(value, bool):  # "False" or "off" would read as True
-            raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
+    for name, value in sorted(scenario_options.items()):  # every option is a flag
+        check_bool(value, name)
     if mpe_faithful is not None and not isinstance(mpe_faithful, bool):
         raise ValueError(f"mpe_faithful must be a bool or None, got {mpe_faithful!r}")
     if backend == "mpe" and mpe_faithful is False:

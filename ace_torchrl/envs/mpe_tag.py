@@ -32,6 +32,7 @@ from ace_torchrl.envs._common import (
     EpisodeBookkeeping,
     PhaseController,
     PhasedTagEnvMixin,
+    check_bool,
     check_int,
 )
 from ace_torchrl.envs._mpe_batched import BatchedTag, supported
@@ -78,14 +79,8 @@ class MPEDynamicTag(_MPESimpleTag):
         if phases is None:
             phases = (Phase(),)
         self.phases = tuple(phases) if not isinstance(phases, Phase) else (phases,)
-        for name, value in (
-            ("shape_agent_rew", shape_agent_rew),
-            ("shape_adversary_rew", shape_adversary_rew),
-        ):
-            if not isinstance(value, bool):  # "False" would read as True
-                raise ValueError(f"{name} must be a bool (True or False), got {value!r}")
-        self.shape_agent_rew = shape_agent_rew
-        self.shape_adversary_rew = shape_adversary_rew
+        self.shape_agent_rew = check_bool(shape_agent_rew, "shape_agent_rew")
+        self.shape_adversary_rew = check_bool(shape_adversary_rew, "shape_adversary_rew")
         self._controller = PhaseController(self.phases, 0)
 
     # ------------------------------------------------------------------------ phases

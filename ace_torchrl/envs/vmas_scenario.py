@@ -35,7 +35,7 @@ from vmas.scenarios.mpe.simple_tag import Scenario as _VmasSimpleTag
 from vmas.simulator.core import Agent, Entity, World
 from vmas.simulator.utils import TorchUtils
 
-from ace_torchrl.envs._common import PhaseController
+from ace_torchrl.envs._common import VMAS_TAG_FLAGS, PhaseController, check_bool
 from ace_torchrl.envs.phases import GROUPS, Phase, check_phases
 
 __all__ = ["MPEPhysicsWorld", "VmasDynamicTag", "mpe_boundary_penalty"]
@@ -122,38 +122,16 @@ class MPEPhysicsWorld(World):
         return force, -force
 
 
-#: ``make_world``'s own options, and those it hands to VMAS's ``simple_tag``.
-_OWN_OPTIONS = frozenset({"phases", "mpe_faithful", "prey_boundary_penalty", "spawn_seed"})
-_STOCK_OPTIONS = frozenset(
-    {
-        "num_adversaries",
-        "num_good_agents",
-        "num_landmarks",
-        "shape_agent_rew",
-        "shape_adversary_rew",
-        "agents_share_rew",
-        "adversaries_share_rew",
-        "observe_same_team",
-        "observe_pos",
-        "observe_vel",
-        "bound",
-        "respawn_at_catch",
-    }
-)
-_FLAGS = frozenset(
-    {
-        "mpe_faithful",
-        "prey_boundary_penalty",
-        "shape_agent_rew",
-        "shape_adversary_rew",
-        "agents_share_rew",
-        "adversaries_share_rew",
-        "observe_same_team",
-        "observe_pos",
-        "observe_vel",
-        "respawn_at_catch",
-    }
-)
+#: ``make_world``'s boolean options (its own two and VMAS ``simple_tag``'s), and all of them.
+_FLAGS = VMAS_TAG_FLAGS | {"mpe_faithful", "prey_boundary_penalty"}
+_OPTIONS = _FLAGS | {
+    "phases",
+    "spawn_seed",
+    "num_adversaries",
+    "num_good_agents",
+    "num_landmarks",
+    "bound",
+}
 
 
 class VmasDynamicTag(_VmasSimpleTag):
@@ -191,15 +169,13 @@ class VmasDynamicTag(_VmasSimpleTag):
     """
 
     def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> World:
-        unknown = sorted(set(kwargs) - _OWN_OPTIONS - _STOCK_OPTIONS)
+        unknown = sorted(set(kwargs) - _OPTIONS)
         if unknown:  # VMAS's own check only warns
             raise ValueError(
-                f"VmasDynamicTag: unknown option(s) {unknown}; allowed: "
-                f"{sorted(_OWN_OPTIONS | _STOCK_OPTIONS)}"
+                f"VmasDynamicTag: unknown option(s) {unknown}; allowed: {sorted(_OPTIONS)}"
             )
         for name in sorted(_FLAGS & set(kwargs)):
-            if not isinstance(kwargs[name], bool):  # "False" would read as True
-                raise ValueError(f"{name} must be a bool (True or False), got {kwargs[name]!r}")
+            check_bool(kwargs[name], name)
         phases = kwargs.pop("phases", (Phase(),))
         self.mpe_faithful = bool(kwargs.pop("mpe_faithful", False))
         self.prey_boundary_penalty = bool(kwargs.pop("prey_boundary_penalty", self.mpe_faithful))
