@@ -293,14 +293,14 @@ def test_the_first_layer_cache_never_serves_changed_inputs():
     agent, _, batch = build(aw=False, prioritized=False)
     batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
     loss = agent.ddpg
-    loss.loss_value(batch)
-    fresh = loss.loss_actor(batch)[0]
-    loss.loss_value(batch)
-    with torch.no_grad():
-        agent.critic.first.weights[0].add_(0.1)  # a new parameter version: must recompute
-    changed = loss.loss_actor(batch)[0]
-    loss._first_cache = None
-    recomputed = loss.loss_actor(batch)[0]
+    with loss.share_first_layer():
+        loss.loss_value(batch)
+        fresh = loss.loss_actor(batch)[0]
+        loss.loss_value(batch)
+        with torch.no_grad():
+            agent.critic.first.weights[0].add_(0.1)  # a new parameter version: must recompute
+        changed = loss.loss_actor(batch)[0]
+    recomputed = loss.loss_actor(batch)[0]  # outside: always computed afresh
     torch.testing.assert_close(changed, recomputed)
     assert not torch.allclose(changed, fresh)
 
@@ -312,14 +312,16 @@ def test_the_first_layer_cache_keeps_its_inputs_memory_from_reuse():
     batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
     loss = agent.ddpg
     first = batch.clone()
-    loss.loss_value(first)
-    key = loss._first_cache[0]
-    ptrs = {entry[0] for entry in key[:2]}
-    del first
-    for _ in range(20):  # same-size allocations, where the allocator reuses freed memory
-        other = batch.clone()
-        assert not ptrs & {other.get(k).data_ptr() for k in other.keys(True, True)}
-        del other
+    with loss.share_first_layer():  # where the cache lives
+        loss.loss_value(first)
+        key = loss._first_cache[0]
+        ptrs = {entry[0] for entry in key[:2]}
+        del first
+        for _ in range(20):  # same-size allocations, where the allocator reuses freed memory
+            other = batch.clone()
+            assert not ptrs & {other.get(k).data_ptr() for k in other.keys(True, True)}
+            del other
+    assert loss._first_cache is None  # dropped on leaving, with its inputs
 
 
 def test_a_compiled_loss_pickles_without_its_compiled_function():
@@ -327,3 +329,71 @@ def test_a_compiled_loss_pickles_without_its_compiled_function():
     agent.ddpg.__dict__["_compiled_losses"] = object()  # stands in for torch.compile's
     loaded = pickle.loads(pickle.dumps(agent.ddpg))
     assert loaded.compile and "_compiled_losses" not in loaded.__dict__
+
+
+def test_a_fused_critic_step_between_the_two_losses_is_seen_by_the_actor_loss():
+    """A fused optimiser changes parameters without bumping their version counters, which
+    the first-layer reuse is keyed on: outside ``forward`` (``share_first_layer``) the actor
+    loss computes its own, and equals TorchRL's ``DDPGLoss.loss_actor`` after the step."""
+    agent, _, batch = build(aw=False, prioritized=False)
+    batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
+    loss = agent.ddpg
+    critic_params = list(agent.critic.parameters())
+    opt = torch.optim.Adam(critic_params, lr=0.1, fused=True)
+    opt.zero_grad()
+    loss.loss_value(batch)[0].backward()  # the critics trained first (openai/maddpg's order)
+    versions = [p._version for p in critic_params]
+    opt.step()
+    assert [p._version for p in critic_params] == versions  # the step bumped nothing
+    ours = loss.loss_actor(batch)[0]
+    torch.testing.assert_close(ours, DDPGLoss.loss_actor(loss, batch)[0], **LOSS_TOL)
+
+
+@pytest.mark.parametrize("aw", [False, True])
+def test_forward_reuses_the_value_losss_first_layer_in_the_actor_loss(aw, monkeypatch):
+    """The update's saving stays: inside ``forward`` (the loss's, and AW's around it) the
+    critics' first layer runs for the value loss and the target only."""
+    from ace_torchrl.modules import JointCritic
+
+    agent, _, batch = build(aw=aw, prioritized=False)
+    batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
+    calls = []
+    first_layer = JointCritic.first_layer
+    monkeypatch.setattr(
+        JointCritic, "first_layer", lambda self, *a: calls.append(1) or first_layer(self, *a)
+    )
+    agent.loss(batch)
+    assert len(calls) == 2  # loss_value's online critic and its TD(0) target
+    calls.clear()
+    agent.ddpg.loss_value(batch)
+    agent.ddpg.loss_actor(batch)  # called alone: computes its own
+    assert len(calls) == 3
+
+
+def test_the_soft_update_follows_the_loss_to_another_dtype_and_through_pickle():
+    agent, _, _ = build(aw=False, prioritized=False)
+    agent.updater.step()  # its pairs are found
+    key = ("module", "mlp", "weights", "0")
+    for loss, updater in [
+        (agent.ddpg.float(), agent.updater),  # the parameters stay, their data is new
+        pickle.loads(pickle.dumps((agent.ddpg, agent.updater))),
+    ]:
+        online = loss.actor_network_params.get(key)
+        target = loss.target_actor_network_params.get(key)
+        with torch.no_grad():
+            target.copy_(online - 1.0)
+        updater.step()
+        eps = updater.eps
+        torch.testing.assert_close(online - target, torch.full_like(online, eps))
+        assert not target.requires_grad
+
+
+def test_the_compiled_loss_keeps_other_batch_shapes_eager():
+    agent, _, batch = build(aw=False, prioritized=False, compile=True)
+    batch.set((JOINT, "behaviour_action"), batch.get((JOINT, "action")))
+    two_dims = batch.reshape(16, 16)
+    assert agent.ddpg._fusable(batch) and not agent.ddpg._fusable(two_dims)
+    out = agent.ddpg(two_dims)  # eager: DDPGLoss's semantics on a [16, 16] batch
+    assert "_compiled_losses" not in agent.ddpg.__dict__
+    agent.ddpg.compile = False  # the eager losses of the same samples as one dimension
+    torch.testing.assert_close(out["loss_value"], agent.ddpg(batch)["loss_value"])

@@ -151,25 +151,57 @@ class TestJointCritic:
         rows = torch.cat(critic.real_observations(obs), 1)
         assert torch.equal(rows, obs.reshape(5, -1)[:, layout.obs_mask.reshape(-1)])
 
+    @staticmethod
+    def _q(critic, obs, act, behaviour):
+        td = TensorDict(
+            {"joint": {"observation": obs, "action": act, "behaviour_action": behaviour}},
+            [obs.shape[0]],
+        )
+        return critic(td)["joint", "state_action_value"]
+
     def test_cached_observation_part_is_never_stale(self):
         critic = JointCritic(LAYOUT)
         obs, act, behaviour = joint_batch()
+        with critic.share_observation_part():
+            first = self._q(critic, obs, act, behaviour)
+            assert len(critic._cache) == 1
+            with torch.no_grad():  # a hit: same storage, same weights, nothing to train
+                torch.testing.assert_close(self._q(critic, obs.detach(), act, behaviour), first)
+            assert len(critic._cache) == 1
+            obs[:, 0, 0] += 1.0  # in place: must miss
+            assert not torch.allclose(self._q(critic, obs, act, behaviour), first)
+            with torch.no_grad():
+                critic.first.weights[0].mul_(2.0)  # a new parameter version: must miss
+            expected = self.naive(critic, obs, act, behaviour)
+            torch.testing.assert_close(self._q(critic, obs, act, behaviour), expected)
+        assert not critic._cache  # dropped on leaving
 
-        def q(o):
-            td = TensorDict(
-                {"joint": {"observation": o, "action": act, "behaviour_action": behaviour}}, [16]
-            )
-            return critic(td)["joint", "state_action_value"]
+    def test_outside_sharing_every_call_computes_afresh(self):
+        """A fused optimiser changes parameters without bumping their version counters:
+        outside ``share_observation_part`` nothing is reused, so a step is always seen."""
+        critic = JointCritic(LAYOUT)
+        obs, act, behaviour = joint_batch()
+        opt = torch.optim.Adam(critic.parameters(), lr=0.1, fused=True)
+        self._q(critic, obs, act, behaviour).sum().backward()
+        opt.step()
+        assert not critic._cache
+        expected = self.naive(critic, obs, act, behaviour)
+        torch.testing.assert_close(self._q(critic, obs, act, behaviour), expected)
 
-        first = q(obs)
-        assert len(critic._cache) == 1
-        torch.testing.assert_close(q(obs.detach()), first)  # a hit: same storage, same weights
-        assert len(critic._cache) == 1
-        obs[:, 0, 0] += 1.0  # in place: must miss
-        assert not torch.allclose(q(obs), first)
-        with torch.no_grad():
-            critic.first.weights[0].mul_(2.0)  # an optimiser step: must miss
-        torch.testing.assert_close(q(obs), self.naive(critic, obs, act, behaviour))
+    def test_a_training_call_after_a_no_grad_one_still_trains_the_observation_weights(self):
+        critic = JointCritic(LAYOUT)
+        obs, act, behaviour = joint_batch()
+        grads = []
+        for evaluate_first in (False, True):
+            critic.zero_grad()
+            with critic.share_observation_part():
+                if evaluate_first:  # e.g. logging Q on the batch it then trains on
+                    with torch.no_grad():
+                        self._q(critic, obs, act, behaviour)
+                self._q(critic, obs, act, behaviour).sum().backward()
+            grads.append(critic.first.weights[0].grad[:, : critic.n_obs].clone())
+        assert grads[0].abs().sum() > 0
+        torch.testing.assert_close(grads[1], grads[0])
 
     def test_actor_gradient_only_through_the_own_action(self):
         critic = JointCritic(LAYOUT)
@@ -219,6 +251,47 @@ class TestJointActorAndPolicy:
         assert torch.equal(y, ref)
         for grad, p in zip(grads, actor.parameters(), strict=True):
             assert torch.equal(grad, p.grad)
+
+    def test_deepcopy_and_pickle_after_a_training_call(self):
+        import copy
+        import pickle
+
+        actor = JointActor(LAYOUT)
+        obs, _, _ = joint_batch()
+        actor(obs).sum().backward()  # last_preactivation now carries its autograd graph
+        for twin in (copy.deepcopy(actor), pickle.loads(pickle.dumps(actor))):
+            assert twin.last_preactivation is None
+            torch.testing.assert_close(twin(obs), actor(obs))
+        assert actor.last_preactivation is not None
+
+    def test_from_env_refuses_bounds_that_differ_between_groups_or_dimensions(self):
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        class Env:  # the two specs from_env reads
+            def __init__(self, highs):
+                self.full_action_spec = Composite(
+                    {
+                        g: Composite({"action": Bounded(-h, h, shape=(2, 2))}, shape=(2,))
+                        for g, h in highs.items()
+                    }
+                )
+                self.full_observation_spec = Composite(
+                    {
+                        g: Composite({"observation": Unbounded(shape=(2, 4))}, shape=(2,))
+                        for g in highs
+                    }
+                )
+
+        layout = JointLayout.from_env(Env({"a": 2.0, "b": 2.0}))
+        assert (layout.action_low, layout.action_high) == (-2.0, 2.0)
+        with pytest.raises(ValueError, match=r"a: low \(-0.5,\), high \(0.5,\), b: low"):
+            JointLayout.from_env(Env({"a": 0.5, "b": 2.0}))
+        per_dim = Env({"a": 1.0})
+        per_dim.full_action_spec["a", "action"] = Bounded(
+            torch.tensor([-1.0, -2.0]).expand(2, 2), torch.tensor([1.0, 2.0]).expand(2, 2)
+        )
+        with pytest.raises(ValueError, match="the same scalar action bounds"):
+            JointLayout.from_env(per_dim)
 
     def test_bounds_follow_the_layout(self):
         layout = JointLayout({"adversary": (3, 24, 5), "agent": (3, 22, 5)}, 0.0, 1.0)

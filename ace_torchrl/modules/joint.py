@@ -166,15 +166,29 @@ class JointLayout:
 
     @classmethod
     def from_env(cls, env) -> JointLayout:
-        """Read the groups, sizes and bounds from a TorchRL multi-agent env's specs."""
-        groups = {}
-        low = high = None
+        """Read the groups, sizes and bounds from a TorchRL multi-agent env's specs.
+
+        The layout has one pair of scalar bounds: every group's action spec must be bounded
+        by the same value in every dimension, or a ``ValueError`` names the groups' bounds.
+        """
+        groups, bounds = {}, {}
         for g in env.full_action_spec.keys():
             n, a = env.full_action_spec[g, "action"].shape[-2:]
             d = env.full_observation_spec[g, "observation"].shape[-1]
             groups[g] = (n, d, a)
             space = env.full_action_spec[g, "action"].space
-            low, high = float(space.low.min()), float(space.high.max())
+            bounds[g] = tuple(
+                tuple(sorted({float(v) for v in part.reshape(-1).tolist()}))
+                for part in (space.low, space.high)
+            )
+        scalar = all(len(lo) == len(hi) == 1 for lo, hi in bounds.values())
+        if not scalar or len(set(bounds.values())) != 1:
+            found = ", ".join(f"{g}: low {lo}, high {hi}" for g, (lo, hi) in bounds.items())
+            raise ValueError(
+                "JointLayout needs the same scalar action bounds for every group and "
+                f"dimension, got {found}"
+            )
+        (low,), (high,) = next(iter(bounds.values()))
         return cls(groups, low, high)
 
     def joint_observation(self, td: TensorDictBase) -> torch.Tensor:
@@ -264,10 +278,19 @@ class JointActor(nn.Module):
         )
         # a float, not a buffer: the loss's TensorDictParams would put a buffer in its state
         self._half_scale = 0.5 * (layout.action_high - layout.action_low)
+        #: the pre-``tanh`` outputs of the last call (MADDPG's actor regulariser reads them)
+        self.last_preactivation: torch.Tensor | None = None
 
     def reset_parameters(self) -> None:
         """Re-initialise every actor (``nn.Linear``'s default initialisation)."""
         self.mlp.reset_parameters()
+
+    def __getstate__(self) -> dict:
+        # the last call's activations, with their autograd graph after a training call
+        # (which deepcopy refuses): not the actor's state
+        state = super().__getstate__()
+        state["last_preactivation"] = None
+        return state
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.functional(obs, self.mlp.weights, self.mlp.biases)
@@ -281,7 +304,6 @@ class JointActor(nn.Module):
         # the same product as on a contiguous copy without the copy
         x = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)
         pre = self.mlp.functional(x, weights, biases)
-        #: the pre-``tanh`` outputs of the last call (MADDPG's actor regulariser reads them)
         self.last_preactivation = pre
         y = torch.tanh(pre).transpose(0, 1)  # [B, N, A]
         # low + scale * (y + 1) * 0.5, the same floats (halving is exact) in fewer tensors

@@ -8,8 +8,9 @@ laid out so that the observation part is one product shared by all critics; see
 
 from __future__ import annotations
 
+import contextlib
 import itertools
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -79,12 +80,36 @@ class JointCritic(TensorDictModuleBase):
         self.register_buffer("own_rows", own, persistent=False)
         self.register_buffer("agents", torch.arange(n).unsqueeze(-1), persistent=False)
         self._cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._sharing = False  # inside share_observation_part
 
     def reset_parameters(self) -> None:
         """Re-initialise every critic (``nn.Linear``'s default initialisation)."""
         self.first.reset_parameters()
         self.rest.reset_parameters()
         self._cache.clear()
+
+    @contextlib.contextmanager
+    def share_observation_part(self) -> Iterator[None]:
+        """Within it, a call that trains no first-layer parameter reuses the observation
+        product an earlier call made on the same observations (see :meth:`_observation_part`);
+        on leaving it the products are dropped. ``JointDDPGLoss.share_first_layer`` opens it
+        around one update's losses. Open it only around calls between which no parameter
+        changes: a fused optimiser (``fused=True``) or a write through ``.data`` changes a
+        parameter without bumping the version counter the reuse is keyed on.
+        """
+        state = self.__dict__  # nn.Module's __setattr__ is slow; these are plain flags
+        outer, state["_sharing"] = state.get("_sharing", False), True
+        try:
+            yield
+        finally:
+            state["_sharing"] = outer
+            if not outer:
+                self._cache.clear()
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state["_cache"], state["_sharing"] = {}, False  # a batch's products: not state
+        return state
 
     def _observation_part(
         self, flat_obs: torch.Tensor, w: torch.Tensor, b: torch.Tensor
@@ -93,13 +118,16 @@ class JointCritic(TensorDictModuleBase):
 
         ``DDPGLoss`` evaluates the online critic on the sampled observations twice per update
         (in ``loss_value`` and, with detached weights, in ``loss_actor``): the same storage
-        and the same parameter versions. The second call reuses the first's product
-        (detached: ``loss_actor`` never trains the critic), which saves the update's largest
-        matrix product. The key is the observations' storage and version counter and the
-        first-layer parameters' storage and version counters (an optimiser step bumps them);
-        an entry holds a reference to its observations, so their memory cannot be reused by
-        another batch while it lives.
+        and the same parameter versions. Inside :meth:`share_observation_part` the second
+        call reuses the first's product (detached: ``loss_actor`` never trains the critic),
+        which saves the update's largest matrix product. A call that would train ``W_obs``
+        (grad enabled and the weights requiring it) always computes its own. The key is the
+        observations' storage and version counter and the first-layer parameters' storage
+        and version counters; an entry holds a reference to its observations, so their
+        memory cannot be reused by another batch while it lives.
         """
+        if not self.__dict__.get("_sharing", False):
+            return self._observation_product(flat_obs, w, b)
         w_param, b_param = self.first.weights[0], self.first.biases[0]
         key = (
             flat_obs.data_ptr(),
@@ -112,15 +140,21 @@ class JointCritic(TensorDictModuleBase):
             b_param._version,
         )
         hit = self._cache.get(key)
-        if hit is not None:
+        trains = torch.is_grad_enabled() and (w.requires_grad or b.requires_grad)
+        if hit is not None and not trains:  # a detached product cannot train W_obs
             return hit[1]
-        obs = flat_obs.reshape(-1, self.layout.n_agents, self.layout.obs_dim)
-        rows = torch.cat(self.real_observations(obs), 1)
-        out = torch.baddbmm(b, rows.unsqueeze(0).expand(w.shape[0], -1, -1), w[:, : self.n_obs])
+        out = self._observation_product(flat_obs, w, b)
         if len(self._cache) >= 2:  # the online and the target critic calls of one update
             self._cache.pop(next(iter(self._cache)))
         self._cache[key] = (flat_obs, out.detach())
         return out
+
+    def _observation_product(
+        self, flat_obs: torch.Tensor, w: torch.Tensor, b: torch.Tensor
+    ) -> torch.Tensor:
+        obs = flat_obs.reshape(-1, self.layout.n_agents, self.layout.obs_dim)
+        rows = torch.cat(self.real_observations(obs), 1)
+        return torch.baddbmm(b, rows.unsqueeze(0).expand(w.shape[0], -1, -1), w[:, : self.n_obs])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get((JOINT, "observation"))

@@ -9,10 +9,11 @@ TD(0) targets, they run the same tensor operations in the same order as ``DDPGLo
 through its TensorDict machinery (``select``, ``to_module`` parameter swaps, ``step_mdp``),
 on the joint tensors and the parameter tensors directly. On top:
 
-* the actor loss's critic pass reuses the value loss's first-layer pre-activations (the same
-  sampled observations, stored actions and critic parameters give the same values; the
-  actor loss's critic parameters are detached, so reuse is exact), adding only the own-action
-  correction, instead of recomputing them;
+* inside ``forward`` (:meth:`JointDDPGLoss.share_first_layer`), the actor loss's critic
+  pass reuses the value loss's first-layer pre-activations (the same sampled observations,
+  stored actions and critic parameters give the same values; the actor loss's critic
+  parameters are detached, so reuse is exact), adding only the own-action correction,
+  instead of recomputing them;
 * the TD(0) target is computed under ``no_grad`` (the targets have no gradient either way).
 
 Anything else (another value estimator, standardised rewards, other networks) falls back to
@@ -25,7 +26,9 @@ applies the same ``lerp_`` to every target parameter in one ``torch._foreach_ler
 
 from __future__ import annotations
 
+import contextlib
 import functools
+from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 import torch
@@ -121,6 +124,7 @@ class JointDDPGLoss(DDPGLoss):
         module = TensorDictModule(actor, in_keys=[_OBS], out_keys=[_ACT])
         super().__init__(module, critic, **kwargs)
         self._first_cache: tuple[tuple, torch.Tensor, tuple] | None = None
+        self._sharing = False  # inside share_first_layer
         self.compile = compile
 
     # ------------------------------------------------------------------ parameters
@@ -231,13 +235,42 @@ class JointDDPGLoss(DDPGLoss):
         """``DDPGLoss.forward``; the compiled path when ``compile`` is on and the batch fits."""
         if self.compile and self._fusable(tensordict):
             return self._fused_forward(tensordict)
-        return super().forward(tensordict)
+        with self.share_first_layer():
+            return super().forward(tensordict)
+
+    @contextlib.contextmanager
+    def share_first_layer(self) -> Iterator[None]:
+        """Within it, ``loss_actor`` reuses the critics' first layer that ``loss_value``
+        computed on the same batch, and the critic's own calls reuse their observation
+        product (:meth:`JointCritic.share_observation_part`).
+
+        ``forward`` opens it around its ``loss_value`` and ``loss_actor``, and so does
+        :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss`. Open it only around calls
+        between which no parameter changes: the reuse is keyed on the tensors' storage and
+        version counters, and a fused optimiser (``fused=True``) or a write through ``.data``
+        changes parameters without bumping them. Outside it every call computes afresh.
+        """
+        # the flags in __dict__ directly: nn.Module's __setattr__ costs microseconds a call,
+        # and this runs every update
+        mine, critic = self.__dict__, self._joint_critic.__dict__
+        outer, critic_outer = mine.get("_sharing", False), critic.get("_sharing", False)
+        mine["_sharing"] = critic["_sharing"] = True
+        try:
+            yield
+        finally:
+            mine["_sharing"], critic["_sharing"] = outer, critic_outer
+            if not outer:
+                mine["_first_cache"] = None
+            if not critic_outer:
+                critic["_cache"].clear()
 
     def _fusable(self, tensordict: TensorDictBase) -> bool:
         """Whether :func:`joint_losses` computes exactly this batch's ``DDPGLoss`` losses."""
         act = tensordict.get(_ACT, None)
         behaviour = tensordict.get(_BEHAVIOUR, None)
         if act is None or behaviour is None or not torch.is_grad_enabled():
+            return False
+        if act.dim() != 3:  # joint_losses reads [B, N, A]: other batch shapes stay eager
             return False
         same = (behaviour.data_ptr(), behaviour.shape, behaviour.stride()) == (
             act.data_ptr(),
@@ -271,6 +304,7 @@ class JointDDPGLoss(DDPGLoss):
         state.pop("_compiled_losses", None)  # compiled again after unpickling
         state.pop("_cache_leaf_lists", None)  # the copy's own tensors, read again
         state["_first_cache"] = None  # a batch's activations and inputs: not the loss's state
+        state["_sharing"] = False
         return state
 
     def _fused_forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -326,9 +360,11 @@ class JointDDPGLoss(DDPGLoss):
         stored = act if behaviour is None else behaviour
         w, b, rest_w, rest_b = self._leaf_lists().critic
         first = critic.first_layer(obs.detach(), stored.detach(), w, b)
-        # the inputs are held with their key: their memory cannot be freed and reused by
-        # another batch's tensors, which would then match the key
-        self._first_cache = (self._cache_key(obs, stored, w, b), first.detach(), (obs, stored))
+        if self.__dict__.get("_sharing", False):  # for this batch's loss_actor
+            # the inputs are held with their key: their memory cannot be freed and reused
+            # by another batch's tensors, which would then match the key
+            key = self._cache_key(obs, stored, w, b)
+            self._first_cache = (key, first.detach(), (obs, stored))
         h = critic.own_action_correction(first, act.detach(), stored.detach(), w)
         q = critic.head(h, rest_w, rest_b, inplace=False)  # `first` stays for loss_actor
         pred_val = q.reshape(*obs.shape[:-1], 1).squeeze(-1)
@@ -425,10 +461,18 @@ class JointSoftUpdate(SoftUpdate):
             super().step()  # TorchRL's error
         pairs = self.__dict__.get("_pairs")
         if pairs is None:
+            # the parameters themselves, not their ``.data``: ``loss.to(...)`` swaps a
+            # parameter's data and keeps the parameter, as TorchRL's step finds it
             sources, targets = [], []
             for key, source in self._sources.items(True, True):
                 key = key if isinstance(key, tuple) else (key,)
-                sources.append(source.data)
-                targets.append(self._targets.get(("target_" + key[0], *key[1:])).data)
+                sources.append(source)
+                targets.append(self._targets.get(("target_" + key[0], *key[1:])))
             pairs = self.__dict__["_pairs"] = (sources, targets)
-        torch._foreach_lerp_(pairs[1], pairs[0], 1 - self.eps)
+        with torch.no_grad():
+            torch._foreach_lerp_(pairs[1], pairs[0], 1 - self.eps)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_pairs", None)  # found again in the copy's own parameters
+        return state

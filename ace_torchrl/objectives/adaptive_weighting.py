@@ -14,6 +14,7 @@ and reduces them itself as ``mean(w * loss)`` (eq. 12's ``1/M sum``).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -321,6 +322,13 @@ class AdaptiveWeightingLoss(LossModule):
     # ---------------------------------------------------------------------- forward
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """DDPG's losses with the actor term adaptively weighted while AW is active."""
+        # one batch, no parameter change between the two losses: a loss that can share
+        # work between them (JointDDPGLoss's first layer) may, as in its own forward
+        share = getattr(self.loss, "share_first_layer", None)
+        with contextlib.nullcontext() if share is None else share():
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         self._check_stop()
         loss_value, metadata = self.loss.loss_value(tensordict)
         weighted = self._active and self.benchmark.stats is not None
