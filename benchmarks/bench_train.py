@@ -28,7 +28,7 @@ critics over all agents as ours). Reported:
 * ``paired_update_over_floor``, ``paired_compiled_update_over_floor`` and
   ``paired_update_speedup``: the same ratios taken round by round, then their median. Each
   round's update is priced at the matrix-product rate measured right before and right after
-  it (their mean), and the reference's update ran right before ours. This VM flips between
+  it (their mean), and the reference's update runs right after ours. This VM flips between
   speeds within seconds (87 and 148 GFLOP/s in one minute), and a ratio of medians can pair
   a fast round's update with a slow round's floor. ``update_rounds`` gives what they are
   computed from: per contender (``ours``, ``reference``, ``matmuls``, ``kernels``,
@@ -64,12 +64,17 @@ buffer, every default) in a fresh process:
 * ``paper_scale_measured_s``: its wall time end to end (process start to exit, imports
   included), ``paper_scale_train_s`` the run's own ``wall_s``, ``paper_scale_peak_rss_mb``
   its peak resident memory, ``paper_scale_updates`` / ``paper_scale_env_steps`` its counts;
-* ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps (training,
-  and ``paper_scale_eval_env_steps``: its evaluation curve and final cross-play) at raw
-  VMAS speed (``vmas_raw_env_steps_per_s``: ``vmas.make_env`` stepping our scenario with
-  random actions, ``num_envs`` worlds), both rates measured in this process right before
-  and right after the run (their means; the matrix-product rate is
-  ``paper_scale_matmul_gflops``): this VM's rates drift by tens of percent within minutes;
+* ``paper_scale_floor_s``: that run's updates at the FLOP floor plus its env steps at raw
+  VMAS speed (``vmas.make_env`` stepping our scenario with random actions): its training
+  steps at its ``num_envs`` worlds (``vmas_raw_env_steps_per_s``) and its evaluation's
+  (``paper_scale_eval_env_steps``: the curve and the final cross-play) at its
+  ``eval_episodes`` worlds (``vmas_raw_eval_env_steps_per_s``). It is priced at the run's
+  own settings (``paper_scale_batch``, ``paper_scale_num_envs``,
+  ``paper_scale_eval_episodes``: the preset's, or what ``--paper-args`` sets; this
+  benchmark's ``--batch`` and ``--num-envs`` are the update rounds' and the loops'). The
+  rates are measured in this process right before and right after the run (their means;
+  the matrix-product rate is ``paper_scale_matmul_gflops``): this VM's rates drift by tens
+  of percent within minutes;
 * ``floor_ratio``: ``paper_scale_measured_s / paper_scale_floor_s``.
 
 And the same run with ``compile=true`` (``--no-compiled`` skips it): ``paper_scale_compiled_*``
@@ -109,6 +114,7 @@ from fresh_runs import (  # noqa: E402 (after the path insert)
     OURS_LOOP,
     REFERENCE_LOOP,
     cold_compile_s,
+    paper_scale_config,
     paper_scale_run,
     run_json,
 )
@@ -279,6 +285,10 @@ def main(argv: list[str] | None = None) -> dict:
             parser.error(
                 f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}"
             )
+    # the paper-scale run's floor is priced at its own batch and worlds, which --paper-args
+    # may change: resolved (and a field the floor cannot price refused) before any work
+    extra = shlex.split(args.paper_args)
+    config = None if args.no_paper else paper_scale_config(extra)
     torch.set_num_threads(args.threads)
     # whole episodes of every world, in a count whose one-third change lands on a batch
     unit = 3 * args.num_envs * 25
@@ -332,17 +342,17 @@ def main(argv: list[str] | None = None) -> dict:
     projected += PAPER_STEPS * other_per_step
     paper = compiled_paper = None
     if not args.no_paper:
-        extra = shlex.split(args.paper_args)
-        rates = FloorRates(args.num_envs, args.batch)
-        paper, paper_gflops, raw_rate = bracketed_run(
+        paper_batch = config.batch_size
+        rates = FloorRates(config.num_envs, paper_batch, eval_worlds=config.eval_episodes)
+        paper, paper_gflops, raw_rate, eval_rate = bracketed_run(
             rates, lambda: paper_scale_run(extra, args.threads, args.paper_run_dir)
         )
-        floor_s = run_floor_s(paper, args.batch, paper_gflops, raw_rate)
+        floor_s = run_floor_s(paper, paper_batch, paper_gflops, raw_rate, eval_rate)
         if not args.no_compiled:
-            compiled_paper, c_gflops, c_raw = bracketed_run(
+            compiled_paper, c_gflops, c_raw, c_eval = bracketed_run(
                 rates, lambda: paper_scale_run([*extra, "compile=true"], args.threads)
             )
-            compiled_floor_s = run_floor_s(compiled_paper, args.batch, c_gflops, c_raw)
+            compiled_floor_s = run_floor_s(compiled_paper, paper_batch, c_gflops, c_raw, c_eval)
     result = {
         "ours_env_steps_per_s": round(ours_rate, 1),
         "reference_env_steps_per_s": round(ref_rate, 1),
@@ -402,7 +412,11 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_env_steps=paper["env_steps"],
             paper_scale_eval_env_steps=paper["eval_env_steps"],
             paper_scale_episodes=paper["episodes"],
+            paper_scale_batch=paper_batch,
+            paper_scale_num_envs=config.num_envs,
+            paper_scale_eval_episodes=config.eval_episodes,
             vmas_raw_env_steps_per_s=round(raw_rate, 1),
+            vmas_raw_eval_env_steps_per_s=round(eval_rate, 1),
             paper_scale_matmul_gflops=rate_figure(paper_gflops),
             paper_scale_floor_s=round(floor_s, 3),
             floor_ratio=round(paper["wall_s"] / floor_s, 2),
@@ -415,6 +429,7 @@ def main(argv: list[str] | None = None) -> dict:
             paper_scale_compiled_updates=compiled_paper["updates"],
             paper_scale_compiled_matmul_gflops=rate_figure(c_gflops),
             paper_scale_compiled_vmas_raw_env_steps_per_s=round(c_raw, 1),
+            paper_scale_compiled_vmas_raw_eval_env_steps_per_s=round(c_eval, 1),
             paper_scale_compiled_floor_s=round(compiled_floor_s, 3),
             compiled_floor_ratio=round(compiled_paper["wall_s"] / compiled_floor_s, 2),
         )

@@ -67,47 +67,68 @@ def floor_update_ms(batch: int, gflops: float) -> float:
 
 
 class FloorRates:
-    """The floor's two rates, measured on demand: the matrix-product rate on the update's
-    shapes (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
-    ``num_envs`` worlds (best of ``repeats`` runs of ``steps`` steps)."""
+    """The floor's rates, measured on demand: the matrix-product rate on the update's shapes
+    at ``batch`` (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
+    ``num_envs`` worlds and, where a run evaluates in another number of worlds,
+    ``eval_worlds`` (best of ``repeats`` runs of ``steps`` steps)."""
 
-    def __init__(self, num_envs: int, batch: int, steps: int = 200, repeats: int = 3) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        batch: int,
+        steps: int = 200,
+        repeats: int = 3,
+        eval_worlds: int | None = None,
+    ) -> None:
         sys.path.insert(0, str(HERE))
         from bench_envs import vmas_raw
 
         from ace_torchrl.envs import get_preset
 
-        self.num_envs, self.steps, self.repeats = num_envs, steps, repeats
+        self.steps, self.repeats = steps, repeats
         self.operands = floor_operands(batch)
-        self._vmas = vmas_raw(num_envs, get_preset("ablation").phases, stock=False)
-        self._vmas(25)  # warm-up
+        phases = get_preset("ablation").phases
+        self._worlds = [num_envs] if eval_worlds in (None, num_envs) else [num_envs, eval_worlds]
+        self._vmas = [vmas_raw(n, phases, stock=False) for n in self._worlds]
+        for vmas in self._vmas:
+            vmas(25)  # warm-up
 
-    def vmas(self) -> float:
-        """Raw VMAS env steps per second now."""
-        best = float("inf")
-        for _ in range(self.repeats):
-            start = time.perf_counter()
-            self._vmas(self.steps)
-            best = min(best, time.perf_counter() - start)
-        return self.steps * self.num_envs / best
+    def vmas(self) -> tuple[float, float]:
+        """Raw VMAS env steps per second now: at ``num_envs`` worlds, and at ``eval_worlds``
+        (the same figure where they are one count)."""
+        rates = []
+        for worlds, vmas in zip(self._worlds, self._vmas, strict=True):
+            best = float("inf")
+            for _ in range(self.repeats):
+                start = time.perf_counter()
+                vmas(self.steps)
+                best = min(best, time.perf_counter() - start)
+            rates.append(self.steps * worlds / best)
+        return rates[0], rates[-1]
 
-    def measure(self) -> tuple[float, float]:
-        """``(matmul GFLOP/s, raw VMAS env steps/s)`` now."""
-        return matmul_gflops(self.operands), self.vmas()
+    def measure(self) -> tuple[float, float, float]:
+        """``(matmul GFLOP/s, raw VMAS env steps/s, the same at the evaluation's worlds)``."""
+        return (matmul_gflops(self.operands), *self.vmas())
 
 
-def bracketed_run(rates: FloorRates, run) -> tuple[dict, float, float]:
-    """``run()``'s result with the floor's rates measured right before and right after it
-    (their means): this VM's rates drift by tens of percent within minutes, so a floor
-    measured at another time than its run does not describe it."""
+def bracketed_run(rates: FloorRates, run) -> tuple[dict, float, float, float]:
+    """``run()``'s result with the floor's rates (:meth:`FloorRates.measure`) measured right
+    before and right after it (their means): this VM's rates drift by tens of percent within
+    minutes, so a floor measured at another time than its run does not describe it."""
     before = rates.measure()
     result = run()
     after = rates.measure()
-    return result, (before[0] + after[0]) / 2, (before[1] + after[1]) / 2
+    return (result, *((b + a) / 2 for b, a in zip(before, after, strict=True)))
 
 
-def run_floor_s(paper: dict, batch: int, gflops: float, raw_rate: float) -> float:
-    """A paper-scale run's floor: its updates at ``gflops`` and its env steps (training and
-    evaluation) at ``raw_rate``."""
-    env_steps = paper["env_steps"] + paper["eval_env_steps"]
-    return paper["updates"] * floor_update_ms(batch, gflops) / 1e3 + env_steps / raw_rate
+def run_floor_s(
+    paper: dict, batch: int, gflops: float, raw_rate: float, eval_rate: float | None = None
+) -> float:
+    """A paper-scale run's floor: its updates at ``batch`` and ``gflops``, its training env
+    steps at ``raw_rate`` and its evaluation's at ``eval_rate`` (``raw_rate`` if not given)."""
+    eval_rate = raw_rate if eval_rate is None else eval_rate
+    return (
+        paper["updates"] * floor_update_ms(batch, gflops) / 1e3
+        + paper["env_steps"] / raw_rate
+        + paper["eval_env_steps"] / eval_rate
+    )

@@ -94,6 +94,38 @@ print(json.dumps({{"code": code,
 """
 
 
+# what the floor's model (``floors.update_flops``: 2x64 networks; raw VMAS stepping) prices
+_UNPRICED = ("num_cells", "backend", "preset", "updates_per_round")
+
+
+def _paper_argv(extra: list[str], run_dir: str) -> list[str]:
+    argv = ["train", "--preset", "ablation", "--method", "ma-d", "--seed", "0"]
+    return [*argv, "--no-progress", "--run-dir", run_dir, *extra, "keep_checkpoints=false"]
+
+
+def paper_scale_config(extra: list[str]):
+    """The ``TrainConfig`` that :func:`paper_scale_run` with ``extra`` trains, resolved the
+    way the CLI resolves it, before anything runs: the floor is priced at its batch size
+    and its worlds (``num_envs`` for training, ``eval_episodes`` for evaluation). A field
+    the floor's model cannot price is refused with a ``SystemExit`` naming it."""
+    from ace_torchrl.experiments.cli import _config, _parse, _parser
+    from ace_torchrl.experiments.config import ConfigError, TrainConfig, validate
+
+    try:
+        config = _config(_parse(_parser(), _paper_argv(extra, "unused")))
+        validate(config)
+    except ConfigError as err:
+        raise SystemExit(f"bench_train: --paper-args: {err}") from None
+    default = TrainConfig(preset="ablation", method="ma-d")
+    for name in _UNPRICED:
+        if getattr(config, name) != getattr(default, name):
+            raise SystemExit(
+                f"bench_train: --paper-args sets {name}={getattr(config, name)!r}; the "
+                f"floor prices only {name}={getattr(default, name)!r}"
+            )
+    return config
+
+
 def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> dict:
     """A real ``ace-torchrl train`` run of ma-d on the ablation preset; wall, RSS, counts.
 
@@ -101,8 +133,7 @@ def paper_scale_run(extra: list[str], threads: int, keep: str | None = None) -> 
     """
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(keep) if keep else Path(tmp) / "run"
-        argv = ["train", "--preset", "ablation", "--method", "ma-d", "--seed", "0"]
-        argv += ["--no-progress", "--run-dir", str(run_dir), *extra, "keep_checkpoints=false"]
+        argv = _paper_argv(extra, str(run_dir))
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         start = time.perf_counter()
         out = subprocess.run(

@@ -33,13 +33,16 @@ Per figure it gives the difference of means, its 95% bootstrap interval, and a t
 permutation test (``scipy.stats``); the four p-values are Holm-adjusted, and
 ``no_difference_detected`` (the verdict then, exit status 1 when false) holds when every
 adjusted p is at least 0.05. With 5 seeds a side it detects only large shifts: the output
-says how large (``detectable_shift``: 2.8 standard errors of the difference, the shift a
-two-sided test at 0.05 detects 80% of the time).
+says how large (``detectable_shift``: the shift of one figure that this verdict calls
+different 80% of the time, ``detectable_multiplier`` standard errors of the difference,
+simulated on normal seeds by :func:`detectable_multiplier`: 4.9 with 5 seeds a side, 3.9
+with 5 against 10; ``None`` where no shift can be, as with 3 seeds a side).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Callable
@@ -127,6 +130,81 @@ def holm(pvalues: list[float]) -> list[float]:
     return adjusted
 
 
+def _mean_difference(x, y, axis=-1):
+    import numpy as np
+
+    return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+
+def _permutation_p(x, y, seed: int):
+    """Two-sided permutation p of the difference of means along the last axis, batched over
+    the others: the test :func:`two_sample` runs, at its resample count."""
+    import numpy as np
+    from scipy import stats
+
+    return stats.permutation_test(
+        (x, y),
+        _mean_difference,
+        permutation_type="independent",
+        vectorized=True,
+        n_resamples=9999,
+        batch=200,
+        axis=-1,
+        random_state=np.random.default_rng(seed),
+    ).pvalue
+
+
+@functools.cache
+def detectable_multiplier(
+    n: int, reference_n: int, tests: int = len(FIGURES), power: float = 0.8, sims: int = 400
+) -> float | None:
+    """The shift, in standard errors of the difference, that this check's own verdict calls
+    different ``power`` of the time: one figure shifted, the other ``tests - 1`` unchanged,
+    the permutation test and Holm's adjustment over the ``tests`` at 0.05, as
+    :func:`two_sample` judges. Simulated (``sims`` draws, seed 0) on independent normal
+    seeds, ``n`` against ``reference_n``. ``None`` where no shift reaches it: with 3 seeds
+    against 3 the smallest permutation p is 0.1.
+
+    The normal-theory figure, 2.8 standard errors (z quantiles, no adjustment), is what an
+    unadjusted z-test at 0.05 would detect; the verdict detects that shift far less often
+    (about a quarter of the time with 5 seeds a side), so it is not used.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((tests, sims, n))
+    y = rng.standard_normal((tests, sims, reference_n))
+    se = float(np.sqrt(1 / n + 1 / reference_n))
+    others = _permutation_p(x[1:], y[1:], seed=1) if tests > 1 else np.empty((0, sims))
+
+    def detected(k: float) -> float:
+        shifted = _permutation_p(x[0] + k * se, y[0], seed=2)  # the same draws for every k
+        adjusted = holm_array(np.vstack([shifted[None], others]))
+        return float(np.mean(adjusted[0] < 0.05))
+
+    low, high = 0.0, 12.0
+    if detected(high) < power:
+        return None
+    for _ in range(10):  # to 0.012 standard errors
+        mid = (low + high) / 2
+        low, high = (mid, high) if detected(mid) < power else (low, mid)
+    return round(high, 2)
+
+
+def holm_array(pvalues):
+    """:func:`holm` along axis 0 of a ``[tests, ...]`` array."""
+    import numpy as np
+
+    p = np.asarray(pvalues, float)
+    order = np.argsort(p, axis=0, kind="stable")
+    ranked = np.take_along_axis(p, order, axis=0)
+    factors = (p.shape[0] - np.arange(p.shape[0])).reshape(-1, *([1] * (p.ndim - 1)))
+    stepped = np.minimum(1.0, np.maximum.accumulate(factors * ranked, axis=0))
+    out = np.empty_like(p)
+    np.put_along_axis(out, order, stepped, axis=0)
+    return out
+
+
 def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) -> dict:
     """Each figure: ours minus the pooled reference, its interval and its permutation p."""
     import numpy as np
@@ -148,6 +226,7 @@ def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) 
             (a, b), diff, n_resamples=9999, method="percentile", random_state=rng
         )
         se = float(np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b)))
+        k = detectable_multiplier(len(a), len(b))
         rows[name] = {
             "ours": float(a.mean()),
             "n": len(a),
@@ -157,7 +236,8 @@ def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) 
             "difference_low": float(boot.confidence_interval.low),
             "difference_high": float(boot.confidence_interval.high),
             "p": float(perm.pvalue),
-            "detectable_shift": 2.8 * se,
+            "detectable_shift": None if k is None else k * se,
+            "detectable_multiplier": k,
         }
     for row, p in zip(rows.values(), holm([r["p"] for r in rows.values()]), strict=True):
         row["p_holm"] = p
@@ -282,6 +362,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="two-sample mode: also write the pooled reference's per-seed values to FILE",
     )
     args = parser.parse_args(argv)
+    if args.save_reference and not args.reference_runs:
+        parser.error("--save-reference needs --reference-runs (it saves the pooled reference)")
     if args.reference_runs:
         return main_two_sample(args)
 

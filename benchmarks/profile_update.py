@@ -4,7 +4,8 @@ Builds the paper-scale update (500 VMAS worlds, both teams, 2x64 networks, batch
 a packed buffer, then profiles ``--updates`` updates exactly as the runner calls them
 (``minibatches`` of ``SAMPLE_CHUNK`` per buffer call, then ``MADDPG.update``). Prints the
 operators sorted by self CPU time, and the update's phases (sample, forward + losses,
-backward, clipping, Adam, soft update) timed with ``record_function`` labels.
+backward, clipping, Adam, soft update) timed with ``record_function`` labels. ``main``
+returns the number of updates timed (``--updates``).
 
     python benchmarks/profile_update.py [--updates 64] [--rows 25] [--compile]
 """
@@ -38,7 +39,17 @@ def build(num_envs: int, batch: int, compile: bool = False) -> tuple[MADDPG, Scr
     return agent, rb
 
 
-def main(argv: list[str] | None = None) -> None:
+def chunks(rb: ScreenedReplayBuffer, updates: int, batch: int):
+    """``updates`` minibatches as the runner draws them: ``SAMPLE_CHUNK`` per buffer call,
+    the last call the remainder (``--updates`` need not be a multiple of it)."""
+    left = updates
+    while left > 0:
+        k = min(SAMPLE_CHUNK, left)
+        yield lambda k=k: list(minibatches(rb, k, batch))
+        left -= k
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="profile one MADDPG update")
     parser.add_argument("--num-envs", type=int, default=500)
     parser.add_argument("--batch", type=int, default=1024)
@@ -47,27 +58,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--compile", action="store_true", help="the compile=True update")
     args = parser.parse_args(argv)
+    for flag in ("num_envs", "batch", "updates", "threads"):
+        if getattr(args, flag) < 1:
+            parser.error(
+                f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}"
+            )
     torch.set_num_threads(args.threads)
     agent, rb = build(args.num_envs, args.batch, args.compile)
     for sample in minibatches(rb, 2 * SAMPLE_CHUNK, args.batch):  # warm-up
         agent.update(sample)
+    done = 0  # the updates run, which every per-update figure divides by
     start = time.perf_counter()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
-        for _ in range(args.updates // SAMPLE_CHUNK):
+        for draw in chunks(rb, args.updates, args.batch):
             with record_function("sample"):
-                samples = list(minibatches(rb, SAMPLE_CHUNK, args.batch))
+                samples = draw()
             for sample in samples:
                 with record_function("update"):
                     agent.update(sample)
-    wall = (time.perf_counter() - start) / args.updates * 1e3
-    print(f"{args.updates} updates profiled: {wall:.2f} ms per update (profiler on)")
+                done += 1
+    wall = (time.perf_counter() - start) / done * 1e3
+    print(f"{done} updates profiled: {wall:.2f} ms per update (profiler on)")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.rows))
     # the same updates without the profiler, timed as a whole
+    done = 0
     start = time.perf_counter()
-    for _ in range(args.updates // SAMPLE_CHUNK):
-        for sample in minibatches(rb, SAMPLE_CHUNK, args.batch):
+    for draw in chunks(rb, args.updates, args.batch):
+        for sample in draw():
             agent.update(sample)
-    print(f"without profiler: {(time.perf_counter() - start) / args.updates * 1e3:.2f} ms/update")
+            done += 1
+    print(f"without profiler: {(time.perf_counter() - start) / done * 1e3:.2f} ms/update")
+    return done
 
 
 if __name__ == "__main__":

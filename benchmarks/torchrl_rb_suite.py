@@ -108,6 +108,10 @@ def main(argv: list[str] | None = None) -> dict:
     cut = argv.index("--") if "--" in argv else len(argv)  # after --: pytest's own arguments
     args = p.parse_args(argv[:cut])
     args.pytest_args = argv[cut + 1 :]
+    # pytest runs in the tests' folder: every path it is handed is absolute
+    args.tests = args.tests.resolve()
+    if args.out is not None:
+        args.out = args.out.resolve()
     if not args.with_distributed:
         args.pytest_args.append(f"--ignore={args.tests / DISTRIBUTED}")
     if args.timeout < 0:
@@ -132,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.reuse and done.exists():
             runs[m] = {"tests": json.loads(done.read_text()), "seconds": None}
         else:
-            runs[m] = run_mode(args.tests.resolve(), m, out, args.pytest_args)
+            runs[m] = run_mode(args.tests, m, out, args.pytest_args)
     base = runs.get("random", {"tests": {}})["tests"]
     for mode, run in runs.items():  # one line per failure: id, then its error's first line
         lines = [

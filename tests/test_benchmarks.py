@@ -135,11 +135,18 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["paper_scale_updates"] > 0
     assert result["paper_scale_peak_rss_mb"] > 100
     assert result["paper_scale_measured_s"] >= result["paper_scale_train_s"] > 0
-    env_steps = result["paper_scale_env_steps"] + result["paper_scale_eval_env_steps"]
-    # the run's floor, at the rates measured around the run (not the update rounds' rate)
+    # the run's floor, at its own settings (its 10 worlds and 8 evaluation worlds, not the
+    # benchmark's --num-envs 20) and the rates measured around the run (not the update
+    # rounds' rate)
+    floors = runpy.run_path(str(BENCH / "floors.py"))
+    assert result["paper_scale_batch"] == 64
+    assert (result["paper_scale_num_envs"], result["paper_scale_eval_episodes"]) == (10, 8)
     floor = (
-        result["paper_scale_updates"] * result["update_gflop"] / result["paper_scale_matmul_gflops"]
-        + env_steps / result["vmas_raw_env_steps_per_s"]
+        result["paper_scale_updates"]
+        * floors["update_flops"](result["paper_scale_batch"])
+        / (result["paper_scale_matmul_gflops"] * 1e9)
+        + result["paper_scale_env_steps"] / result["vmas_raw_env_steps_per_s"]
+        + result["paper_scale_eval_env_steps"] / result["vmas_raw_eval_env_steps_per_s"]
     )
     # 3 curve points (every 20 of 60 episodes) and 4 cross-play pairings, 8 worlds x 25 steps
     assert result["paper_scale_eval_env_steps"] == (3 + 4) * 8 * 25
@@ -160,9 +167,11 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     assert result["paper_scale_compiled_updates"] == result["paper_scale_updates"]
     compiled_floor = (
         result["paper_scale_compiled_updates"]
-        * result["update_gflop"]
-        / result["paper_scale_compiled_matmul_gflops"]
-        + env_steps / result["paper_scale_compiled_vmas_raw_env_steps_per_s"]
+        * floors["update_flops"](result["paper_scale_batch"])
+        / (result["paper_scale_compiled_matmul_gflops"] * 1e9)
+        + result["paper_scale_env_steps"] / result["paper_scale_compiled_vmas_raw_env_steps_per_s"]
+        + result["paper_scale_eval_env_steps"]
+        / result["paper_scale_compiled_vmas_raw_eval_env_steps_per_s"]
     )
     assert result["paper_scale_compiled_floor_s"] == pytest.approx(compiled_floor, rel=0.05)
     assert result["compiled_floor_ratio"] == pytest.approx(
@@ -269,6 +278,29 @@ def test_train_benchmark_refuses_zero_rounds_before_any_work(flag, capsys):
         bench["main"]([flag, "0"])
     assert exit_info.value.code == 2
     assert f"{flag} must be at least 1, got 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("paper_args", "message"),
+    [
+        ("num_cells=32,32", "--paper-args sets num_cells=(32, 32); the floor prices only"),
+        ("--backend mpe", "--paper-args sets backend='mpe'"),
+        ("batch_size=0", "--paper-args: batch_size=0"),
+    ],
+)
+def test_train_benchmark_refuses_paper_args_its_floor_cannot_price(paper_args, message):
+    bench = runpy.run_path(str(BENCH / "bench_train.py"), run_name="bench")
+    with pytest.raises(SystemExit, match=message.replace("(", r"\(").replace(")", r"\)")):
+        bench["main"](["--paper-args", paper_args, "--rounds", "1"])
+
+
+def test_paper_scale_config_is_the_run_the_cli_would_train():
+    fresh = runpy.run_path(str(BENCH / "fresh_runs.py"))
+    config = fresh["paper_scale_config"](["--num-envs", "10", "batch_size=64", "eval_episodes=8"])
+    assert (config.num_envs, config.batch_size, config.eval_episodes) == (10, 64, 8)
+    assert (config.preset, config.method, config.seed) == ("ablation", "ma-d", 0)
+    default = fresh["paper_scale_config"]([])
+    assert (default.num_envs, default.batch_size, default.eval_episodes) == (500, 1024, 500)
 
 
 def test_matmul_recorder_sees_forward_and_backward_and_replays_the_same_layouts():
@@ -403,6 +435,47 @@ def test_learning_check_holm_adjusts_step_down():
     holm = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["holm"]
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+
+
+def test_learning_check_detectable_shift_is_what_its_verdict_detects_80_percent_of_the_time():
+    import numpy as np
+
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")
+    multiplier = check["detectable_multiplier"](5, 5)
+    assert 4.0 < multiplier < 6.0
+    assert check["detectable_multiplier"](3, 3) is None  # p >= 0.1 with 3 seeds a side
+    rng = np.random.default_rng(7)
+    se = np.sqrt(1 / 5 + 1 / 5)
+
+    def detected(k: float, draws: int = 100) -> float:  # TR shifted, the other figures not
+        hits = 0
+        for _ in range(draws):
+            ours = {name: list(rng.standard_normal(5)) for name in check["FIGURES"]}
+            reference = {name: list(rng.standard_normal(5)) for name in check["FIGURES"]}
+            ours["TR"] = [v + k * se for v in ours["TR"]]
+            hits += check["two_sample"](ours, reference)["figures"]["TR"]["different"]
+        return hits / draws
+
+    assert 0.68 <= detected(multiplier) <= 0.92  # 80%, within its sampling error
+    assert detected(2.8) <= 0.45  # the old normal-theory figure: about a quarter
+
+
+def test_learning_check_refuses_save_reference_without_reference_runs(tmp_path, capsys):
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")["main"]
+    with pytest.raises(SystemExit) as exit_info:
+        check([str(tmp_path), "--save-reference", str(tmp_path / "ref.json")])
+    assert exit_info.value.code == 2
+    assert "--save-reference needs --reference-runs" in capsys.readouterr().err
+    assert not (tmp_path / "ref.json").exists()
+
+
+def test_learning_check_holm_array_is_holm_per_column():
+    import numpy as np
+
+    check = runpy.run_path(str(BENCH / "learning_check.py"), run_name="bench")
+    p = np.random.default_rng(3).uniform(size=(4, 50)) ** 3
+    by_column = np.array([check["holm"](list(column)) for column in p.T]).T
+    assert np.allclose(check["holm_array"](p), by_column)
 
 
 def test_learning_check_interval_mode_rejects_unchanged_outcomes_far_above_5_percent(capsys):

@@ -136,3 +136,16 @@ def test_a_negative_timeout_is_refused_by_name(tmp_path, capsys):
     with pytest.raises(SystemExit):
         suite["main"]([str(tmp_path), "--modes", "random", "--timeout", "-1"])
     assert "--timeout must be >= 0 seconds, got -1" in capsys.readouterr().err
+
+
+def test_relative_paths_reach_pytest_which_runs_in_the_tests_folder(tmp_path, monkeypatch):
+    tests = tmp_path / "rb"
+    tests.mkdir()
+    (tests / "test_x.py").write_text("def test_x():\n    pass\n")
+    (tests / "test_rb_distributed.py").write_text("def test_d():\n    raise AssertionError\n")
+    monkeypatch.chdir(tmp_path)
+    suite = runpy.run_path(str(BENCH / "torchrl_rb_suite.py"), run_name="bench")
+    summary = suite["main"](["rb", "--modes", "random", "--out", "out", "--timeout", "0"])
+    assert summary["random"]["tests"] == 1  # the distributed file ignored, as by default
+    assert summary["random"]["failed_not_in_baseline"] == 0
+    assert (tmp_path / "out" / "random.json").exists()  # the report where --out says
