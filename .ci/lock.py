@@ -5,6 +5,10 @@
 environment installed is written (not whatever else happens to be in the venv), so the file
 is what `pip install -c FILE -e ".[extras]"` needs to reproduce it exactly.
 
+Pins are public versions: a local label (torch's ``+cpu``) is dropped, since PyPI serves no
+local versions, while ``torch==2.13.0`` still matches ``2.13.0+cpu`` (PEP 440) and pip prefers
+that build wherever a find-links directory or index offers it.
+
 Usage: python .ci/lock.py EXTRA[,EXTRA...] > constraints/FILE.txt
 """
 
@@ -15,6 +19,7 @@ import re
 import sys
 
 from packaging.requirements import Requirement
+from packaging.version import Version
 
 
 def _norm(name: str) -> str:
@@ -45,6 +50,11 @@ def closure(root: str, extras: set[str]) -> dict[str, str]:
     return seen
 
 
+def public(version: str) -> str:
+    """``version`` without its local label: ``"2.13.0+cpu"`` -> ``"2.13.0"``."""
+    return Version(version).public if "+" in version else version
+
+
 def main() -> None:
     extras = set(filter(None, sys.argv[1].split(","))) if len(sys.argv) > 1 else set()
     pins = closure("ace-torchrl", extras)
@@ -52,7 +62,7 @@ def main() -> None:
     print(f"# Written by `python .ci/lock.py {','.join(sorted(extras))}`; edit with `make lock`.")
     print(f"# Python {sys.version.split()[0]}")
     for name in sorted(pins):
-        print(f"{name}=={pins[name]}")
+        print(f"{name}=={public(pins[name])}")
 
 
 if __name__ == "__main__":

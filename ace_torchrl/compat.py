@@ -131,6 +131,23 @@ else:
             super().__init__(*args, **kwargs)
 
 
+def _sampler_can_sample(sampler: Any, storage: Any, batch_size: int) -> bool:
+    """torchrl 0.15's ``Sampler.can_sample(storage, batch_size)`` for an older sampler.
+
+    A sampler with its own ``can_sample`` (``ChangePointSampler``) is asked. torchrl's
+    ``SamplerWithoutReplacement`` (and its subclasses) with ``drop_last=True`` needs a whole
+    batch stored, as its ``sample()`` refuses less; any other sampler needs the storage to hold
+    anything. (torchrl 0.15's ``SliceSampler`` and ``SamplerEnsemble`` rules, which count
+    trajectory windows and ensemble members, are not mirrored.)
+    """
+    ask = getattr(sampler, "can_sample", None)
+    if ask is not None:
+        return bool(ask(storage, batch_size))
+    if isinstance(sampler, _rb.SamplerWithoutReplacement) and sampler.drop_last:
+        return len(storage) >= batch_size
+    return len(storage) > 0
+
+
 class _CanSample:
     """torchrl 0.14's ``can_sample(batch_size=None)`` (and the prefetch-queue helper behind
     its ``ReplayBuffer`` subclasses), for older buffers."""
@@ -140,21 +157,21 @@ class _CanSample:
     def can_sample(self, batch_size: int | None = None) -> bool:
         """Whether ``sample()`` can serve ``batch_size`` (default: the buffer's batch size).
 
-        Asks the sampler (``Sampler.can_sample(storage, batch_size)``) where it has that
-        method, else whether the storage holds anything, which is what a plain sampler needs.
+        As torchrl 0.15's: a buffer built with ``delayed_init`` is initialised first, a missing
+        batch size is a ``RuntimeError``, and the sampler decides (see
+        :func:`_sampler_can_sample`).
         """
+        if getattr(self, "_delayed_init", False) and not self.initialized:  # type: ignore[attr-defined]
+            self._init()  # type: ignore[attr-defined]
         if batch_size is None:
             batch_size = self._batch_size
         if batch_size is None:
-            raise ValueError(
-                "batch_size not specified: configure it on the replay buffer or pass it to "
-                "can_sample()"
+            raise RuntimeError(
+                "batch_size not specified. Configure it on the replay buffer "
+                "or pass it to can_sample()."
             )
         with self._replay_lock, self._write_lock:  # type: ignore[attr-defined]
-            ask = getattr(self._sampler, "can_sample", None)  # type: ignore[attr-defined]
-            if ask is not None:
-                return bool(ask(self._storage, batch_size))  # type: ignore[attr-defined]
-            return len(self._storage) > 0  # type: ignore[attr-defined]
+            return _sampler_can_sample(self._sampler, self._storage, batch_size)  # type: ignore[attr-defined]
 
     def _clear_prefetch_queue_locked(self) -> None:
         """Cancel and drop the prefetched batches (torchrl 0.14's helper; hold the futures lock)."""

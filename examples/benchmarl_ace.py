@@ -16,6 +16,7 @@ from pathlib import Path
 from benchmarl.experiment import Experiment, ExperimentConfig
 from benchmarl.models import MlpConfig
 
+from ace_torchrl.envs import PRESETS
 from ace_torchrl.integrations.benchmarl import AceTagTask, EnvChangeCallback, MaddpgAceConfig
 
 
@@ -69,7 +70,7 @@ def build(
 
 def main(argv: list[str] | None = None) -> dict[str, object]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="ablation")
+    parser.add_argument("--preset", default="ablation", choices=sorted(PRESETS))
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--num-envs", type=int, default=20)
     parser.add_argument("--method", default="ace-d", choices=["ace-d", "es", "aw", "ma-d"])

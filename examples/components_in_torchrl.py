@@ -94,19 +94,18 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         g: AdaptiveWeightingLoss(loss, mode="robust", m=args.num_envs) for g, loss in ddpg.items()
     }
     optimizers = {g: torch.optim.Adam(loss.parameters(), lr=1e-3) for g, loss in losses.items()}
-    policy = TensorDictSequential(
-        *(loss.actor_network for loss in ddpg.values()),
-        *(
-            AdditiveGaussianModule(
-                env.full_action_spec[g, "action"],
-                sigma_init=0.5,
-                sigma_end=0.1,
-                annealing_num_steps=args.episodes * 25,
-                action_key=(g, "action"),
-            )
-            for g in groups
-        ),
-    )
+    # sigma anneals from 0.5 to 0.1 over the run's frames: `step(frames)` after each batch
+    noise = [
+        AdditiveGaussianModule(
+            env.full_action_spec[g, "action"],
+            sigma_init=0.5,
+            sigma_end=0.1,
+            annealing_num_steps=args.episodes * 25,
+            action_key=(g, "action"),
+        )
+        for g in groups
+    ]
+    policy = TensorDictSequential(*(loss.actor_network for loss in ddpg.values()), *noise)
     buffer = ScreenedReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=256)
     collector = Collector(
         env,
@@ -125,6 +124,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         ],
     )
 
+    # one update per 4 worlds' episodes a batch, at least one (fewer than 4 worlds gave none)
+    updates_per_batch = max(1, args.num_envs // 4)
     last: dict[str, float] = {}
     for batch in collector:
         hook.count(batch)
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             last[g] = (
                 batch["next", g, "episode_reward"][batch["next", "done"].squeeze(-1)].mean().item()
             )
-        for _ in range(args.num_envs // 4):
+        for _ in range(updates_per_batch):
             if not buffer.can_sample():  # Experience Screening waits for a full window
                 break
             sample = buffer.sample()
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                 optimizers[g].step()
             for updater in updaters:
                 updater.step()
+        for module in noise:  # as TorchRL's multi-agent DDPG tutorial does
+            module.step(batch.numel())
         hook.step()
         print(
             f"episodes {hook.episodes:5d}  phase {hook.phase}  screening {buffer.screening!s:5}  "

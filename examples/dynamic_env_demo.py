@@ -1,8 +1,9 @@
 """A dynamic simple_tag environment through one scheduled change, with random actions.
 
 Builds a paper preset (shortened), collects random-action episodes with TorchRL's
-``Collector``, switches the phase when the schedule says so (it takes effect at each world's
-next reset), then prints where each group spawned in each phase and saves a PNG of the
+``Collector``, switches the phase when the schedule says so (and resets the collector, whose
+worlds were already reset in the old phase, so the very next batch plays the new one), then
+prints how many episodes and where each group spawned in each phase and saves a PNG of the
 phases' regions.
 
     python examples/dynamic_env_demo.py --preset ablation --backend vmas --episodes 64
@@ -40,6 +41,7 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, list[float]]]:
     # for obstacles that position plus the relative obstacle slots (4:6, 6:8, ...).
     n_obstacles = env.entity_counts["obstacles"]
     spawns: dict[int, dict[str, list[torch.Tensor]]] = defaultdict(lambda: defaultdict(list))
+    started: dict[int, int] = defaultdict(int)  # episodes started in each phase
     collector = Collector(
         env,
         policy=None,  # random actions
@@ -50,6 +52,8 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, list[float]]]:
     for batch in collector:
         first = batch["step_count"].squeeze(-1) == 0
         phases = batch["phase"].squeeze(-1)[first]
+        for p in phases.tolist():
+            started[p] += 1
         for group in (HUNTER_GROUP, PREY_GROUP):
             pos = batch[group, "observation"][first][..., 2:4]
             for p in phases.unique().tolist():
@@ -63,15 +67,21 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, list[float]]]:
         episodes += int(batch["next", "done"].sum())
         target = schedule.phase_at(min(episodes, schedule.num_episodes - 1))
         if target != env.phase:
-            print(f"episode {episodes}: scheduled change -> phase {target} (at the next reset)")
+            # The collector reset the finished worlds before yielding, in the old phase: reset
+            # it again so that episode `episodes` on play the new phase (EnvChangeHook does so).
             env.set_phase(target)
+            collector.reset()
+            print(
+                f"after {episodes} episodes: change -> phase {target} (scheduled at episode "
+                f"{schedule.change_episodes[target - 1]}), played from episode {episodes} on"
+            )
         if episodes >= schedule.num_episodes:
             break
     collector.shutdown()
 
     summary: dict[int, dict[str, list[float]]] = {}
     for p in sorted(spawns):
-        print(f"phase {p} ({preset.phases[p].name}):")
+        print(f"phase {p} ({preset.phases[p].name}): {started[p]} episodes")
         summary[p] = {}
         for group, chunks in spawns[p].items():
             pos = torch.cat(chunks)

@@ -9,11 +9,11 @@ import torch
 import torchrl.collectors
 import torchrl.data
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, RandomSampler
+from torchrl.data import LazyTensorStorage, RandomSampler, SamplerWithoutReplacement
 
 from ace_torchrl import compat
 from ace_torchrl.compat import Collector, TensorDictReplayBuffer
-from ace_torchrl.data import ChangePointSampler
+from ace_torchrl.data import ChangePointSampler, ScreenedReplayBuffer
 from ace_torchrl.envs import make_tag_env
 
 
@@ -88,8 +88,59 @@ class TestCanSample:
 
     def test_without_a_batch_size_names_it(self):
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
-        with pytest.raises((ValueError, RuntimeError), match="batch_size"):
+        with pytest.raises(RuntimeError, match="batch_size not specified"):  # as torchrl 0.15
             rb.can_sample()
+
+    def test_is_torchrls_own_where_torchrl_has_it(self):
+        own = compat.TensorDictReplayBuffer is torchrl.data.TensorDictReplayBuffer
+        assert own == compat.HAS_BUFFER_CAN_SAMPLE
+
+    @pytest.mark.parametrize("buffer", [TensorDictReplayBuffer, ScreenedReplayBuffer])
+    def test_a_delayed_init_buffer_is_initialised_first(self, buffer):
+        # torchrl 0.11's shim read the sampler before the buffer had built it (AttributeError)
+        rb = buffer(storage=LazyTensorStorage(10), batch_size=2, delayed_init=True)
+        assert not rb.can_sample()
+        rb.extend(_items(3, 0.0))
+        assert rb.can_sample()
+
+    def test_drop_last_needs_a_whole_batch(self):
+        # the shim said True with 3 items for a batch of 4, then sample() raised
+        rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(10),
+            sampler=SamplerWithoutReplacement(drop_last=True),
+            batch_size=4,
+        )
+        rb.extend(_items(3, 0.0))
+        assert not rb.can_sample()
+        assert rb.can_sample(3)
+        rb.extend(_items(1, 0.0))
+        assert rb.can_sample()
+        assert rb.sample()["x"].shape == (4,)
+
+    @pytest.mark.skipif(not compat.HAS_BUFFER_CAN_SAMPLE, reason="needs torchrl's can_sample")
+    @pytest.mark.parametrize("stored", [0, 3, 4])
+    @pytest.mark.parametrize(
+        "sampler", [RandomSampler, SamplerWithoutReplacement, lambda: ChangePointSampler(10)]
+    )
+    @pytest.mark.parametrize("delayed_init", [False, True])
+    def test_the_shim_answers_as_torchrl(self, sampler, stored, delayed_init):
+        """Where torchrl has its own can_sample, the shim (used before 0.14) agrees with it."""
+
+        class Shimmed(compat._CanSample, torchrl.data.TensorDictReplayBuffer):
+            pass
+
+        answers = []
+        for cls in (Shimmed, torchrl.data.TensorDictReplayBuffer):
+            rb = cls(
+                storage=LazyTensorStorage(10),
+                sampler=sampler(),
+                batch_size=4,
+                delayed_init=delayed_init,
+            )
+            if stored:
+                rb.extend(_items(stored, 0.0))
+            answers.append((rb.can_sample(), rb.can_sample(3)))
+        assert answers[0] == answers[1]
 
 
 class TestWandbLogger:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import runpy
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -21,12 +22,28 @@ def test_every_example_is_covered():
 
 
 @pytest.mark.parametrize("backend", ["vmas", "mpe"])
-def test_dynamic_env_demo(tmp_path, capsys, backend):
+def test_dynamic_env_demo(tmp_path, capsys, monkeypatch, backend):
     args = ["--backend", backend, "--episodes", "24", "--num-envs", "4", "--out", str(tmp_path)]
     namespace = runpy.run_path(str(EXAMPLES / "dynamic_env_demo.py"), run_name="demo")
-    summary = namespace["main"](args)
+    main = namespace["main"]
+    started = Counter()  # episodes started per phase, read from the batches themselves
+
+    class CountingCollector(namespace["Collector"]):
+        def __iter__(self):
+            for batch in super().__iter__():
+                first = batch["step_count"].squeeze(-1) == 0
+                started.update(batch["phase"].squeeze(-1)[first].tolist())
+                yield batch
+
+    monkeypatch.setitem(main.__globals__, "Collector", CountingCollector)
+    summary = main(args)
     out = capsys.readouterr().out
-    assert "scheduled change -> phase 1" in out
+    # ablation scaled to 24 episodes changes at 8: episodes 0-7 in phase 0, 8-23 in phase 1
+    # (without the collector's reset the whole batch after the change played phase 0)
+    assert dict(started) == {0: 8, 1: 16}
+    assert "after 8 episodes: change -> phase 1 (scheduled at episode 8)" in out
+    assert "played from episode 8 on" in out
+    assert ": 8 episodes" in out and ": 16 episodes" in out
     assert set(summary) == {0, 1}
     x_hi, y_hi = summary[0]["agent"][2:]  # ablation: prey boxed in phase 0 ...
     assert x_hi <= -0.5 and y_hi <= -0.5
@@ -34,14 +51,55 @@ def test_dynamic_env_demo(tmp_path, capsys, backend):
     assert (tmp_path / "ablation_phases.png").stat().st_size > 10_000
 
 
-def test_components_in_torchrl(capsys):
+def test_components_in_torchrl(capsys, monkeypatch):
     namespace = runpy.run_path(str(EXAMPLES / "components_in_torchrl.py"), run_name="example")
+    main = namespace["main"]
+    noise = []
+
+    class RecordedNoise(namespace["AdditiveGaussianModule"]):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            noise.append(self)
+
+    monkeypatch.setitem(main.__globals__, "AdditiveGaussianModule", RecordedNoise)
     with warnings.catch_warnings():  # torchrl 0.15's collector warns about unset transforms
         warnings.filterwarnings("error", message=".*auto_register_policy_transforms")
-        last = namespace["main"](["--episodes", "60", "--num-envs", "10"])
+        last = main(["--episodes", "60", "--num-envs", "10"])
     out = capsys.readouterr().out
     assert "phase 1  screening True" in out  # the hook fired and ES started
     assert set(last) == {"adversary", "agent"}
+    # the exploration noise annealed over the run (it stayed at sigma_init when never stepped)
+    assert len(noise) == 2
+    for module in noise:
+        assert float(module.sigma) == pytest.approx(float(module.sigma_end), abs=1e-3)
+
+
+def test_components_in_torchrl_updates_with_fewer_than_four_worlds(monkeypatch):
+    """`--num-envs 1..3` trained nothing: `num_envs // 4` updates a batch is 0."""
+    import torch
+
+    namespace = runpy.run_path(str(EXAMPLES / "components_in_torchrl.py"), run_name="example")
+    steps = []
+    adam_step = torch.optim.Adam.step
+
+    def counted(self, *args, **kwargs):
+        steps.append(1)
+        return adam_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    namespace["main"](["--episodes", "8", "--num-envs", "2"])
+    assert len(steps) > 0
+
+
+def test_benchmarl_example_refuses_an_unknown_preset(capsys):
+    """`--preset foo` ended in `KeyError: 'FOO'` after the parse; argparse refuses it now."""
+    pytest.importorskip("benchmarl", reason="BenchMARL is installed in the low-end venv only")
+    namespace = runpy.run_path(str(EXAMPLES / "benchmarl_ace.py"), run_name="example")
+    with pytest.raises(SystemExit) as exit_info:
+        namespace["main"](["--preset", "foo"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--preset" in err and "'foo'" in err and "ablation" in err
 
 
 def test_env_benchmark_runs_and_prints_its_json(capsys):

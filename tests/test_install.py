@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from packaging.specifiers import SpecifierSet
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 
@@ -53,6 +54,9 @@ def test_the_two_locks_are_the_two_ends_of_the_range():
     assert pins["low"]["benchmarl"] == "1.5.2"  # BenchMARL's newest, beside the oldest torchrl
     for lock in pins.values():  # tensordict moves in lockstep with torchrl
         assert compat._release(lock["tensordict"])[:2] == compat._release(lock["torchrl"])[:2]
+        # public versions only: PyPI serves no local ones (torch's +cpu), so a fresh machine
+        # could not install the lock
+        assert not {name: v for name, v in lock.items() if "+" in v}
 
 
 def test_the_locks_share_every_pin_but_torch_torchrl_and_tensordict():
@@ -74,7 +78,8 @@ def test_installed_versions_are_the_locks():
             installed = md.version(name)
         except md.PackageNotFoundError:
             installed = None
-        if installed != version:
+        # PEP 440 matching: the lock's public torch==2.13.0 is the installed 2.13.0+cpu
+        if installed is None or not SpecifierSet(f"=={version}").contains(installed):
             wrong[name] = (version, installed)
     assert not wrong, f"(locked, installed) differ; rebuild the venv with `make`: {wrong}"
 

@@ -92,6 +92,24 @@ def test_the_wheel_ships_its_data(venv, tmp_path):
     assert _python(venv, code, tmp_path).split() == ["True", "True"]
 
 
+def test_the_wheel_and_the_sdist_carry_the_license_and_the_sdist_no_tests(venv, tmp_path):
+    import tarfile
+
+    code = (
+        "import importlib.metadata as md\n"
+        "d = md.distribution('ace-torchrl')\n"
+        "print(d.metadata['License-Expression'],"
+        " any(str(f).endswith('licenses/LICENSE') for f in d.files))\n"
+    )
+    assert _python(venv, code, tmp_path).split() == ["MIT", "True"]
+    (sdist,) = sorted((ROOT / DIST).glob("ace_torchrl-*.tar.gz"))
+    with tarfile.open(sdist) as tar:
+        names = [name.split("/", 1)[-1] for name in tar.getnames()]
+    assert "LICENSE" in names
+    # the suite needs the whole repository (examples/, benchmarks/, both conftest.py files)
+    assert not [name for name in names if name.startswith("tests/")]
+
+
 def test_cli_help(venv, tmp_path):
     out = _run([str(venv / "bin" / "ace-torchrl"), "--help"], cwd=tmp_path).stdout
     assert "train" in out
