@@ -133,3 +133,18 @@ def test_schema_difference_names_the_fields():
     assert "field 'gamma' is new in this version" in diff
     assert "field 'gone' no longer exists" in diff
     assert any("'tau' changed type" in d for d in diff)
+
+
+def test_prioritized_replay_without_torchrls_extension_is_refused_before_the_run(
+    tmp_path, capsys, monkeypatch
+):
+    """torchrl 0.11-0.13 with torch 2.13-2.14 load no C++ extension: ``--method per`` would
+    die in ``PrioritizedSampler`` after writing ``config.json``."""
+    from ace_torchrl import compat
+
+    monkeypatch.setattr(compat, "HAS_TORCHRL_EXTENSION", False)
+    run_dir = tmp_path / "run"
+    code = main(["train", "--method", "per", "--run-dir", str(run_dir), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "method='per' uses prioritized replay" in err, err
+    assert "C++ extension" in err and not run_dir.exists()

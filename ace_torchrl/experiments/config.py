@@ -400,6 +400,14 @@ def validate(cfg: TrainConfig) -> None:
                     f"{name}={value!r} is a {what} option, but method {cfg.method!r} has no "
                     f"{what}; methods with it: {users}"
                 )
+    if method.sampler == "per":
+        from ace_torchrl.compat import HAS_TORCHRL_EXTENSION
+
+        if not HAS_TORCHRL_EXTENSION:
+            raise ConfigError(
+                f"method={cfg.method!r} uses prioritized replay, which needs torchrl's C++ "
+                "extension, and it does not load with this torch (docs/install.md)"
+            )
     _require(cfg.logger in LOGGERS, "logger", cfg.logger, f"one of {list(LOGGERS)}")
     if cfg.logger == "tensorboard":
         import importlib.util
