@@ -94,8 +94,9 @@ print(json.dumps({{"code": code,
 """
 
 
-# what the floor's model (``floors.update_flops``: 2x64 networks; raw VMAS stepping) prices
-_UNPRICED = ("num_cells", "backend", "preset", "updates_per_round")
+# what the floor's model (``floors.update_flops``: 2x64 networks over the ablation preset's
+# 3 + 3 agents and their observations, on the CPU; raw VMAS stepping) cannot price
+_UNPRICED = ("num_cells", "backend", "preset", "updates_per_round", "env_options", "device")
 
 
 def _paper_argv(extra: list[str], run_dir: str) -> list[str]:
@@ -111,11 +112,14 @@ def paper_scale_config(extra: list[str]):
     from ace_torchrl.experiments.cli import _config, _parse, _parser
     from ace_torchrl.experiments.config import ConfigError, TrainConfig, validate
 
+    placeholder = "<the benchmark's>"
     try:
-        config = _config(_parse(_parser(), _paper_argv(extra, "unused")))
+        config = _config(_parse(_parser(), _paper_argv(extra, placeholder)))
         validate(config)
     except ConfigError as err:
         raise SystemExit(f"bench_train: --paper-args: {err}") from None
+    if config.run_dir != placeholder:
+        raise SystemExit("bench_train: --paper-args sets --run-dir; use --paper-run-dir")
     default = TrainConfig(preset="ablation", method="ma-d")
     for name in _UNPRICED:
         if getattr(config, name) != getattr(default, name):

@@ -35,8 +35,8 @@ permutation test (``scipy.stats``); the four p-values are Holm-adjusted, and
 adjusted p is at least 0.05. With 5 seeds a side it detects only large shifts: the output
 says how large (``detectable_shift``: the shift of one figure that this verdict calls
 different 80% of the time, ``detectable_multiplier`` standard errors of the difference,
-simulated on normal seeds by :func:`detectable_multiplier`: 4.9 with 5 seeds a side, 3.9
-with 5 against 10; ``None`` where no shift can be, as with 3 seeds a side).
+simulated on normal seeds by :func:`detectable_multiplier`: about 4.9 with 5 seeds a side,
+3.9 with 5 against 10; ``None`` where no shift can be, as with 3 seeds a side).
 """
 
 from __future__ import annotations
@@ -156,13 +156,14 @@ def _permutation_p(x, y, seed: int):
 
 @functools.cache
 def detectable_multiplier(
-    n: int, reference_n: int, tests: int = len(FIGURES), power: float = 0.8, sims: int = 400
+    n: int, reference_n: int, tests: int = len(FIGURES), power: float = 0.8, sims: int = 2000
 ) -> float | None:
     """The shift, in standard errors of the difference, that this check's own verdict calls
     different ``power`` of the time: one figure shifted, the other ``tests - 1`` unchanged,
     the permutation test and Holm's adjustment over the ``tests`` at 0.05, as
     :func:`two_sample` judges. Simulated (``sims`` draws, seed 0) on independent normal
-    seeds, ``n`` against ``reference_n``. ``None`` where no shift reaches it: with 3 seeds
+    seeds, ``n`` against ``reference_n``; its Monte-Carlo error at 2,000 draws is about 0.05
+    (2-20 s a call, once per ``n`` and ``reference_n`` in a process). ``None`` where no shift reaches it: with 3 seeds
     against 3 the smallest permutation p is 0.1.
 
     The normal-theory figure, 2.8 standard errors (z quantiles, no adjustment), is what an

@@ -286,6 +286,9 @@ def test_train_benchmark_refuses_zero_rounds_before_any_work(flag, capsys):
         ("num_cells=32,32", "--paper-args sets num_cells=(32, 32); the floor prices only"),
         ("--backend mpe", "--paper-args sets backend='mpe'"),
         ("batch_size=0", "--paper-args: batch_size=0"),
+        ("""env_options='{"num_hunters": 5}'""", "--paper-args sets env_options="),
+        ("--device cuda", "--paper-args sets device='cuda'"),
+        ("--run-dir /tmp/x", "--paper-args sets --run-dir; use --paper-run-dir"),
     ],
 )
 def test_train_benchmark_refuses_paper_args_its_floor_cannot_price(paper_args, message):

@@ -167,6 +167,28 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
     assert all(j.result == {"ok": True, "skipped": True} for j in run_sweep(again))
 
 
+def test_prioritized_replay_without_the_extension_is_refused_only_where_it_would_run(
+    tmp_path, monkeypatch
+):
+    """torchrl's C++ extension is what a ``per`` run needs on the machine that runs it: a
+    local sweep that would train one is refused before any run starts, and one whose ``per``
+    runs are finished (skipped) needs nothing."""
+    from ace_torchrl import compat
+
+    monkeypatch.setattr(compat, "HAS_TORCHRL_EXTENSION", False)
+    jobs = plan("ablation", "ma-d,per", "0", tmp_path, **TINY)  # planning needs nothing
+    assert [j.action for j in jobs] == ["train", "train"]
+    with pytest.raises(ConfigError, match="method='per' uses prioritized replay"):
+        run_sweep(jobs, workers=1)
+    assert not any(j.run_dir.exists() for j in jobs)  # nothing ran, not even ma-d
+    for job in jobs:  # both finished: the sweep only skips them
+        job.run_dir.mkdir(parents=True)
+        (job.run_dir / "config.json").write_text(json.dumps(job.config.to_dict()))
+        (job.run_dir / "summary.json").write_text("{}")
+    done = run_sweep(plan("ablation", "ma-d,per", "0", tmp_path, **TINY), workers=1)
+    assert [j.result for j in done] == [{"ok": True, "skipped": True}] * 2
+
+
 def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
     jobs = plan("ablation", "ma-d", "0-1", tmp_path, **TINY)
     jobs[0].run_dir.mkdir(parents=True)

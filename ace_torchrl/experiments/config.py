@@ -235,6 +235,21 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def check_here(cfg: TrainConfig) -> None:
+    """What this process needs to train ``cfg``, beyond a valid config (``ConfigError``
+    else): torchrl's C++ extension for prioritized replay. ``Run`` checks it before it
+    writes anything, and a local sweep before it starts any run; a sweep that only skips
+    finished runs, or runs them on Ray's workers, needs nothing here."""
+    from ace_torchrl import compat
+    from ace_torchrl.experiments.methods import METHODS
+
+    if METHODS[cfg.method].sampler == "per" and not compat.HAS_TORCHRL_EXTENSION:
+        raise ConfigError(
+            f"method={cfg.method!r} uses prioritized replay, which needs torchrl's C++ "
+            "extension, and it does not load with this torch (docs/install.md)"
+        )
+
+
 def validate(cfg: TrainConfig) -> None:
     """Check every field's type and range, and the names it refers to; ``ConfigError`` else."""
     from ace_torchrl.envs import BACKENDS, PRESETS
@@ -400,14 +415,6 @@ def validate(cfg: TrainConfig) -> None:
                     f"{name}={value!r} is a {what} option, but method {cfg.method!r} has no "
                     f"{what}; methods with it: {users}"
                 )
-    if method.sampler == "per":
-        from ace_torchrl.compat import HAS_TORCHRL_EXTENSION
-
-        if not HAS_TORCHRL_EXTENSION:
-            raise ConfigError(
-                f"method={cfg.method!r} uses prioritized replay, which needs torchrl's C++ "
-                "extension, and it does not load with this torch (docs/install.md)"
-            )
     _require(cfg.logger in LOGGERS, "logger", cfg.logger, f"one of {list(LOGGERS)}")
     if cfg.logger == "tensorboard":
         import importlib.util

@@ -43,6 +43,7 @@ from ace_torchrl.experiments.checkpoint import unlock_run_dir
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
+    check_here,
     schema,
     validate,
 )
@@ -162,6 +163,7 @@ class Run(Persistence, ChangeActions, Records):
 
     def __init__(self, config: TrainConfig, *, _resuming: bool = False) -> None:
         validate(config)
+        check_here(config)
         self.config = cfg = config
         self._resuming = _resuming
         self.method: Method = get_method(cfg.method)

@@ -23,7 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.checkpoint import lock_run_dir, unlock_run_dir
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides, validate
+from ace_torchrl.experiments.config import (
+    ConfigError,
+    TrainConfig,
+    check_here,
+    parse_overrides,
+    validate,
+)
 
 __all__ = [
     "EXECUTORS",
@@ -311,6 +317,8 @@ def run_sweep(
     if not todo:
         return list(jobs)
     if executor == "local":
+        for job in todo:  # what this machine needs to run them, before any starts
+            check_here(job.config)
         # one process per run (max_tasks_per_child=1): a run's memory is returned when it
         # ends, and each run's peak RSS (summary.json's peak_rss_mb) is its own
         with ProcessPoolExecutor(

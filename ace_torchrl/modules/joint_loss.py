@@ -248,7 +248,8 @@ class JointDDPGLoss(DDPGLoss):
         :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss`. Open it only around calls
         between which no parameter changes: the reuse is keyed on the tensors' storage and
         version counters, and a fused optimiser (``fused=True``) or a write through ``.data``
-        changes parameters without bumping them. Outside it every call computes afresh.
+        changes parameters without bumping them. Outside it every call computes afresh. The
+        flag is the loss's, not a thread's: one loss is not for two threads at once.
         """
         # the flags in __dict__ directly: nn.Module's __setattr__ costs microseconds a call,
         # and this runs every update
