@@ -60,6 +60,19 @@ def _tiny(tmp_path, **kwargs):
     return experiment, callback
 
 
+def _with_algorithm(build, tmp_path, algorithm):
+    """``build``'s experiment, with ``algorithm`` as its algorithm config."""
+    experiment, _ = build(episodes=EPISODES, num_envs=NUM_ENVS, out=tmp_path)
+    return Experiment(
+        task=experiment.task,
+        algorithm_config=algorithm,
+        model_config=experiment.model_config,
+        seed=0,
+        config=experiment.config,
+        callbacks=[EnvChangeCallback()],
+    )
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     """One tiny ACE-D experiment, run to the end (a checkpoint is written at the end)."""
@@ -90,6 +103,40 @@ class TestRegistration:
     def test_bad_task_value_is_named(self):
         with pytest.raises(ValueError, match=r"backend must be one of"):
             AceTagTask.ABLATION.get_task({"backend": "gym"})
+
+    def test_task_options_are_read_when_used(self):
+        """BenchMARL's tasks read their ``config`` when they build an env, and its docs change
+        options with ``task.config.update(...)``: an update takes effect, a typo is refused."""
+        task = AceTagTask.ABLATION.get_task()
+        task.config.update({"episodes": 300, "max_steps": 50})
+        assert task.schedule().change_episodes == (100,)
+        assert task.max_steps(None) == 50
+        env = task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
+        assert env.max_steps == 50
+        task.config["episode"] = 10
+        with pytest.raises(ValueError, match="unknown task option 'episode'"):
+            task.schedule()
+
+    def test_an_option_set_after_the_config_was_built_is_checked(self, tmp_path):
+        """``MaddpgAceConfig`` checks its values when built; one set afterwards (as the
+        example sets its options) is checked when the algorithm is built from it."""
+        example = _example()
+        algorithm = MaddpgAceConfig.get_from_yaml()
+        algorithm.aw_stop = "Steady"
+        build = example["build"]
+        with pytest.raises(ValueError, match="aw_stop must be one of"):
+            _with_algorithm(build, tmp_path, algorithm)
+
+    def test_a_dynamic_task_without_the_change_callback_warns(self, tmp_path):
+        experiment, _ = _tiny(tmp_path)
+        with pytest.warns(UserWarning, match="changes only through EnvChangeCallback"):
+            Experiment(
+                task=experiment.task,
+                algorithm_config=experiment.algorithm_config,
+                model_config=experiment.model_config,
+                seed=0,
+                config=experiment.config,
+            )
 
     def test_unknown_algorithm_option_is_named(self):
         with pytest.raises(TypeError, match="aw_mod"):
@@ -283,6 +330,22 @@ class TestCommandLine:
         assert out.returncode == 0, out.stderr[-2000:]
         assert "changes_fired=[(1, 8)]" in out.stdout
         assert "env_steps_per_s=" in out.stdout
+
+    def test_a_restored_run_reports_only_what_it_did(self, tmp_path):
+        args = [
+            *self.TINY,
+            f"experiment.save_folder={tmp_path}",
+            "experiment.checkpoint_at_end=true",
+        ]
+        first = self._run(args, tmp_path)
+        assert first.returncode == 0, first.stderr[-2000:]
+        assert f"frames={EPISODES * 25} " in first.stdout
+        (checkpoint,) = tmp_path.rglob("checkpoint_*.pt")
+        again = self._run([*args, f"experiment.restore_file={checkpoint}"], tmp_path)
+        assert again.returncode == 0, again.stderr[-2000:]
+        # restored at the end: this process collected nothing (it said frames=600 before)
+        assert "frames=0 updates_per_group=0" in again.stdout
+        assert f"(restored at frames={EPISODES * 25})" in again.stdout
 
     def test_an_unknown_option_is_named(self, tmp_path):
         out = self._run([*self.TINY, "+algorithm.aw_mod=robust"], tmp_path)

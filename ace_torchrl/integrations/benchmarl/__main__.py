@@ -21,7 +21,8 @@ from ace_torchrl.integrations.benchmarl.registry import CONF_DIR
 
 @hydra.main(version_base=None, config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> None:
-    """Build the experiment from the hydra config and run it; print frames and env steps/s."""
+    """Build the experiment from the hydra config and run it; print what this process did
+    (frames, updates, env steps/s: a restored run's earlier work is not counted)."""
     choices = HydraConfig.get().runtime.choices
     task_name, algorithm_name = choices.task, choices.algorithm
     print(f"\nAlgorithm: {algorithm_name}, Task: {task_name}")
@@ -29,16 +30,21 @@ def main(cfg: DictConfig) -> None:
     print(OmegaConf.to_yaml(cfg))
     callbacks = [EnvChangeCallback()] if task_name.split("/")[0] == ENV_NAME else []
     experiment = load_experiment_from_hydra(cfg, task_name=task_name, callbacks=callbacks)
+    # what a restored experiment (experiment.restore_file=...) had done before this process
+    frames_before, iters_before = experiment.total_frames, experiment.n_iters_performed
     start = time.perf_counter()
     experiment.run()
     seconds = time.perf_counter() - start
     fired = callbacks[0].hook.fired if callbacks else []
     config, on_policy = experiment.config, experiment.on_policy
     minibatches = -(-config.train_batch_size(on_policy) // config.train_minibatch_size(on_policy))
-    updates = experiment.n_iters_performed * config.n_optimizer_steps(on_policy) * minibatches
+    iters = experiment.n_iters_performed - iters_before
+    updates = iters * config.n_optimizer_steps(on_policy) * minibatches
+    frames = experiment.total_frames - frames_before
+    restored = f" (restored at frames={frames_before})" if frames_before else ""
     print(
-        f"frames={experiment.total_frames} updates_per_group={updates} seconds={seconds:.1f} "
-        f"env_steps_per_s={experiment.total_frames / seconds:.0f} changes_fired={fired}"
+        f"frames={frames} updates_per_group={updates} seconds={seconds:.1f} "
+        f"env_steps_per_s={frames / seconds:.0f} changes_fired={fired}{restored}"
     )
 
 

@@ -11,6 +11,7 @@ buffers and the losses.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,6 +96,8 @@ class MaddpgAce(Maddpg):
         self._check()
 
     def _check(self) -> None:
+        _check_options(self)
+        self._warn_without_changes()
         cfg = self.experiment_config
         if self.screening:
             if cfg.off_policy_use_prioritized_replay_buffer:
@@ -113,6 +116,26 @@ class MaddpgAce(Maddpg):
                     f"fewer than min_window={window} (default: off_policy_train_batch_size), "
                     "and BenchMARL cannot skip the update: lower min_window or collect more"
                 )
+
+    def _warn_without_changes(self) -> None:
+        """A dynamic ``ace/<preset>`` task changes only through :class:`EnvChangeCallback`;
+        without it the run is static and ES and AW never switch on. BenchMARL's
+        ``Benchmark`` cannot pass callbacks, so this is easy to miss: say so."""
+        from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback
+        from ace_torchrl.integrations.benchmarl.task import AceTagClass
+
+        experiment = self.experiment
+        if not isinstance(getattr(experiment, "task", None), AceTagClass):
+            return
+        if not any(isinstance(c, EnvChangeCallback) for c in experiment.callbacks):
+            warnings.warn(
+                f"maddpg_ace: the task {experiment.task.name.lower()!r} changes only through "
+                "EnvChangeCallback, and this experiment has none: its environment never "
+                "changes, and Experience Screening and Adaptive Weighting never start. Pass "
+                "Experiment(..., callbacks=[EnvChangeCallback()]) (BenchMARL's Benchmark "
+                "cannot; `python -m ace_torchrl.integrations.benchmarl` adds it).",
+                stacklevel=3,
+            )
 
     # ------------------------------------------------------------------- buffers
     def get_replay_buffer(
@@ -153,6 +176,25 @@ class MaddpgAce(Maddpg):
         )
         aw.set_keys(reward=(group, REWARD_KEYS[self.aw_reward]))
         return aw, use_target
+
+
+def _check_options(options: Any) -> None:
+    """``maddpg_ace``'s own options, on its config or on the algorithm built from it (a
+    config's attribute may have been set after it was built)."""
+    if options.aw_mode not in AW_MODES:
+        raise ValueError(f"maddpg_ace: aw_mode must be one of {AW_MODES}, got {options.aw_mode!r}")
+    if options.aw_reward not in AW_REWARDS:
+        raise ValueError(
+            f"maddpg_ace: aw_reward must be one of {AW_REWARDS}, got {options.aw_reward!r}"
+        )
+    if options.aw_stop not in AW_STOPS:
+        raise ValueError(f"maddpg_ace: aw_stop must be one of {AW_STOPS}, got {options.aw_stop!r}")
+    for name in ("aw_m", "min_window", "aw_max_duration"):
+        value = getattr(options, name)
+        if value is None and name != "aw_m":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"maddpg_ace: {name} must be an int >= 1, got {value!r}")
 
 
 def group_seed(seed: int, index: int) -> int:
@@ -199,20 +241,7 @@ class MaddpgAceConfig(MaddpgConfig):
     aw_stop: str = "steady"
 
     def __post_init__(self) -> None:
-        if self.aw_mode not in AW_MODES:
-            raise ValueError(f"maddpg_ace: aw_mode must be one of {AW_MODES}, got {self.aw_mode!r}")
-        if self.aw_reward not in AW_REWARDS:
-            raise ValueError(
-                f"maddpg_ace: aw_reward must be one of {AW_REWARDS}, got {self.aw_reward!r}"
-            )
-        if self.aw_stop not in AW_STOPS:
-            raise ValueError(f"maddpg_ace: aw_stop must be one of {AW_STOPS}, got {self.aw_stop!r}")
-        for name in ("aw_m", "min_window", "aw_max_duration"):
-            value = getattr(self, name)
-            if value is None and name != "aw_m":
-                continue
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"maddpg_ace: {name} must be an int >= 1, got {value!r}")
+        _check_options(self)
 
     @classmethod
     def get_from_yaml(cls, path: str | None = None) -> MaddpgAceConfig:

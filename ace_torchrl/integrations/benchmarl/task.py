@@ -80,7 +80,15 @@ class AceTagClass(TaskClass):
 
     def __init__(self, name: str, config: dict[str, Any] | None) -> None:
         super().__init__(name, config)
-        full = f"{ENV_NAME}/{name.lower()}"
+        self.options  # noqa: B018 (checked when the task is built, naming the option)
+
+    @property
+    def options(self) -> AceTagTaskConfig:
+        """``self.config`` as checked options, read afresh on every access: BenchMARL's own
+        tasks read their ``config`` when they build an env, and its docs change options
+        with ``task.config.update(...)``. An unknown or ill-typed option is refused, naming
+        it, wherever it was set."""
+        full = f"{ENV_NAME}/{self.name.lower()}"
         unknown = [k for k in self.config if k not in _FIELDS]
         if unknown:
             raise ValueError(
@@ -97,14 +105,14 @@ class AceTagClass(TaskClass):
             value = getattr(options, field)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
                 raise ValueError(f"{full}: {field} must be an int, got {value!r}")
-        self.options = options
+        return options
 
     # ------------------------------------------------------------------ the preset
     def preset(self) -> Preset:
         """The preset, its schedule scaled to ``episodes`` when that is set."""
-        preset = get_preset(self.name.lower())
-        if self.options.episodes is not None:
-            preset = preset.with_episodes(self.options.episodes)
+        preset, episodes = get_preset(self.name.lower()), self.options.episodes
+        if episodes is not None:
+            preset = preset.with_episodes(episodes)
         return preset
 
     def schedule(self) -> ChangeSchedule:
@@ -117,12 +125,13 @@ class AceTagClass(TaskClass):
     ) -> Callable[[], EnvBase]:
         if not continuous_actions:
             raise ValueError(f"{ENV_NAME}/{self.name.lower()} has continuous actions only")
-        options: dict[str, Any] = {"max_steps": self.options.max_steps}
-        if self.options.reward is not None:
-            options.update(REWARDS[self.options.reward])
-        if self.options.mpe_faithful is not None:
-            options["mpe_faithful"] = self.options.mpe_faithful
-        preset, backend = self.preset(), self.options.backend
+        task = self.options
+        options: dict[str, Any] = {"max_steps": task.max_steps}
+        if task.reward is not None:
+            options.update(REWARDS[task.reward])
+        if task.mpe_faithful is not None:
+            options["mpe_faithful"] = task.mpe_faithful
+        preset, backend = self.preset(), task.backend
 
         def make() -> EnvBase:
             return preset.make_env(backend, num_envs=num_envs, seed=seed, device=device, **options)
