@@ -126,3 +126,38 @@ def test_registers_on_torchrls_trainer():
     hook.register(trainer, "env_change")
     trainer.train()
     assert phases == [(1, 8)] and env.phase == 1 and hook.episodes == 16
+
+
+def test_register_refuses_a_trainer_that_hands_it_no_batches():
+    """With ``async_collection=True`` (or a collector writing into the buffer) TorchRL's
+    Trainer never calls ``"batch_process"``: the hook would count nothing and never fire."""
+    from types import SimpleNamespace
+
+    schedule = ChangeSchedule(10, (5,))
+    hook = EnvChangeHook(schedule, make_tag_env("vmas", num_envs=1, seed=0, schedule=schedule))
+    noop = SimpleNamespace(register_op=lambda *a: None, register_module=lambda *a: None)
+    for trainer in (
+        SimpleNamespace(**vars(noop), async_collection=True, collector=None),
+        SimpleNamespace(
+            **vars(noop), async_collection=False, collector=SimpleNamespace(replay_buffer=[])
+        ),
+    ):
+        with pytest.raises(ValueError, match="passes none to 'batch_process'"):
+            hook.register(trainer)
+
+
+def test_a_per_agent_done_key_counts_each_env_once():
+    from tensordict import TensorDict
+
+    schedule = ChangeSchedule(10, (5,))
+    env = make_tag_env("vmas", num_envs=1, seed=0, schedule=schedule)
+    hook = EnvChangeHook(schedule, env, done_key=("next", "agents", "done"))
+    done = torch.zeros(4, 3, 1, dtype=torch.bool)
+    done[1] = True  # env 1: all three agents done
+    done[2, 0] = True  # env 2: one agent done
+    group = TensorDict({"done": done}, [4, 3])  # a group's batch size adds its agents
+    batch = TensorDict({"next": TensorDict({"agents": group}, [4])}, [4])
+    hook.count(batch)
+    assert hook.episodes == 2  # not 4, the agents' count
+    hook.count(TensorDict({"next": {"agents": {"done": done.any(1)}}}, [4]))
+    assert hook.episodes == 4  # a per-env key nested in a group is summed as it is

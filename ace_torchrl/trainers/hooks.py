@@ -101,8 +101,19 @@ class EnvChangeHook(TrainerHookBase):
         return changes[self.phase] if self.phase < len(changes) else None
 
     def count(self, batch: TensorDictBase) -> TensorDictBase:
-        """Add the episodes that finished in ``batch`` to the count; returns ``batch``."""
-        self.episodes += int(batch.get(self.done_key).sum())
+        """Add the episodes that finished in ``batch`` to the count; returns ``batch``.
+
+        An episode is one env's: a per-agent ``done_key`` (in a group whose batch size adds
+        the agents, as TorchRL's multi-agent envs write it) counts an env once, when any of
+        its agents is done, as TorchRL's own ``("next", "done")`` does."""
+        key = self.done_key if isinstance(self.done_key, tuple) else (self.done_key,)
+        done = batch.get(key)
+        if len(key) > 1:
+            dims = batch.batch_dims
+            agents = batch.get(key[:-1]).batch_dims - dims  # the group's agent dimensions
+            if agents > 0:
+                done = done.flatten(dims, dims + agents).any(dims)
+        self.episodes += int(done.sum())
         return batch
 
     def step(self, episodes: int | None = None) -> list[int]:
@@ -127,7 +138,21 @@ class EnvChangeHook(TrainerHookBase):
 
     # --------------------------------------------------------------------- trainer API
     def register(self, trainer, name: str = "env_change") -> None:
-        """Count in ``"batch_process"``, fire in ``"post_steps"``; checkpointed with the trainer."""
+        """Count in ``"batch_process"``, fire in ``"post_steps"``; checkpointed with the trainer.
+
+        A trainer that hands ``"batch_process"`` no batch (``async_collection=True``, or a
+        collector that writes straight into the replay buffer) is refused: the hook would
+        count no episode, and no change would ever fire."""
+        collector = getattr(trainer, "collector", None)
+        if getattr(trainer, "async_collection", False) or (
+            getattr(collector, "replay_buffer", None) is not None
+        ):
+            raise ValueError(
+                "EnvChangeHook counts episodes in the trainer's batches, and this trainer "
+                "passes none to 'batch_process' (async_collection=True, or a collector with a "
+                "replay_buffer): count them yourself (hook.step(episodes)) instead of "
+                "registering the hook"
+            )
         if self.collector is None:
             self.collector = getattr(trainer, "collector", None)
         trainer.register_op("batch_process", self.count)
