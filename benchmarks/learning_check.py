@@ -122,12 +122,7 @@ def columns(rows: list[dict[str, float]]) -> dict[str, list[float]]:
 
 def holm(pvalues: list[float]) -> list[float]:
     """Holm's step-down adjustment (family-wise error over the figures)."""
-    order = sorted(range(len(pvalues)), key=pvalues.__getitem__)
-    adjusted, running = [0.0] * len(pvalues), 0.0
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (len(pvalues) - rank) * pvalues[i]))
-        adjusted[i] = running
-    return adjusted
+    return holm_array(pvalues).tolist()
 
 
 def _mean_difference(x, y, axis=-1):
@@ -136,10 +131,10 @@ def _mean_difference(x, y, axis=-1):
     return np.mean(x, axis=axis) - np.mean(y, axis=axis)
 
 
-def _permutation_p(x, y, seed: int):
+def _permutation_p(x, y, random_state, batch: int | None = None):
     """Two-sided permutation p of the difference of means along the last axis, batched over
-    the others: the test :func:`two_sample` runs, at its resample count."""
-    import numpy as np
+    the others (``batch``: resamples evaluated at a time, for memory): :func:`two_sample`'s
+    test, at its resample count."""
     from scipy import stats
 
     return stats.permutation_test(
@@ -148,9 +143,9 @@ def _permutation_p(x, y, seed: int):
         permutation_type="independent",
         vectorized=True,
         n_resamples=9999,
-        batch=200,
+        batch=batch,
         axis=-1,
-        random_state=np.random.default_rng(seed),
+        random_state=random_state,
     ).pvalue
 
 
@@ -176,10 +171,14 @@ def detectable_multiplier(
     x = rng.standard_normal((tests, sims, n))
     y = rng.standard_normal((tests, sims, reference_n))
     se = float(np.sqrt(1 / n + 1 / reference_n))
-    others = _permutation_p(x[1:], y[1:], seed=1) if tests > 1 else np.empty((0, sims))
+
+    def p_values(x, y, seed: int):
+        return _permutation_p(x, y, np.random.default_rng(seed), batch=200)
+
+    others = p_values(x[1:], y[1:], seed=1) if tests > 1 else np.empty((0, sims))
 
     def detected(k: float) -> float:
-        shifted = _permutation_p(x[0] + k * se, y[0], seed=2)  # the same draws for every k
+        shifted = p_values(x[0] + k * se, y[0], seed=2)  # the same draws for every k
         adjusted = holm_array(np.vstack([shifted[None], others]))
         return float(np.mean(adjusted[0] < 0.05))
 
@@ -193,7 +192,9 @@ def detectable_multiplier(
 
 
 def holm_array(pvalues):
-    """:func:`holm` along axis 0 of a ``[tests, ...]`` array."""
+    """Holm's step-down adjustment along axis 0 of a ``[tests, ...]`` array: each test's
+    ``(tests - rank) * p``, in ascending order of p, capped at 1 and never below the one
+    before it."""
     import numpy as np
 
     p = np.asarray(pvalues, float)
@@ -211,20 +212,15 @@ def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) 
     import numpy as np
     from scipy import stats
 
-    def diff(x, y, axis=-1):
-        return np.mean(x, axis=axis) - np.mean(y, axis=axis)
-
     rows: dict[str, dict[str, Any]] = {}
     for name in FIGURES:
         a, b = np.asarray(ours[name], float), np.asarray(reference[name], float)
         if len(a) < 2 or len(b) < 2:
             continue
         rng = np.random.default_rng(0)
-        perm = stats.permutation_test(
-            (a, b), diff, permutation_type="independent", n_resamples=9999, random_state=rng
-        )
+        p = float(_permutation_p(a, b, rng))
         boot = stats.bootstrap(
-            (a, b), diff, n_resamples=9999, method="percentile", random_state=rng
+            (a, b), _mean_difference, n_resamples=9999, method="percentile", random_state=rng
         )
         se = float(np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b)))
         k = detectable_multiplier(len(a), len(b))
@@ -233,10 +229,10 @@ def two_sample(ours: dict[str, list[float]], reference: dict[str, list[float]]) 
             "n": len(a),
             "reference": float(b.mean()),
             "reference_n": len(b),
-            "difference": float(diff(a, b)),
+            "difference": float(_mean_difference(a, b)),
             "difference_low": float(boot.confidence_interval.low),
             "difference_high": float(boot.confidence_interval.high),
-            "p": float(perm.pvalue),
+            "p": p,
             "detectable_shift": None if k is None else k * se,
             "detectable_multiplier": k,
         }

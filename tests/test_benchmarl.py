@@ -60,16 +60,16 @@ def _tiny(tmp_path, **kwargs):
     return experiment, callback
 
 
-def _with_algorithm(build, tmp_path, algorithm):
-    """``build``'s experiment, with ``algorithm`` as its algorithm config."""
-    experiment, _ = build(episodes=EPISODES, num_envs=NUM_ENVS, out=tmp_path)
+def _rebuilt(experiment, *, task=None, algorithm=None, callbacks=None):
+    """A new experiment from ``experiment``'s task, models and config (``task`` and
+    ``algorithm`` in their place, if given): what it refuses or warns about is the check's."""
     return Experiment(
-        task=experiment.task,
-        algorithm_config=algorithm,
+        task=task or experiment.task,
+        algorithm_config=algorithm or experiment.algorithm_config,
         model_config=experiment.model_config,
         seed=0,
         config=experiment.config,
-        callbacks=[EnvChangeCallback()],
+        callbacks=callbacks,
     )
 
 
@@ -123,20 +123,14 @@ class TestRegistration:
         example = _example()
         algorithm = MaddpgAceConfig.get_from_yaml()
         algorithm.aw_stop = "Steady"
-        build = example["build"]
+        experiment, _ = example["build"](episodes=EPISODES, num_envs=NUM_ENVS, out=tmp_path)
         with pytest.raises(ValueError, match="aw_stop must be one of"):
-            _with_algorithm(build, tmp_path, algorithm)
+            _rebuilt(experiment, algorithm=algorithm, callbacks=[EnvChangeCallback()])
 
     def test_a_dynamic_task_without_the_change_callback_warns(self, tmp_path):
         experiment, _ = _tiny(tmp_path)
         with pytest.warns(UserWarning, match="changes only through EnvChangeCallback"):
-            Experiment(
-                task=experiment.task,
-                algorithm_config=experiment.algorithm_config,
-                model_config=experiment.model_config,
-                seed=0,
-                config=experiment.config,
-            )
+            _rebuilt(experiment)
 
     def test_unknown_algorithm_option_is_named(self):
         with pytest.raises(TypeError, match="aw_mod"):
@@ -150,14 +144,7 @@ class TestRefusedBeforeTraining:
         task = AceTagTask.ABLATION.get_task({})  # the preset's 30,000 episodes, change at 10,000
         experiment, _ = _tiny(tmp_path)
         with pytest.raises(ValueError, match=r"change 1 of task ablation is at episode 10000"):
-            Experiment(
-                task=task,
-                algorithm_config=experiment.algorithm_config,
-                model_config=experiment.model_config,
-                seed=0,
-                config=experiment.config,
-                callbacks=[EnvChangeCallback()],
-            )
+            _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])
 
     def test_a_window_smaller_than_a_batch_names_the_fields(self, tmp_path):
         experiment, _ = _tiny(tmp_path)
@@ -165,14 +152,7 @@ class TestRefusedBeforeTraining:
         with pytest.raises(
             ValueError, match=r"off_policy_collected_frames_per_batch=100.*min_window=10000"
         ):
-            Experiment(
-                task=experiment.task,
-                algorithm_config=algorithm,
-                model_config=experiment.model_config,
-                seed=0,
-                config=experiment.config,
-                callbacks=[EnvChangeCallback()],
-            )
+            _rebuilt(experiment, algorithm=algorithm, callbacks=[EnvChangeCallback()])
 
 
 class TestOneChange:
@@ -266,14 +246,7 @@ class TestAwStop:
         experiment, _ = _tiny(tmp_path)
         experiment.config.collect_with_grad = True
         with pytest.raises(ValueError, match="collect_with_grad=true"):
-            Experiment(
-                task=experiment.task,
-                algorithm_config=experiment.algorithm_config,
-                model_config=experiment.model_config,
-                seed=0,
-                config=experiment.config,
-                callbacks=[EnvChangeCallback()],
-            )
+            _rebuilt(experiment, callbacks=[EnvChangeCallback()])
 
 
 class TestCheckpoint:

@@ -97,14 +97,24 @@ class JointCritic(TensorDictModuleBase):
         changes: a fused optimiser (``fused=True``) or a write through ``.data`` changes a
         parameter without bumping the version counter the reuse is keyed on.
         """
-        state = self.__dict__  # nn.Module's __setattr__ is slow; these are plain flags
-        outer, state["_sharing"] = state.get("_sharing", False), True
+        outer = self._open_sharing()
         try:
             yield
         finally:
-            state["_sharing"] = outer
-            if not outer:
-                self._cache.clear()
+            self._close_sharing(outer)
+
+    def _open_sharing(self) -> bool:
+        """Start sharing; returns whether it was already on (for :meth:`_close_sharing`).
+        Plain methods, not a context, so that ``JointDDPGLoss.share_first_layer`` can open
+        it on every update for the price of two calls."""
+        state = self.__dict__  # nn.Module's __setattr__ is slow; this is a plain flag
+        outer, state["_sharing"] = state.get("_sharing", False), True
+        return outer
+
+    def _close_sharing(self, outer: bool) -> None:
+        self.__dict__["_sharing"] = outer
+        if not outer:
+            self._cache.clear()
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()

@@ -251,19 +251,18 @@ class JointDDPGLoss(DDPGLoss):
         changes parameters without bumping them. Outside it every call computes afresh. The
         flag is the loss's, not a thread's: one loss is not for two threads at once.
         """
-        # the flags in __dict__ directly: nn.Module's __setattr__ costs microseconds a call,
+        # the flag in __dict__ directly: nn.Module's __setattr__ costs microseconds a call,
         # and this runs every update
-        mine, critic = self.__dict__, self._joint_critic.__dict__
-        outer, critic_outer = mine.get("_sharing", False), critic.get("_sharing", False)
-        mine["_sharing"] = critic["_sharing"] = True
+        mine, critic = self.__dict__, self._joint_critic
+        outer, mine["_sharing"] = mine.get("_sharing", False), True
+        critic_outer = critic._open_sharing()
         try:
             yield
         finally:
-            mine["_sharing"], critic["_sharing"] = outer, critic_outer
+            mine["_sharing"] = outer
             if not outer:
                 mine["_first_cache"] = None
-            if not critic_outer:
-                critic["_cache"].clear()
+            critic._close_sharing(critic_outer)
 
     def _fusable(self, tensordict: TensorDictBase) -> bool:
         """Whether :func:`joint_losses` computes exactly this batch's ``DDPGLoss`` losses."""
