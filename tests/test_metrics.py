@@ -87,6 +87,25 @@ class TestSteadyState:
         s = steady_state(EP, np.full(len(EP), 5.0), change=10_000)
         assert s.settled and s.k == 500 and s.reason == "settled from the first point"
 
+    def test_a_non_finite_point_censors_the_segment_where_it_is(self):
+        """A curve that turns NaN (or inf) was never seen to the segment's end: censored at its
+        first non-finite point, with no level, not settled on the points before it."""
+        flat = np.full(len(EP), 5.0)
+        for bad, at in ((np.nan, 18_000), (np.inf, 30_000), (-np.inf, 10_500)):
+            y = flat.copy()
+            y[at <= EP] = bad
+            s = steady_state(EP, y, change=10_000)
+            assert not s.settled and s.censored and s.reason == "non-finite", (bad, at, s)
+            assert s.k == at - 10_000 and s.final_level is None and s.stable_reward is None
+        # before the change it does not matter: the segment is finite
+        y = flat.copy()
+        y[EP == 5000] = np.nan
+        assert steady_state(EP, y, change=10_000).settled
+
+    def test_an_empty_curve_is_an_empty_segment(self):
+        s = steady_state([], [], change=10_000)
+        assert s.k == 0 and s.end == 10_000 and s.censored and s.final_level is None
+
     def test_levels_near_zero_use_the_curve_span(self):
         y = settling(level_before=-10.0, level_after=0.0)  # shaped returns can settle near 0
         s = steady_state(EP, y, change=10_000)
@@ -130,6 +149,21 @@ class TestOnline:
         )
         offline = steady_state(EP, y, change=10_000)
         assert offline.reached and converged_at >= offline.start
+
+    @pytest.mark.parametrize("level", [0.0, 30.0])
+    def test_levels_near_zero_settle_online_as_offline(self, level):
+        """The online rule scales its band by the curve's span since the change, as the
+        offline one does: a return settling at 0 switches AW off (it did by chance before)."""
+        ep = np.arange(10_500, 30_001, 500).astype(float)
+        online_settled = offline_settled = 0
+        for seed in range(12):
+            noise = 0.3 * np.random.default_rng(seed).standard_normal(len(ep))
+            y = level - 10.0 * np.exp(-(ep - 10_000) / 1500) + noise
+            offline_settled += steady_state(ep, y, change=10_000, window=3).settled
+            online = OnlineSteadyState()
+            online.reset(10_000)
+            online_settled += any([online.update(e, v) for e, v in zip(ep, y, strict=True)])
+        assert offline_settled == 12 and online_settled == 12, (offline_settled, online_settled)
 
     def test_never_converges_on_a_ramp(self):
         online = OnlineSteadyState()

@@ -49,6 +49,20 @@ def test_no_two_seeds_share_a_worlds_spawns():
     assert len(set(first) | set(second)) == 16
 
 
+def test_set_seed_none_draws_from_torchs_generator_as_vmas_does():
+    """set_seed(None) reseeded every world as seed 0 before, whatever torch's state."""
+
+    def spawns(torch_seed):
+        torch.manual_seed(torch_seed)
+        env = MPETagEnv([Phase()], num_envs=2, seed=5)
+        env.set_seed(None)
+        return env.reset()["agent", "observation"]
+
+    zero = MPETagEnv([Phase()], num_envs=2, seed=0).reset()["agent", "observation"]
+    assert not torch.equal(spawns(1), spawns(2)) and not torch.equal(spawns(1), zero)
+    assert torch.equal(spawns(1), spawns(1))  # and the same torch state, the same worlds
+
+
 def test_phases_work_inside_mpe2s_own_env():
     """MPEDynamicTag is a drop-in mpe2 scenario: set_phase applies at SimpleEnv.reset()."""
     box = Region((-1.0, -1.0), (-0.5, -0.5))

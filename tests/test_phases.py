@@ -128,6 +128,17 @@ class TestChangeSchedule:
     def test_round_trip(self):
         s = ChangeSchedule(30_000, (10_000,))
         assert ChangeSchedule.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+
+    @pytest.mark.parametrize(
+        "data, words",
+        [
+            ({"num_episodes": 30_000.5, "change_episodes": [10_000]}, "num_episodes must be"),
+            ({"num_episodes": 30_000, "change_episodes": [10_000.7]}, r"change_episodes\[0\]"),
+        ],
+    )
+    def test_from_dict_refuses_what_the_constructor_refuses(self, data, words):
+        with pytest.raises(ValueError, match=words):  # truncated to ints before
+            ChangeSchedule.from_dict(data)
         with pytest.raises(ValueError, match="unknown keys"):
             ChangeSchedule.from_dict({"num_episodes": 3, "changes": [1]})
 

@@ -210,6 +210,19 @@ def test_partial_and_corrupt_runs_are_listed_never_averaged(tree):
     assert report["runs"]["ma-d"] == 4 and report["seeds"]["ma-d"] == [0, 1, 2, 3]
 
 
+def test_a_run_whose_evaluation_turns_non_finite_is_listed_never_averaged(tree):
+    """A diverged run has no final level: it is excluded with its reason, as a partial run
+    is, not reported as settled on the points before the breakdown nor dropped silently."""
+    y = curve(29.0, 1000.0, 9)
+    write_run(tree, "ace-d", 9, np.where(EP > 14_000, np.nan, y), aw=True)
+    report = build_report(tree)
+    problems = {e["run"]: e["problem"] for e in report["excluded"]}
+    assert problems["ace-d/seed9"] == "non-finite evaluation: eval_TT_hunters at episode 14500"
+    assert report["seeds"]["ace-d"] == [0, 1, 2, 3]
+    row = report["tables"][0]["teams"]["hunters"]["ace-d"]
+    assert row["n"] == row["final_level"]["n"] == 4
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [("reward", "sparse"), ("eval_every", 1000), ("backend", "mpe"), ("lr_actor", 0.001)],

@@ -203,6 +203,20 @@ def test_the_mpe2_fidelity_runs_are_set_beside_vmas_per_change(tmp_path):
     assert "hunters vmas: ACE-D above, mpe2: ACE-D below;" in text
 
 
+def test_a_seed_without_a_level_is_left_out_of_the_per_seed_differences(tmp_path):
+    """As paired_difference leaves it out (an empty segment has no final level)."""
+    levels = {"ma-d": {0: 4.0, 1: 4.0, 2: 6.0}, "ace-d": {0: 3.0, 1: 2.0, 2: 5.0}}
+    _backend_report(tmp_path, "agents_bunker", "mpe", levels, "mpe2")
+    path = tmp_path / "agents_bunker" / "mpe2" / "summary.json"
+    report = json.loads(path.read_text())
+    for label, seed in (("ma-d", 2), ("ace-d", 1)):
+        for team in ("hunters", "prey"):
+            report["per_run"][label][seed]["segments"][1][team]["final_level"] = None
+    path.write_text(json.dumps(report))
+    (row,) = build_index(tmp_path)["fidelity"]  # a TypeError before
+    assert row["hunters"]["per_seed"] == {0: -1.0} and row["prey"]["per_seed"] == {0: 1.0}
+
+
 def test_an_mpe2_report_of_another_setting_or_backend_is_refused(tmp_path):
     levels = {"ma-d": {0: 4.0}, "ace-d": {0: 3.0}}
     _backend_report(tmp_path, "compound", "vmas", levels, "mpe2")

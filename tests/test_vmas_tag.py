@@ -167,6 +167,14 @@ def test_counts_and_shapes_follow_parameters():
     assert td["agent", "observation"].shape == (2, 1, 14)
 
 
+@pytest.mark.parametrize("bound", [0.5, 2.0])
+def test_a_bound_the_spawns_cannot_follow_is_refused(bound):
+    """Walls at bound 0.5 with agents spawned all over [-1, 1] before."""
+    with pytest.raises(ValueError, match=r"bound must be 1\.0"):
+        VmasTagEnv(num_envs=2, seed=0, mpe_faithful=False, bound=bound)
+    VmasTagEnv(num_envs=2, seed=0, mpe_faithful=False, bound=1.0)  # the default is fine
+
+
 def test_respawns_at_catch_follow_the_env_seed_not_torchs():
     # VMAS draws them from torch's global generator: the same seed and actions gave another
     # rollout under another torch.manual_seed

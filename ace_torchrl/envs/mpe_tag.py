@@ -285,7 +285,7 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
             num_phases=len(phases),
         )
         self._active = torch.zeros(num_envs, dtype=torch.long, device=self.device)
-        if seed is None:
+        if seed is None:  # drawn once: the first reset below replays the same seed
             seed = int(torch.randint(0, 2**31 - 1, ()).item())
         self._set_seed(seed)
         for world, rng in zip(self.worlds, self._rngs, strict=True):
@@ -351,6 +351,8 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         return self._active
 
     def _set_seed(self, seed: int | None) -> None:
+        if seed is None:  # set_seed(None): a fresh seed from torch's generator, as VMAS draws
+            seed = int(torch.randint(0, 2**31 - 1, ()).item())
         self._rngs = [seeding.np_random(s)[0] for s in world_seeds(seed, self.num_envs)]
 
     def get_rng_state(self) -> dict:

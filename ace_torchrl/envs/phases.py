@@ -348,6 +348,5 @@ class ChangeSchedule:
                 f"ChangeSchedule.from_dict: unknown keys {sorted(unknown)}; "
                 "allowed ['change_episodes', 'num_episodes']"
             )
-        return cls(
-            int(data["num_episodes"]), tuple(int(c) for c in data.get("change_episodes", ()))
-        )
+        # unconverted: the constructor refuses what it refuses (30000.5 is not truncated)
+        return cls(data["num_episodes"], tuple(data.get("change_episodes", ())))

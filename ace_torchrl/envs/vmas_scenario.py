@@ -140,8 +140,9 @@ class VmasDynamicTag(_VmasSimpleTag):
     Scenario options are keyword arguments of ``make_world`` (VMAS's convention), popped
     with their defaults, the rest handed to VMAS's ``simple_tag`` (``shape_agent_rew``,
     ``shape_adversary_rew``, ``agents_share_rew``, ``adversaries_share_rew``,
-    ``observe_same_team``, ``observe_pos``, ``observe_vel``, ``respawn_at_catch``,
-    ``bound``). An unknown option, or a flag that is not a bool, is refused.
+    ``observe_same_team``, ``observe_pos``, ``observe_vel``, ``respawn_at_catch``;
+    ``bound`` only at its default 1.0, the frame of the phases' regions). An unknown option,
+    or a flag that is not a bool, is refused.
 
     Keyword Args (to ``make_world``):
         phases (sequence of Phase): the phases; default one whole-map phase.
@@ -176,6 +177,11 @@ class VmasDynamicTag(_VmasSimpleTag):
             )
         for name in sorted(_FLAGS & set(kwargs)):
             check_bool(kwargs[name], name)
+        if "bound" in kwargs and kwargs["bound"] != 1.0:  # walls would move, the spawns not
+            raise ValueError(
+                f"VmasDynamicTag: bound must be 1.0, got {kwargs['bound']!r}: agents spawn in "
+                "their phase's regions, whose coordinates are fixed to [-1, 1]"
+            )
         phases = kwargs.pop("phases", (Phase(),))
         self.mpe_faithful = bool(kwargs.pop("mpe_faithful", False))
         self.prey_boundary_penalty = bool(kwargs.pop("prey_boundary_penalty", self.mpe_faithful))

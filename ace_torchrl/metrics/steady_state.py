@@ -17,8 +17,11 @@ stretch is noisier than ``max_noise`` of the scale, or still trends by more than
 (or its settled stretch drifts by more than the band) is **right-censored**: ``k`` is the segment's length and ``settled`` is False, so that
 survival estimates (:func:`ace_torchrl.metrics.kaplan_meier`) count it, never drop it.
 
+A segment holding a non-finite point (a diverged curve) was never seen to its end: it is
+censored at its first such point (``reason="non-finite"``) with no final level.
+
 Final level: the mean of the segment's last quarter (``final_fraction``), defined for every
-segment, settled or not. Stable reward ``R``: the mean from the steady-state start to the
+finite segment, settled or not. Stable reward ``R``: the mean from the steady-state start to the
 segment end (settled segments only). Number of training ``k``: episodes from the change to
 the steady-state start (the segment's length when censored).
 """
@@ -183,21 +186,24 @@ def steady_state(
         raise ValueError(
             f"episodes and values must have the same length, got {ep.shape} and {y.shape}"
         )
-    end = int(ep.max()) if end is None and len(ep) else int(end or 0)
-    keep = (ep > change) & (ep <= end) & np.isfinite(y)
+    if end is None:  # the curve's end (an empty curve: an empty segment)
+        end = max(int(ep.max()), change) if len(ep) else change
+    end = int(end)
+    keep = (ep > change) & (ep <= end)
     ep, y = ep[keep], y[keep]
     length = end - change
+    bad = ~np.isfinite(y)
+    if bad.any():  # seen only up to its first non-finite point: censored there, with no level
+        k = int(ep[bad][0]) - change
+        return SteadyState(change, end, None, None, k, None, None, None, False, "non-finite")
     final_level = float(y[-max(1, math.ceil(final_fraction * len(y))) :].mean()) if len(y) else None
     if len(ep) < min_points:  # too few points to judge: counted, as never seen to settle
         return SteadyState(change, end, None, None, length, None, None, final_level, False, "short")
     s = smooth(y, window)
     n_ref = min(len(s), max(min_ref, math.ceil(ref * len(s))))
     span = float(s.max() - s.min())
-    # the curve's point-to-point noise, robust to a smooth transient: the MAD of its first
-    # differences (for white noise of std sd, 1.4826 MAD(diff) / sqrt(2) estimates sd)
-    jitter = 1.4826 * float(np.median(np.abs(np.diff(s) - np.median(np.diff(s))))) / math.sqrt(2)
     level, band, problem = _settled(
-        ep[-n_ref:], s[-n_ref:], tolerance, noise, max_noise, span, jitter
+        ep[-n_ref:], s[-n_ref:], tolerance, noise, max_noise, span, _jitter(s)
     )
 
     def censored(reason: str) -> SteadyState:
@@ -228,6 +234,13 @@ def steady_state(
     )
 
 
+def _jitter(s: np.ndarray) -> float:
+    """A curve's point-to-point noise, robust to a smooth transient: the MAD of its first
+    differences (for white noise of std sd, 1.4826 MAD(diff) / sqrt(2) estimates sd)."""
+    d = np.diff(s)
+    return 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if len(d) else 0.0
+
+
 def _settled(
     ep: np.ndarray,
     tail_s: np.ndarray,
@@ -255,8 +268,9 @@ class OnlineSteadyState:
 
     Fed one point at a time (episode count, team return), it reports converged once the
     smoothed curve of the last ``hold`` episodes is settled by the same rule as the offline
-    tail (not noisy, no trend beyond the band) and has stayed inside that band for all of
-    them. The runner uses it to switch Adaptive Weighting off (DESIGN.md 2.3).
+    tail (not noisy, no trend beyond the band, the band scaled by the larger of the level and
+    the smoothed curve's span since the change, its noise term the curve's point-to-point
+    jitter) and has stayed inside that band for all of them. The runner uses it to switch Adaptive Weighting off (DESIGN.md 2.3).
 
     Examples:
         >>> d = OnlineSteadyState(hold=2000, window=500)
@@ -300,8 +314,15 @@ class OnlineSteadyState:
         recent = ep > ep[-1] - self.hold
         if recent.sum() < 2:
             return self.converged
+        # the offline rule's scale and noise, from the smoothed curve since the change
         level, band, problem = _settled(
-            ep[recent], s[recent], self.tolerance, self.noise, self.max_noise
+            ep[recent],
+            s[recent],
+            self.tolerance,
+            self.noise,
+            self.max_noise,
+            float(s.max() - s.min()),
+            _jitter(s),
         )
         self.converged = not problem and bool((np.abs(s[recent] - level) <= band).all())
         return self.converged

@@ -52,7 +52,12 @@ def _rows(preset: str, backend: str, report: dict[str, Any]) -> list[dict[str, A
                 }
                 for label in ("ma-d", "ace-d")
             }
-            seeds = sorted(set(levels["ma-d"]) & set(levels["ace-d"]))
+            # the seeds with a level on both sides, as paired_difference pairs them
+            seeds = sorted(
+                s
+                for s in set(levels["ma-d"]) & set(levels["ace-d"])
+                if levels["ma-d"][s] is not None and levels["ace-d"][s] is not None
+            )
             row[team] = {
                 "ma-d": teams[team]["ma-d"]["final_level"],
                 "ace-d": teams[team]["ace-d"]["final_level"],

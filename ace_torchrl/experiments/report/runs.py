@@ -137,6 +137,11 @@ def _read_run(path: Path, label: str) -> RunRecord:
         rec.problem = "corrupt: summary.json is not JSON"
     if rec.usable and len(rec.eval["episodes"]) == 0:
         rec.problem = "no evaluation curve (eval_every=0): the metrics need one"
+    for team in ("hunters", "prey"):
+        bad = ~np.isfinite(rec.eval[team])
+        if rec.usable and bad.any():  # a level from the points before it would be no level
+            at = int(rec.eval["episodes"][bad][0])
+            rec.problem = f"non-finite evaluation: eval_TT_{team} at episode {at}"
     recorded = rec.config.get("seed")
     if isinstance(recorded, int) and not isinstance(recorded, bool):
         if seed is not None and seed != recorded and rec.usable:
