@@ -182,6 +182,36 @@ def test_resuming_a_finished_run_changes_nothing(tmp_path):
     assert len(rows(run_dir)) == 6
 
 
+def test_resuming_a_finished_run_without_its_summary_trains_no_further(tmp_path):
+    """Its end checkpoint sits at the schedule's end: the resume played one more batch
+    before (70 of 60 episodes) and wrote a checkpoint past the end."""
+    run_dir = tmp_path / "run"
+    first = Run(config(run_dir)).run().summary
+    before = rows(run_dir)
+    (run_dir / "summary.json").unlink()
+    again = Run.resume(run_dir).run().summary
+    assert again["episodes"] == first["episodes"] == 60 and rows(run_dir) == before
+    # the final cross-play is evaluated again, its random opponents drawn afresh
+    assert comparable(again) == dict(comparable(first), final_eval=again["final_eval"])
+    assert set(again["final_eval"]) == set(first["final_eval"])
+    assert latest_checkpoint(run_dir).name == "ckpt-000000060"
+
+
+def test_a_run_that_fails_to_build_releases_its_directory(tmp_path, monkeypatch):
+    """The directory's lock is taken while the run is built: a failure after it (a logger
+    that cannot start, say) left it locked for the life of the process before."""
+    import ace_torchrl.experiments.runner as runner_module
+
+    def failing_logger(*args, **kwargs):
+        raise RuntimeError("the logger cannot start")
+
+    monkeypatch.setattr(runner_module, "make_logger", failing_logger)
+    with pytest.raises(RuntimeError, match="cannot start"):
+        Run(config(tmp_path / "run"))
+    monkeypatch.undo()
+    assert Run(config(tmp_path / "run")).run().summary["episodes"] == 60  # not "in use"
+
+
 def test_resume_refuses_a_changed_config_or_schema(tmp_path):
     run_dir = tmp_path / "run"
     Run(config(run_dir)).run()
@@ -320,6 +350,68 @@ def test_a_failing_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch
         ck.write_checkpoint(
             tmp_path / "run", 99, lambda p: (_ for _ in ()).throw(OSError(13, "Permission denied"))
         )
+
+
+def test_a_full_disk_under_the_records_is_a_training_error(tmp_path, monkeypatch):
+    """metrics.csv and summary.json writes raised a raw OSError before (and left an empty
+    summary.json.tmp, or an empty metrics.csv that made the directory read as a run)."""
+    import ace_torchrl.experiments.recording as recording
+    import ace_torchrl.experiments.runner as runner_module
+
+    real_write = recording.MetricsCSV.write
+
+    def full_at_40(self, row):
+        if row["episodes"] >= 40:
+            raise OSError(28, "No space left on device")
+        real_write(self, row)
+
+    monkeypatch.setattr(recording.MetricsCSV, "write", full_at_40)
+    with pytest.raises(
+        TrainingError, match=r"records \(the disk is full\) at episode 40; the last good .*000020"
+    ):
+        Run(config(tmp_path / "a")).run()
+    monkeypatch.undo()
+    assert Run.resume(tmp_path / "a").run().summary["episodes"] == 60  # and it resumes
+
+    real_replace = runner_module.os.replace
+
+    def full_at_summary(src, dst):
+        if str(dst).endswith("summary.json"):
+            raise OSError(28, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(runner_module.os, "replace", full_at_summary)
+    with pytest.raises(TrainingError, match="the disk is full"):
+        Run(config(tmp_path / "b")).run()
+    assert not list((tmp_path / "b").glob("summary.json*"))
+    monkeypatch.undo()
+
+    def no_header(self):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(recording.csv.DictWriter, "writeheader", no_header)
+    with pytest.raises(TrainingError, match=r"could not open metrics.csv \(the disk is full\)"):
+        Run(config(tmp_path / "c")).run()
+    monkeypatch.undo()
+    assert not (tmp_path / "c" / "metrics.csv").exists()
+    assert Run(config(tmp_path / "c")).run().summary["episodes"] == 60  # not "holds a run"
+
+
+def test_a_torch_save_failure_is_a_checkpoint_error(tmp_path):
+    """torch.save on a full disk raises RuntimeError, not OSError: a raw traceback and a
+    leftover .tmp-ckpt-* before."""
+    import ace_torchrl.experiments.checkpoint as ck
+
+    def fill(tmp):
+        (tmp / "state.pt").write_bytes(b"")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    with pytest.raises(
+        CheckpointError,
+        match=r"ckpt-000000007 \(\[enforce fail.*is the disk full\?\); the previous",
+    ):
+        ck.write_checkpoint(tmp_path / "run", 7, fill)
+    assert list((tmp_path / "run" / "checkpoints").iterdir()) == []
 
 
 def test_unwritable_run_dir_is_refused_before_anything(tmp_path):

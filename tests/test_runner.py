@@ -186,6 +186,46 @@ def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
     assert (result.run_dir / "metrics.csv").exists()
 
 
+def test_wandb_online_dials_a_self_hosted_servers_own_port(tmp_path, monkeypatch):
+    """WANDB_BASE_URL=http://host:port was read as host "host:port" on port 443: offline."""
+    import socket
+
+    from ace_torchrl.experiments.recording import wandb_online
+
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+        monkeypatch.setenv("WANDB_BASE_URL", f"http://127.0.0.1:{port}")
+        assert not wandb_online()  # no credentials
+        (tmp_path / ".netrc").write_text("machine 127.0.0.1\n  login user\n  password k\n")
+        assert wandb_online()  # `wandb login --host` wrote this server's host
+    assert not wandb_online(timeout=0.5)  # nothing answers now
+
+
+def test_a_wandb_that_cannot_start_never_stops_the_run(tmp_path, monkeypatch):
+    """WandbLogger's wandb.init raised out of Run() before (after its 60 s timeout)."""
+    import ace_torchrl.compat as compat
+    import ace_torchrl.experiments.recording as recording
+
+    started = []
+
+    class Unreachable:
+        def __init__(self, exp_name, *, offline, **kwargs):
+            started.append(offline)
+            raise RuntimeError("CommError: Failed to get resume status")
+
+    monkeypatch.setattr(recording, "wandb_online", lambda: True)
+    monkeypatch.setattr(compat, "WandbLogger", Unreachable)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    result = Run(tiny(tmp_path, logger="wandb", method="ma-d")).run()
+    assert started == [False, True]  # online, then offline, then metrics.csv alone
+    assert result.summary["episodes"] > 0 and (result.run_dir / "metrics.csv").exists()
+
+
 def test_tensorboard_logger_or_a_clear_error(tmp_path):
     import importlib.util
 

@@ -7,6 +7,8 @@ import json
 import os
 import re
 import signal
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -167,6 +169,21 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
     assert all(j.result == {"ok": True, "skipped": True} for j in run_sweep(again))
 
 
+def test_a_resumed_run_takes_the_reruns_bookkeeping(tmp_path):
+    """A rerun may change the bookkeeping (protocol.md): a resumed job kept the values its
+    config.json had before, while the sweep's fresh jobs took the new ones."""
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    _interrupt_at(job, 40)
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY, keep_checkpoints=False)
+    assert job.action == "resume"
+    (done,) = run_sweep([job], executor="local", workers=1)
+    assert done.result["ok"], done.result.get("error")
+    assert not (job.run_dir / "checkpoints").exists()  # kept before
+    assert json.loads((job.run_dir / "config.json").read_text())["keep_checkpoints"] is False
+    with pytest.raises(ConfigError, match=r"bookkeeping: \['lr_actor'\] cannot be set"):
+        Run.resume(job.run_dir, bookkeeping={"lr_actor": 0.5})
+
+
 def test_prioritized_replay_without_the_extension_is_refused_only_where_it_would_run(
     tmp_path, monkeypatch
 ):
@@ -187,6 +204,81 @@ def test_prioritized_replay_without_the_extension_is_refused_only_where_it_would
         (job.run_dir / "summary.json").write_text("{}")
     done = run_sweep(plan("ablation", "ma-d,per", "0", tmp_path, **TINY), workers=1)
     assert [j.result for j in done] == [{"ok": True, "skipped": True}] * 2
+
+
+def test_a_sweep_without_episodes_skips_its_own_finished_runs(tmp_path):
+    """config.json records the preset's episode count the run resolved to: a rerun of the
+    same command (episodes=None) refused every started or finished run before."""
+    options = {k: v for k, v in TINY.items() if k != "episodes"}
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **options)
+    assert job.config.episodes is None
+    job.run_dir.mkdir(parents=True)
+    saved = dict(job.config.to_dict(), episodes=30_000)  # what Run writes
+    (job.run_dir / "config.json").write_text(json.dumps(saved))
+    (job.run_dir / "summary.json").write_text("{}")
+    assert [j.action for j in plan("ablation", "ma-d", "0", tmp_path, **options)] == ["skip"]
+    with pytest.raises(ConfigError, match=r"episodes: 30000 -> 60"):
+        plan("ablation", "ma-d", "0", tmp_path, **TINY)
+
+
+def _seed0_ok_others_wait_for_sigint(action, config, threads):
+    """Seed 0 ends at once; any other run waits for SIGINT, as a run stops on it."""
+    if config["seed"] == 0:
+        return {"ok": True, "summary": {}}
+    stopped = []
+    signal.signal(signal.SIGINT, lambda *_: stopped.append(True))
+    Path(config["run_dir"]).mkdir(parents=True, exist_ok=True)
+    (Path(config["run_dir"]) / "waiting").write_text("")
+    deadline = time.monotonic() + 60
+    while not stopped and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return {"ok": False, "error": "Interrupted: stopped by SIGINT" if stopped else "no SIGINT"}
+
+
+def test_ctrl_c_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monkeypatch):
+    """KeyboardInterrupt in the sweep: the queued runs never start (every job had been
+    handed to the pool before, and spawned workers that never saw the signal ran them all),
+    the running one is sent SIGINT, and every job has a result."""
+    monkeypatch.setattr(sweep_module, "_execute", _seed0_ok_others_wait_for_sigint)
+    real_wait = sweep_module.wait
+    calls = []
+
+    def interrupting_wait(futures, return_when):
+        calls.append(True)
+        if len(calls) == 2:  # seed 0 is done, seed 1 runs: Ctrl-C once it waits
+            marker = tmp_path / "ablation" / "ma-d" / "seed1" / "waiting"
+            deadline = time.monotonic() + 60
+            while not marker.exists() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            raise KeyboardInterrupt
+        return real_wait(futures, return_when=return_when)
+
+    monkeypatch.setattr(sweep_module, "wait", interrupting_wait)
+    jobs = plan("ablation", "ma-d", "0-3", tmp_path, **TINY)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(jobs, executor="local", workers=1)
+    results = [j.result for j in jobs]
+    assert results[0]["ok"] and results[1] == {
+        "ok": False,
+        "error": "Interrupted: stopped by SIGINT",
+    }
+    for r in results[2:]:
+        assert r == {"ok": False, "error": "not started: the sweep was interrupted"}
+    assert not (tmp_path / "ablation" / "ma-d" / "seed2").exists()
+
+
+def test_cli_sweep_says_what_an_interrupt_left_and_exits_130(tmp_path, capsys, monkeypatch):
+    def interrupted(jobs, **_):
+        jobs[0].result = {"ok": True, "summary": {}}
+        jobs[1].result = {"ok": False, "error": "not started: the sweep was interrupted"}
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_module, "run_sweep", interrupted)
+    argv = ["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0-1"]
+    assert main([*argv, "--runs-dir", str(tmp_path)]) == 130
+    out = capsys.readouterr().out
+    assert "ma-d/seed0: ok" in out and "ma-d/seed1: FAILED: not started" in out
+    assert "sweep interrupted: rerun the same command to finish it" in out
 
 
 def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
@@ -303,6 +395,10 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-d", "--seeds", "0", "backend=mpe"], "use the --option form (--backend)"),
         (["--methods", "ma-d", "--seeds", "0", "logger=wandb"], "(--logger)"),
         (["--methods", "ma-d", "--seeds", "0", "episodes=60"], "(--episodes)"),
+        # a method's own would silently beat the option
+        (["--methods", "ma-d:episodes=120", "--seeds", "0"], "(--episodes)"),
+        (["--methods", "ma-d,es:backend=mpe", "--seeds", "0"], "(--backend)"),
+        (["--methods", "ma-d", "--seeds", f"{2**32 - 10_000}"], "an int from 0 to 4294957295"),
     ],
 )
 def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):

@@ -104,6 +104,11 @@ def clean_temporary(run_dir: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def io_reason(err: OSError) -> str:
+    """An I/O error in a few words: "the disk is full", or its own message."""
+    return "the disk is full" if err.errno == errno.ENOSPC else err.strerror or str(err)
+
+
 def write_checkpoint(
     run_dir: Path, episodes: int, fill: Callable[[Path], None], *, keep: int = 1
 ) -> Path:
@@ -126,9 +131,14 @@ def write_checkpoint(
             shutil.rmtree(final)
         os.rename(tmp, final)
         _fsync_dir(root)
-    except OSError as err:
+    except (OSError, RuntimeError) as err:  # torch.save's writer fails with RuntimeError
         shutil.rmtree(tmp, ignore_errors=True)
-        reason = "the disk is full" if err.errno == errno.ENOSPC else err.strerror or str(err)
+        if isinstance(err, OSError):
+            reason = io_reason(err)
+        else:
+            reason = (
+                f"{str(err).splitlines()[0] if str(err) else 'RuntimeError'}; is the disk full?"
+            )
         raise CheckpointError(
             f"could not write checkpoint {final} ({reason}); the previous checkpoint is intact"
         ) from err

@@ -170,10 +170,12 @@ def _print_summary(summary: dict) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from ace_torchrl.experiments.sweep import plan, resolve_workers, run_sweep
+    from ace_torchrl.experiments.sweep import parse_methods, plan, resolve_workers, run_sweep
 
     options = parse_overrides(args.overrides)
     _refuse_option_fields(options, _SWEEP_OPTION_FIELDS)
+    for _, _, overrides in parse_methods(args.methods):  # would silently beat the options
+        _refuse_option_fields(overrides, _SWEEP_OPTION_FIELDS)
     options.update(backend=args.backend, logger=args.logger)
     if args.episodes is not None:
         options["episodes"] = args.episodes
@@ -184,7 +186,11 @@ def _sweep(args: argparse.Namespace) -> int:
     if args.executor == "local":
         line += f"; {workers} worker(s), {threads} torch thread(s) each"
     print(line)
-    jobs = run_sweep(jobs, executor=args.executor, workers=workers, ray_address=args.ray_address)
+    interrupted = False
+    try:
+        run_sweep(jobs, executor=args.executor, workers=workers, ray_address=args.ray_address)
+    except KeyboardInterrupt:  # the runs say how far they got; a rerun goes on from there
+        interrupted = True
     failed = [j for j in jobs if not j.result.get("ok")]
     for j in jobs:
         state = (
@@ -192,10 +198,13 @@ def _sweep(args: argparse.Namespace) -> int:
             if j.result.get("skipped")
             else "ok"
             if j.result.get("ok")
-            else "FAILED: " + j.result["error"]
+            else "FAILED: " + j.result.get("error", "not run")
         )
         print(f"  {j.label}/seed{j.config.seed}: {state}")
     print(f"runs directory: {Path(args.runs_dir) / args.preset}")
+    if interrupted:
+        print("sweep interrupted: rerun the same command to finish it")
+        return 130
     return 1 if failed else 0
 
 

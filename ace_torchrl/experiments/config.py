@@ -228,6 +228,15 @@ def _is_int(v: Any) -> bool:
 
 #: characters wandb refuses in a project name
 _WANDB_FORBIDDEN = "/\\#?%:"
+#: Fields that do not change what a run computes: a rerun may give them other values.
+BOOKKEEPING_FIELDS = frozenset(
+    {"run_dir", "progress", "logger", "wandb_project", "wandb_group", "keep_checkpoints"}
+)
+#: Those a resume may set anew (``Run.resume(..., bookkeeping=)``): all but where it is.
+RESUME_BOOKKEEPING = BOOKKEEPING_FIELDS - {"run_dir"}
+#: the evaluation env's seed is the run's plus this; env seeds (numpy's) are under 2**32
+EVAL_SEED_OFFSET = 10_000
+MAX_SEED = 2**32 - 1 - EVAL_SEED_OFFSET
 
 
 def _is_num(v: Any) -> bool:
@@ -263,7 +272,13 @@ def validate(cfg: TrainConfig) -> None:
     _require(cfg.method in METHODS, "method", cfg.method, f"one of {sorted(METHODS)}")
     _require(cfg.backend in BACKENDS, "backend", cfg.backend, f"one of {list(BACKENDS)}")
     _require(cfg.reward in REWARDS, "reward", cfg.reward, f"one of {list(REWARDS)}")
-    _require(_is_int(cfg.seed) and cfg.seed >= 0, "seed", cfg.seed, "an int >= 0")
+    _require(
+        _is_int(cfg.seed) and 0 <= cfg.seed <= MAX_SEED,
+        "seed",
+        cfg.seed,
+        f"an int from 0 to {MAX_SEED} (the evaluation worlds' seed, seed + {EVAL_SEED_OFFSET},"
+        " must stay under 2**32)",
+    )
     if cfg.episodes is not None:
         _require(
             _is_int(cfg.episodes) and cfg.episodes >= 1,

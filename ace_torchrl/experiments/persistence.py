@@ -12,10 +12,12 @@ write the same ``metrics.csv`` and ``summary.json`` (``tests/test_resume.py``).
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import threading
 from collections import defaultdict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +32,15 @@ from ace_torchrl.experiments.checkpoint import (
     unlock_run_dir,
     write_checkpoint,
 )
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, schema_difference
+from ace_torchrl.experiments.config import (
+    BOOKKEEPING_FIELDS,
+    RESUME_BOOKKEEPING,
+    ConfigError,
+    TrainConfig,
+    schema,
+    schema_difference,
+    validate,
+)
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -63,6 +73,36 @@ class Interrupted(RuntimeError):
 class Persistence:
     """What :class:`~ace_torchrl.experiments.runner.Run` needs to survive: state, checkpoints,
     resume, signal handling. Mixed into ``Run``; it reads the run's attributes."""
+
+    # ----------------------------------------------------------- run directory
+    def _prepare_run_dir(self) -> Path:
+        cfg = self.config
+        run_dir = (
+            Path(cfg.run_dir)
+            if cfg.run_dir
+            else Path("runs") / cfg.preset / cfg.method / f"seed{cfg.seed}"
+        )
+        if (run_dir / "metrics.csv").exists():
+            raise ConfigError(
+                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
+                f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
+            )
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            probe = run_dir / f".write-test-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as err:
+            raise ConfigError(
+                f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
+            ) from None
+        self._run_lock = _lock(run_dir)  # held until run() ends (two trains of one directory)
+        self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
+        resolved = cfg.to_dict()
+        resolved["resolved_schedule"] = self.schedule.to_dict()
+        resolved["schema"] = schema()
+        (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, sort_keys=True))
+        return run_dir
 
     # ------------------------------------------------------------- checkpoints
     def _next_checkpoint(self) -> int | None:
@@ -131,13 +171,27 @@ class Persistence:
             raise TrainingError(str(err)) from err
 
     @classmethod
-    def resume(cls, run_dir: str | Path) -> Persistence:
+    def resume(
+        cls, run_dir: str | Path, *, bookkeeping: Mapping[str, Any] | None = None
+    ) -> Persistence:
         """A run rebuilt from ``run_dir``'s newest complete checkpoint, ready to :meth:`run`.
+
+        ``bookkeeping``: new values for fields that do not change what the run computes
+        (``RESUME_BOOKKEEPING``: ``logger``, wandb's names, ``progress``,
+        ``keep_checkpoints``), as a sweep's rerun gives them; ``config.json`` is rewritten
+        with them. Any other field is refused.
 
         Refuses (``ConfigError``) when there is no complete checkpoint, when this code's
         config schema differs from the one the run was started with, or when
         ``config.json`` no longer matches the config the checkpoint was taken with.
         """
+        extra = dict(bookkeeping or {})
+        other = sorted(set(extra) - RESUME_BOOKKEEPING)
+        if other:
+            raise ConfigError(
+                f"bookkeeping: {other} cannot be set on a resume (they change what the run "
+                f"computes, or are not fields); it takes {sorted(RESUME_BOOKKEEPING)}"
+            )
         run_dir = Path(run_dir)
         config_path = run_dir / "config.json"
         if not config_path.exists():
@@ -153,7 +207,7 @@ class Persistence:
         config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
         lock = _lock(run_dir)  # held until run() ends: nothing below races a live run
         try:
-            run = cls._resume_locked(run_dir, config)
+            run = cls._resume_locked(run_dir, config, extra)
         except BaseException:
             unlock_run_dir(lock)
             raise
@@ -161,7 +215,9 @@ class Persistence:
         return run
 
     @classmethod
-    def _resume_locked(cls, run_dir: Path, config: TrainConfig) -> Persistence:
+    def _resume_locked(
+        cls, run_dir: Path, config: TrainConfig, bookkeeping: dict[str, Any]
+    ) -> Persistence:
         clean_temporary(run_dir)
         ckpt = latest_checkpoint(run_dir)
         if ckpt is None:
@@ -175,14 +231,25 @@ class Persistence:
                 "before its first one): delete the directory and train it again"
             )
         state = torch.load(ckpt / "state.pt", weights_only=False)
-        changed = sorted(  # run_dir: where the run is now (spelt otherwise, or moved)
-            k for k, v in config.to_dict().items() if k != "run_dir" and state["config"].get(k) != v
+        changed = sorted(  # run_dir: where the run is now; the rest of the bookkeeping: a
+            # rerun of a sweep may have set it anew (config.json, then a kill before a checkpoint)
+            k
+            for k, v in config.to_dict().items()
+            if k not in BOOKKEEPING_FIELDS and state["config"].get(k) != v
         )
         if changed:
             detail = ", ".join(
                 f"{k}: {state['config'].get(k)!r} -> {getattr(config, k)!r}" for k in changed
             )
             raise ConfigError(f"config.json no longer matches the run's checkpoint ({detail})")
+        if any(getattr(config, k) != v for k, v in bookkeeping.items()):
+            config = config.replace(**bookkeeping)
+            validate(config)
+            saved = json.loads((run_dir / "config.json").read_text())
+            saved.update({k: getattr(config, k) for k in bookkeeping})
+            tmp = run_dir / "config.json.tmp"  # config.json says what the run now does
+            tmp.write_text(json.dumps(saved, indent=2, sort_keys=True))
+            os.replace(tmp, run_dir / "config.json")
         run = cls(config, _resuming=True)
         run._restore(ckpt, state)
         return run

@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import socket
+import urllib.parse
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -52,8 +53,13 @@ class MetricsCSV:
         self._file = self.path.open("a", newline="")
         self._writer = csv.DictWriter(self._file, fieldnames=self.columns, extrasaction="ignore")
         if new:
-            self._writer.writeheader()
-            self._file.flush()
+            try:
+                self._writer.writeheader()
+                self._file.flush()
+            except OSError:  # no empty metrics.csv left: it would read as a run begun
+                self._file.close()
+                self.path.unlink(missing_ok=True)
+                raise
 
     def write(self, row: Mapping[str, Any]) -> None:
         clean = {}
@@ -119,15 +125,17 @@ def wandb_online(timeout: float = 2.0) -> bool:
     """Whether wandb can log online: credentials exist and its server answers quickly."""
     if os.environ.get("WANDB_MODE", "").lower() in ("offline", "dryrun", "disabled"):
         return False
+    url = urllib.parse.urlsplit(os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai"))
+    host = url.hostname or "api.wandb.ai"
+    port = url.port or (80 if url.scheme == "http" else 443)  # a self-hosted server's own
     has_key = bool(os.environ.get("WANDB_API_KEY"))
     netrc = Path.home() / ".netrc"
-    if not has_key and netrc.exists():
-        has_key = "api.wandb.ai" in netrc.read_text(errors="ignore")
+    if not has_key and netrc.exists():  # `wandb login` writes the server's host there
+        has_key = host in netrc.read_text(errors="ignore")
     if not has_key:
         return False
-    host = os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai").split("//")[-1].split("/")[0]
     try:
-        socket.create_connection((host, 443), timeout=timeout).close()
+        socket.create_connection((host, port), timeout=timeout).close()
     except OSError:
         return False
     return True
@@ -189,8 +197,9 @@ def make_logger(
                 "wandb: no account or no network; logging offline (sync later with `wandb sync`)"
             )
         os.environ.setdefault("WANDB_SILENT", "true")
-        logger = SafeLogger(
-            WandbLogger(
+
+        def start(offline: bool) -> WandbLogger:
+            return WandbLogger(
                 exp_name,
                 offline=offline,
                 save_dir=str(run_dir),
@@ -201,7 +210,21 @@ def make_logger(
                 log_env_packages=False,
                 settings=wandb.Settings(init_timeout=60, silent=True),
             )
-        )
+
+        try:
+            experiment = start(offline)
+        except Exception as err:  # a logger never stops a run: offline, then metrics.csv only
+            if offline:
+                _log.warning("wandb could not start (%s); metrics.csv only", err)
+                return None
+            _log.warning("wandb could not start online (%s); logging offline", err)
+            os.environ["WANDB_MODE"] = "offline"
+            try:
+                experiment = start(True)
+            except Exception as err2:
+                _log.warning("wandb could not start offline either (%s); metrics.csv only", err2)
+                return None
+        logger = SafeLogger(experiment)
     if config is not None:
         logger.log_hparams(config)
     return logger

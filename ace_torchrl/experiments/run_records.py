@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from ace_torchrl.data import ScreenedReplayBuffer
+from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
 from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
 
 __all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records", "platform_info"]
@@ -106,7 +107,9 @@ class Records:
         """Deterministic evaluation in ``phase`` (default: the current one); see :func:`evaluate`."""
         if self._eval_env is None:
             cfg = self.config
-            self._eval_env = self._make_env(num_envs=cfg.eval_episodes, seed=cfg.seed + 10_000)
+            self._eval_env = self._make_env(
+                num_envs=cfg.eval_episodes, seed=cfg.seed + EVAL_SEED_OFFSET
+            )
         phase = self.hook.phase if phase is None else phase
         return evaluate(self._eval_env, self.agent, phase=phase, trained=trained)
 

@@ -39,12 +39,11 @@ from ace_torchrl.data import (
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
-from ace_torchrl.experiments.checkpoint import unlock_run_dir
+from ace_torchrl.experiments.checkpoint import io_reason, unlock_run_dir
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
     check_here,
-    schema,
     validate,
 )
 from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
@@ -54,7 +53,6 @@ from ace_torchrl.experiments.persistence import (
     Interrupted,
     Persistence,
     TrainingError,
-    _lock,
     restore_signal_handlers,
 )
 from ace_torchrl.experiments.recording import MetricsCSV, make_logger, wandb_run_id
@@ -162,6 +160,13 @@ class Run(Persistence, ChangeActions, Records):
     """
 
     def __init__(self, config: TrainConfig, *, _resuming: bool = False) -> None:
+        try:
+            self._build(config, _resuming)
+        except BaseException:  # the run directory's lock is released (it is held until run())
+            unlock_run_dir(self.__dict__.pop("_run_lock", None))
+            raise
+
+    def _build(self, config: TrainConfig, _resuming: bool) -> None:
         validate(config)
         check_here(config)
         self.config = cfg = config
@@ -286,35 +291,6 @@ class Run(Persistence, ChangeActions, Records):
         except ValueError as err:  # an option make_tag_env refuses
             raise ConfigError(f"env_options: {err}" if cfg.env_options else str(err)) from None
 
-    def _prepare_run_dir(self) -> Path:
-        cfg = self.config
-        run_dir = (
-            Path(cfg.run_dir)
-            if cfg.run_dir
-            else Path("runs") / cfg.preset / cfg.method / f"seed{cfg.seed}"
-        )
-        if (run_dir / "metrics.csv").exists():
-            raise ConfigError(
-                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
-                f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
-            )
-        try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            probe = run_dir / f".write-test-{os.getpid()}"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as err:
-            raise ConfigError(
-                f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
-            ) from None
-        self._run_lock = _lock(run_dir)  # held until run() ends (two trains of one directory)
-        self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
-        resolved = cfg.to_dict()
-        resolved["resolved_schedule"] = self.schedule.to_dict()
-        resolved["schema"] = schema()
-        (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, sort_keys=True))
-        return run_dir
-
     def _make_buffer(self):
         cfg = self.config
         storage = RowGatherStorage(cfg.buffer_size, device=cfg.device)  # index_select gathers
@@ -351,9 +327,13 @@ class Run(Persistence, ChangeActions, Records):
         cfg = self.config
         total = self.schedule.num_episodes
         if self.metrics is None:
-            self.metrics = MetricsCSV(
-                self.run_dir / "metrics.csv", METRIC_COLUMNS, keep_rows=self._metrics_keep_rows
-            )
+            try:
+                self.metrics = MetricsCSV(
+                    self.run_dir / "metrics.csv", METRIC_COLUMNS, keep_rows=self._metrics_keep_rows
+                )
+            except OSError as err:
+                unlock_run_dir(self.__dict__.pop("_run_lock", None))
+                raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
         progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
@@ -364,7 +344,9 @@ class Run(Persistence, ChangeActions, Records):
                 if self.logger is not None:
                     self.logger.finish()
                 return RunResult(self.run_dir, json.loads(summary_path.read_text()))
-            for batch in self.collector:
+            # resumed at its end without its summary.json (deleted): no batch is played past
+            # the schedule; the summary is written again (the final cross-play evaluated again)
+            for batch in self.collector if self.episodes < total else ():
                 collect_s = time.perf_counter() - last  # policy + env steps for this batch
                 phase = self.hook.phase  # the phase this batch was played in
                 self._check_rewards(batch)
@@ -422,6 +404,12 @@ class Run(Persistence, ChangeActions, Records):
                 self.checkpoint()
             else:  # a finished run needs none (e.g. a sweep's, or the demo's)
                 shutil.rmtree(self.run_dir / "checkpoints", ignore_errors=True)
+        except OSError as err:  # metrics.csv or summary.json: a full disk, say
+            summary_path.with_suffix(".json.tmp").unlink(missing_ok=True)
+            raise TrainingError(
+                f"could not write the run's records ({io_reason(err)}) at episode "
+                f"{self.episodes}; {self._last_good()}"
+            ) from err
         except NonFiniteError as err:
             raise TrainingError(
                 f"{err} at episode {self.episodes} (update {self.updates}); {self._last_good()}"

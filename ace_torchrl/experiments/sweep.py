@@ -10,13 +10,16 @@ checkpoint started again. With ``logger=wandb`` every run of a sweep shares one 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
+import signal
 import traceback
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -24,6 +27,8 @@ from typing import Any
 
 from ace_torchrl.experiments.checkpoint import lock_run_dir, unlock_run_dir
 from ace_torchrl.experiments.config import (
+    BOOKKEEPING_FIELDS,
+    RESUME_BOOKKEEPING,
     ConfigError,
     TrainConfig,
     check_here,
@@ -152,12 +157,6 @@ def plan(
     return jobs
 
 
-#: Fields that do not change what a run computes: a rerun may give them other values.
-BOOKKEEPING_FIELDS = frozenset(
-    {"run_dir", "progress", "logger", "wandb_project", "wandb_group", "keep_checkpoints"}
-)
-
-
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
     """Refuse to skip or resume a run that was started with other options (a rerun of the
     sweep with another ``--episodes``, say): its results would silently not be this sweep's."""
@@ -169,6 +168,10 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
     except ValueError:
         return  # not a whole config: the run is restarted or its resume refuses it
     planned = json.loads(json.dumps(config.to_dict()))
+    if planned.get("episodes") is None:  # a run records the preset's count it resolved to
+        from ace_torchrl.envs import get_preset
+
+        planned["episodes"] = get_preset(config.preset).schedule.num_episodes
     changed = sorted(
         k
         for k, v in saved.items()
@@ -210,8 +213,8 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
     torch.set_num_threads(threads)
     run_dir = Path(config["run_dir"])
     try:
-        if action == "resume":
-            run = Run.resume(run_dir)
+        if action == "resume":  # with this sweep's bookkeeping, which may differ
+            run = Run.resume(run_dir, bookkeeping={k: config[k] for k in RESUME_BOOKKEEPING})
         else:
             if run_dir.exists():  # died before its first checkpoint: start again
                 lock = lock_run_dir(run_dir)  # unless another process is running it
@@ -293,6 +296,54 @@ def _lost(err: BaseException) -> dict[str, Any]:
     }
 
 
+def _collect(future: Future, job: Job) -> None:
+    try:
+        job.result = future.result()
+    except Exception as err:  # the worker died (killed for memory, a crash)
+        job.result = _lost(err)
+
+
+def _run_local(todo: list[Job], workers: int, threads: int) -> None:
+    """Run ``todo`` in a pool of ``workers`` processes, one new process per run
+    (``max_tasks_per_child=1``: a run's memory is returned when it ends, and each run's
+    peak RSS, summary.json's ``peak_rss_mb``, is its own).
+
+    A run is handed to the pool only when a worker is free, so on Ctrl-C (a
+    ``KeyboardInterrupt`` here) no queued run starts: each is marked not started. The
+    running ones are sent SIGINT (the terminal sends it to them too): each stops after a
+    checkpoint, and its result says so. Then the interrupt is raised again.
+    """
+    queue = list(todo)
+    running: dict[Future, Job] = {}
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+    ) as pool:
+        try:
+            while queue or running:
+                while queue and len(running) < workers:
+                    job = queue.pop(0)
+                    try:
+                        future = pool.submit(_execute, job.action, job.config.to_dict(), threads)
+                    except BrokenProcessPool as err:  # a worker died: the pool takes no more
+                        for lost in (job, *queue):
+                            lost.result = _lost(err)
+                        queue.clear()
+                        break
+                    running[future] = job
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in done:
+                    _collect(future, running.pop(future))
+        except KeyboardInterrupt:
+            for job in queue:
+                job.result = {"ok": False, "error": "not started: the sweep was interrupted"}
+            for process in list(getattr(pool, "_processes", {}).values()):
+                with contextlib.suppress(OSError, ValueError):  # already gone
+                    os.kill(process.pid, signal.SIGINT)
+            for future, job in running.items():  # a second Ctrl-C leaves without waiting
+                _collect(future, job)
+            raise
+
+
 def run_sweep(
     jobs: Sequence[Job],
     *,
@@ -319,19 +370,7 @@ def run_sweep(
     if executor == "local":
         for job in todo:  # what this machine needs to run them, before any starts
             check_here(job.config)
-        # one process per run (max_tasks_per_child=1): a run's memory is returned when it
-        # ends, and each run's peak RSS (summary.json's peak_rss_mb) is its own
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
-        ) as pool:
-            futures = {
-                pool.submit(_execute, j.action, j.config.to_dict(), threads): j for j in todo
-            }
-            for future in as_completed(futures):
-                try:
-                    futures[future].result = future.result()
-                except Exception as err:  # the worker died (killed for memory, a crash)
-                    futures[future].result = _lost(err)
+        _run_local(todo, workers, threads)
     else:
         try:
             import ray
