@@ -60,12 +60,19 @@ class TestParsing:
             ("ace-d", "ace-d", {}),
             ("ace-d-paper_signed", "ace-d", {"aw_mode": "paper_signed"}),
         ]
+        # a value with commas ("'32' is not a method" before), then another method
+        assert parse_methods("ace-d:num_cells=32,32;aw_mode=robust,ma-d,es:num_cells=8,8") == [
+            ("ace-d-32x32-robust", "ace-d", {"num_cells": (32, 32), "aw_mode": "robust"}),
+            ("ma-d", "ma-d", {}),
+            ("es-8x8", "es", {"num_cells": (8, 8)}),
+        ]
 
     @pytest.mark.parametrize(
         ("text", "message"),
         [
             ("", "comma-separated list"),
             ("ma-d,maddpg", "'maddpg' is not a method"),
+            ("ace-d:num_cells=32,32,maddpg", "'maddpg' is not a method"),
             ("ma-d,ma-d", "names the same run twice"),
             ("ace-d:aw_mode", "key=value"),
         ],

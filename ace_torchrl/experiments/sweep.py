@@ -80,24 +80,44 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+_NAME_LIKE = re.compile(r"[a-z][a-z0-9_-]*(:|$)")
+
+
+def _label_part(value: Any) -> str:
+    return "x".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
 def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
     """``"ma-d,ace-d:aw_mode=one_plus"`` -> ``[(label, method, overrides), ...]``.
+
+    A method's overrides are separated by ``;``; a value may hold commas
+    (``ace-d:num_cells=32,32``), and a tuple's label part joins it with ``x``.
 
     Examples:
         >>> parse_methods("ma-d,ace-d:aw_mode=one_plus")
         [('ma-d', 'ma-d', {}), ('ace-d-one_plus', 'ace-d', {'aw_mode': 'one_plus'})]
+        >>> parse_methods("ace-d:num_cells=32,32;aw_mode=robust,ma-d")[0]
+        ('ace-d-32x32-robust', 'ace-d', {'num_cells': (32, 32), 'aw_mode': 'robust'})
     """
     from ace_torchrl.experiments.methods import METHODS
 
     out = []
     if not isinstance(text, str) or not text.strip():
         raise ConfigError("methods must be a comma-separated list, e.g. 'ma-s,ma-d,ace-d'")
-    for spec in text.split(","):
+    specs: list[str] = []
+    for piece in text.split(","):
+        # a piece that cannot be a method's name continues the previous one's override
+        # value (num_cells=32,32): only a name-like piece ('ma-q') starts another method
+        if specs and ":" in specs[-1] and not _NAME_LIKE.match(piece.strip()):
+            specs[-1] += "," + piece
+        else:
+            specs.append(piece)
+    for spec in specs:
         name, _, rest = spec.strip().partition(":")
         if name not in METHODS:
             raise ConfigError(f"methods: {name!r} is not a method; known: {sorted(METHODS)}")
         overrides = parse_overrides(rest.split(";")) if rest else {}
-        label = "-".join([name, *(str(v) for v in overrides.values())])
+        label = "-".join([name, *(_label_part(v) for v in overrides.values())])
         out.append((label, name, overrides))
     labels = [label for label, _, _ in out]
     if len(set(labels)) != len(labels):
