@@ -8,9 +8,9 @@ import os
 import re
 import signal
 import time
-from pathlib import Path
 
 import pytest
+import sweep_stubs
 import torch
 from conftest import TINY_RUN
 
@@ -228,25 +228,11 @@ def test_a_sweep_without_episodes_skips_its_own_finished_runs(tmp_path):
         plan("ablation", "ma-d", "0", tmp_path, **TINY)
 
 
-def _seed0_ok_others_wait_for_sigint(action, config, threads):
-    """Seed 0 ends at once; any other run waits for SIGINT, as a run stops on it."""
-    if config["seed"] == 0:
-        return {"ok": True, "summary": {}}
-    stopped = []
-    signal.signal(signal.SIGINT, lambda *_: stopped.append(True))
-    Path(config["run_dir"]).mkdir(parents=True, exist_ok=True)
-    (Path(config["run_dir"]) / "waiting").write_text("")
-    deadline = time.monotonic() + 60
-    while not stopped and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return {"ok": False, "error": "Interrupted: stopped by SIGINT" if stopped else "no SIGINT"}
-
-
 def test_ctrl_c_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monkeypatch):
     """KeyboardInterrupt in the sweep: the queued runs never start (every job had been
     handed to the pool before, and spawned workers that never saw the signal ran them all),
     the running one is sent SIGINT, and every job has a result."""
-    monkeypatch.setattr(sweep_module, "_execute", _seed0_ok_others_wait_for_sigint)
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_ok_others_wait_for_sigint)
     real_wait = sweep_module.wait
     calls = []
 
@@ -300,15 +286,10 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
     assert done[1].result["ok"] and (done[1].run_dir / "summary.json").exists()
 
 
-def _die(action, config, threads):
-    """A worker that dies as one killed for memory does."""
-    os._exit(137)
-
-
 def test_a_dead_worker_does_not_lose_the_sweep(tmp_path, monkeypatch):
     """A worker killed mid-run (out of memory) breaks the process pool: every job still gets
     a result, the dead one's says what happened, and the sweep returns instead of raising."""
-    monkeypatch.setattr(sweep_module, "_execute", _die)
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.die)
     jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
     (done,) = run_sweep(jobs, executor="local", workers=1)
     assert not done.result["ok"]
