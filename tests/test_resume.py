@@ -355,8 +355,8 @@ def test_a_failing_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch
 def test_a_full_disk_under_the_records_is_a_training_error(tmp_path, monkeypatch):
     """metrics.csv and summary.json writes raised a raw OSError before (and left an empty
     summary.json.tmp, or an empty metrics.csv that made the directory read as a run)."""
+    import ace_torchrl.experiments.checkpoint as checkpoint_module
     import ace_torchrl.experiments.recording as recording
-    import ace_torchrl.experiments.runner as runner_module
 
     real_write = recording.MetricsCSV.write
 
@@ -373,14 +373,14 @@ def test_a_full_disk_under_the_records_is_a_training_error(tmp_path, monkeypatch
     monkeypatch.undo()
     assert Run.resume(tmp_path / "a").run().summary["episodes"] == 60  # and it resumes
 
-    real_replace = runner_module.os.replace
+    real_replace = checkpoint_module.os.replace
 
     def full_at_summary(src, dst):
         if str(dst).endswith("summary.json"):
             raise OSError(28, "No space left on device")
         real_replace(src, dst)
 
-    monkeypatch.setattr(runner_module.os, "replace", full_at_summary)
+    monkeypatch.setattr(checkpoint_module.os, "replace", full_at_summary)
     with pytest.raises(TrainingError, match="the disk is full"):
         Run(config(tmp_path / "b")).run()
     assert not list((tmp_path / "b").glob("summary.json*"))

@@ -47,6 +47,11 @@ HUNTER_GROUP = "adversary"
 PREY_GROUP = "agent"
 
 
+def draw_seed() -> int:
+    """A seed from torch's global generator, for ``seed=None`` (both backends draw it so)."""
+    return int(torch.randint(0, 2**31 - 1, ()).item())
+
+
 def check_int(value: object, name: str, *, minimum: int) -> int:
     """``value`` as an int >= ``minimum``, else a ``ValueError`` naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:

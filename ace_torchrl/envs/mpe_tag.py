@@ -34,6 +34,7 @@ from ace_torchrl.envs._common import (
     PhasedTagEnvMixin,
     check_bool,
     check_int,
+    draw_seed,
 )
 from ace_torchrl.envs._mpe_batched import BatchedTag, supported
 from ace_torchrl.envs.phases import Phase, check_phases
@@ -286,7 +287,7 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         )
         self._active = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         if seed is None:  # drawn once: the first reset below replays the same seed
-            seed = int(torch.randint(0, 2**31 - 1, ()).item())
+            seed = draw_seed()
         self._set_seed(seed)
         for world, rng in zip(self.worlds, self._rngs, strict=True):
             self.scenario.reset_world(world, rng)
@@ -352,7 +353,7 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:  # set_seed(None): a fresh seed from torch's generator, as VMAS draws
-            seed = int(torch.randint(0, 2**31 - 1, ()).item())
+            seed = draw_seed()
         self._rngs = [seeding.np_random(s)[0] for s in world_seeds(seed, self.num_envs)]
 
     def get_rng_state(self) -> dict:

@@ -18,16 +18,12 @@ from ace_torchrl.envs._common import (
     EpisodeBookkeeping,
     PhasedTagEnvMixin,
     check_int,
+    draw_seed,
 )
 from ace_torchrl.envs.phases import Phase, check_phases
 from ace_torchrl.envs.vmas_scenario import MPEPhysicsWorld, VmasDynamicTag, mpe_boundary_penalty
 
 __all__ = ["MPEPhysicsWorld", "VmasDynamicTag", "VmasTagEnv", "mpe_boundary_penalty"]
-
-
-def _draw_seed() -> int:
-    """A spawn seed from torch's global generator (``seed=None``), as ``MPETagEnv`` draws."""
-    return int(torch.randint(0, 2**31 - 1, ()).item())
 
 
 class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
@@ -98,7 +94,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
             num_obstacles=num_obstacles,
         )
         self._horizon = max_steps
-        spawn_seed = _draw_seed() if seed is None else seed  # seed=None: torch's generator
+        spawn_seed = draw_seed() if seed is None else seed  # seed=None: torch's generator
         super().__init__(
             VmasDynamicTag(),
             num_envs=num_envs,
@@ -153,7 +149,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
 
     def _set_seed(self, seed: int | None) -> None:
         super()._set_seed(seed)
-        self._scenario.seed_spawns(_draw_seed() if seed is None else seed)
+        self._scenario.seed_spawns(draw_seed() if seed is None else seed)
         # VMAS's constructor resets every world once, drawing from the seeded generator
         # before TorchRL's first reset: the same draws, so that set_seed(s) then reset()
         # plays what an env built with seed=s plays first

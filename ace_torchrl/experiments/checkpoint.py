@@ -104,6 +104,21 @@ def clean_temporary(run_dir: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write ``path`` whole or not at all: a temporary file beside it, then a rename. On a
+    failure (a full disk, say) the temporary file is removed and the error raised."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        if isinstance(data, bytes):
+            tmp.write_bytes(data)
+        else:
+            tmp.write_text(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def io_reason(err: OSError) -> str:
     """An I/O error in a few words: "the disk is full", or its own message."""
     return "the disk is full" if err.errno == errno.ENOSPC else err.strerror or str(err)

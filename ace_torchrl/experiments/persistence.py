@@ -30,6 +30,7 @@ from ace_torchrl.experiments.checkpoint import (
     latest_checkpoint,
     lock_run_dir,
     unlock_run_dir,
+    write_atomic,
     write_checkpoint,
 )
 from ace_torchrl.experiments.config import (
@@ -247,9 +248,8 @@ class Persistence:
             validate(config)
             saved = json.loads((run_dir / "config.json").read_text())
             saved.update({k: getattr(config, k) for k in bookkeeping})
-            tmp = run_dir / "config.json.tmp"  # config.json says what the run now does
-            tmp.write_text(json.dumps(saved, indent=2, sort_keys=True))
-            os.replace(tmp, run_dir / "config.json")
+            # config.json says what the run now does
+            write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
         run = cls(config, _resuming=True)
         run._restore(ckpt, state)
         return run

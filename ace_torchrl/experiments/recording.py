@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ace_torchrl.experiments.checkpoint import write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
 __all__ = ["LOGGERS", "MetricsCSV", "SafeLogger", "make_logger", "wandb_online", "wandb_run_id"]
@@ -75,9 +76,7 @@ class MetricsCSV:
         """Keep the header and the first ``rows`` rows (a resume drops what came after its
         checkpoint), written atomically."""
         lines = self.path.read_text().splitlines(keepends=True)
-        tmp = self.path.with_suffix(".csv.tmp")
-        tmp.write_text("".join(lines[: rows + 1]))
-        os.replace(tmp, self.path)
+        write_atomic(self.path, "".join(lines[: rows + 1]))
 
     def close(self) -> None:
         self._file.close()
@@ -148,9 +147,7 @@ def wandb_run_id(run_dir: Path) -> str:
     if path.exists():
         return path.read_text().strip()
     run_id = uuid.uuid4().hex[:12]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(run_id + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, run_id + "\n")
     return run_id
 
 

@@ -16,10 +16,10 @@ ran on different machines.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ace_torchrl.experiments.checkpoint import write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
 __all__ = ["RECORD_FILES", "Exported", "export_records"]
@@ -37,12 +37,6 @@ class Exported:
     copied: list[str] = field(default_factory=list)
     unchanged: list[str] = field(default_factory=list)
     unfinished: list[str] = field(default_factory=list)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = False) -> Exported:
@@ -106,6 +100,6 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
         if (target / "summary.json").exists():  # replacing: unmark it finished first
             (target / "summary.json").unlink()
         for f in RECORD_FILES:
-            _write_atomic(target / f, data[f])
+            write_atomic(target / f, data[f])
         done.copied.append(name)
     return done

@@ -17,7 +17,6 @@ AW-wrapped and what happens at a change; the loop itself never branches on the m
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from collections import defaultdict
@@ -39,7 +38,7 @@ from ace_torchrl.data import (
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
-from ace_torchrl.experiments.checkpoint import io_reason, unlock_run_dir
+from ace_torchrl.experiments.checkpoint import io_reason, unlock_run_dir, write_atomic
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
@@ -397,15 +396,12 @@ class Run(Persistence, ChangeActions, Records):
             summary = self._summary(self._elapsed)
             # summary.json first, then the end checkpoint: a kill between them resumes from the
             # previous checkpoint and rewrites the same summary
-            tmp = summary_path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(summary, indent=2))
-            os.replace(tmp, summary_path)
+            write_atomic(summary_path, json.dumps(summary, indent=2))
             if cfg.keep_checkpoints:
                 self.checkpoint()
             else:  # a finished run needs none (e.g. a sweep's, or the demo's)
                 shutil.rmtree(self.run_dir / "checkpoints", ignore_errors=True)
         except OSError as err:  # metrics.csv or summary.json: a full disk, say
-            summary_path.with_suffix(".json.tmp").unlink(missing_ok=True)
             raise TrainingError(
                 f"could not write the run's records ({io_reason(err)}) at episode "
                 f"{self.episodes}; {self._last_good()}"

@@ -359,7 +359,7 @@ def _run_local(todo: list[Job], workers: int, threads: int) -> None:
             for process in list(getattr(pool, "_processes", {}).values()):
                 with contextlib.suppress(OSError, ValueError):  # already gone
                     os.kill(process.pid, signal.SIGINT)
-            for future, job in running.items():  # a second Ctrl-C leaves without waiting
+            for future, job in running.items():  # a second Ctrl-C stops waiting for them
                 _collect(future, job)
             raise
 
