@@ -460,6 +460,32 @@ def test_probability_of_improvement_is_paired_on_the_shared_seeds(tmp_path):
     assert row["prob_of_improvement"]["n"] == [4, 4]
 
 
+def test_uneven_seed_sets_are_named_in_the_summary(tmp_path):
+    root = tmp_path / "ablation"
+    for seed in range(5):
+        write_run(root, "ma-d", seed, curve(22.0, 2000.0, seed))
+    for seed in (0, 1, 3):
+        write_run(root, "ace-d", seed, curve(27.0, 2000.0, seed))
+    text = markdown(build_report(root), [])
+    assert "**Uneven seeds:** `ace-d` lacks seed(s) 2, 4." in text
+    assert "`ma-d` lacks" not in text
+    even = tmp_path / "even"
+    for label in ("ma-d", "ace-d"):
+        for seed in range(3):
+            write_run(even, label, seed, curve(22.0, 2000.0, seed))
+    assert "Uneven seeds" not in markdown(build_report(even), [])
+
+
+def test_runs_are_read_in_their_seeds_order(tmp_path):
+    """seed10 sorted before seed2 as a string: a method's bootstrap resampled its runs in an
+    order that was not the report's."""
+    root = tmp_path / "ablation"
+    for seed in range(12):
+        write_run(root, "ma-d", seed, curve(22.0, 2000.0, seed))
+    report = build_report(root)
+    assert [r["seed"] for r in report["per_run"]["ma-d"]] == list(range(12))
+
+
 def test_a_seed_recorded_twice_is_named_never_overwritten(tmp_path):
     root = tmp_path / "ablation"
     for seed in range(4):

@@ -421,6 +421,28 @@ def test_unwritable_run_dir_is_refused_before_anything(tmp_path):
         Run(config(blocker / "run"))
 
 
+def test_resume_of_a_read_only_run_dir_is_refused_with_its_name(tmp_path, monkeypatch):
+    """RUN_DIR/.lock cannot be made in a read-only directory: a raw PermissionError before."""
+    import errno
+    import os
+
+    import ace_torchrl.experiments.checkpoint as ck
+
+    run_dir = tmp_path / "run"
+    Run(config(run_dir)).run()
+    (run_dir / "summary.json").unlink()  # resumable (a finished run keeps its checkpoints)
+    real_open = os.open
+
+    def read_only(path, *args, **kwargs):
+        if str(path).endswith(".lock"):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(ck.os, "open", read_only)
+    with pytest.raises(ConfigError, match=r"run_dir='.*run' is not writable: Permission denied"):
+        Run.resume(run_dir)
+
+
 class _FakeLogger:
     """Stands in for the wandb logger: records what the run gives it."""
 

@@ -302,6 +302,9 @@ def test_ray_executor_on_tiny_runs(tmp_path):
     done = run_sweep(jobs, executor="ray", workers=1)
     assert all(j.result["ok"] for j in done), [j.result.get("error") for j in done]
     assert all((j.run_dir / "summary.json").exists() for j in done)
+    # each in a worker process of its own (max_calls=1), as the local pool's: a reused one
+    # handed the next run its peak RSS and whatever the last one set in its environment
+    assert len({j.result["pid"] for j in done}) == 2
     assert [j.action for j in plan("ablation", "ma-d,es", "0", tmp_path, **TINY)] == [
         "skip",
         "skip",

@@ -48,11 +48,16 @@ __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handle
 
 def _lock(run_dir: Path) -> int | None:
     """``run_dir``'s lock (:func:`~ace_torchrl.experiments.checkpoint.lock_run_dir`), or a
-    ``ConfigError`` naming the process that runs it."""
+    ``ConfigError`` naming the process that runs it, or saying that ``run_dir`` cannot hold a
+    lock file (read-only, not ours)."""
     try:
         return lock_run_dir(run_dir)
     except BlockingIOError as err:
         raise ConfigError(err.strerror) from None
+    except OSError as err:  # RUN_DIR/.lock cannot be made: nothing in run_dir could be written
+        raise ConfigError(
+            f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
+        ) from None
 
 
 class TrainingError(RuntimeError):

@@ -400,7 +400,10 @@ def run_sweep(
         if started:
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
         try:
-            remote = ray.remote(num_cpus=threads)(_execute)
+            # one task per worker process, as the local pool's max_tasks_per_child=1: a run's
+            # memory is returned when it ends, its peak_rss_mb is its own, and nothing it set
+            # in the process (WANDB_MODE, torch's threads) reaches the next run
+            remote = ray.remote(num_cpus=threads, max_calls=1)(_execute)
             refs = [remote.remote(j.action, j.config.to_dict(), threads) for j in todo]
             for job, ref in zip(todo, refs, strict=True):
                 try:

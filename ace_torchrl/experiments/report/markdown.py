@@ -115,6 +115,24 @@ def _platform_lines(platforms: dict[str, Any] | None) -> list[str]:
     return lines
 
 
+def _seed_lines(seeds: dict[str, list[int]]) -> list[str]:
+    """A bullet naming the methods whose seeds are not every method's: their paired
+    differences use only the seeds both sides have (the tables' ``n``)."""
+    every = set().union(*map(set, seeds.values())) if seeds else set()
+    short = {label: sorted(every - set(s)) for label, s in sorted(seeds.items())}
+    short = {label: missing for label, missing in short.items() if missing}
+    if not short:
+        return []
+    listed = "; ".join(
+        f"`{label}` lacks seed(s) {', '.join(map(str, missing))}"
+        for label, missing in short.items()
+    )
+    return [
+        f"- **Uneven seeds:** {listed}. A paired difference uses only the seeds both sides "
+        "have (its `n`), so rows with different `n` describe different sets of runs."
+    ]
+
+
 def _pairing_lines(pairing: dict[str, Any] | None) -> list[str]:
     if not pairing or not pairing["pairs"]:  # a report from before the field, or no pair
         return []
@@ -160,6 +178,7 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "differences are per seed, bootstrapped paired. IQM and P(> MA-D) are rliable's.",
         f"- {report['ci']}.",
         f"- {report['ma_s']}",
+        *_seed_lines(report.get("seeds", {})),
         *_platform_lines(report.get("platforms")),
         *_pairing_lines(report.get("pairing")),
         "",

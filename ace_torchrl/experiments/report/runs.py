@@ -186,6 +186,13 @@ def _check_protocol(records: list[RunRecord], root: Path) -> None:
             )
 
 
+def _seed_order(seed_dir: Path) -> tuple[int, int | str]:
+    """seed2 before seed10: runs in their seeds' order, so that a bootstrap over a method's
+    runs resamples them in the order the report lists its seeds."""
+    tail = seed_dir.name[len("seed") :]
+    return (0, int(tail)) if tail.isdigit() else (1, tail)
+
+
 def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
     """The preset and every run under ``runs_dir`` (``<label>/seed<k>``).
 
@@ -199,7 +206,8 @@ def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
         _read_run(seed_dir, label_dir.name)
         for label_dir in sorted(p for p in root.iterdir() if p.is_dir())
         for seed_dir in sorted(
-            p for p in label_dir.iterdir() if p.is_dir() and p.name.startswith("seed")
+            (p for p in label_dir.iterdir() if p.is_dir() and p.name.startswith("seed")),
+            key=_seed_order,
         )
     ]
     if not records:
