@@ -498,3 +498,18 @@ def test_a_cold_compile_is_timed_in_a_fresh_process_with_an_empty_cache(tmp_path
     assert any(cache.iterdir())  # it compiled into the empty cache ...
     warm = bench["cold_compile_s"](10, 64, 1, str(cache))
     assert warm < cold  # ... and a second process finds its graph there
+
+
+def test_aw_switch_off_replay_reproduces_the_committed_records_and_finds_them_stale(capsys):
+    """The committed continuous_2 records were made with AW's switch-off rule from before
+    2026-12-24: replaying that rule gives their logged switch-offs exactly, and today's rule
+    switches AW off elsewhere on each of them."""
+    runs = sorted((BENCH.parent / "reports" / "continuous_2" / "runs").glob("a*/seed*"))
+    assert {r.parent.name for r in runs} == {"aw", "ace-d"} and len(runs) == 10
+    bench = runpy.run_path(str(BENCH / "aw_switch_off.py"), run_name="bench")
+    bench["main"](["--json", *map(str, runs)])
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["n"] == 10
+    assert all(r["replay_matches"] == ["old"] for r in result["runs"])
+    assert all(r["logged"] for r in result["runs"])  # AW switched off in every one
+    assert result["same_run"] == 0
