@@ -376,6 +376,26 @@ def test_runs_say_their_platform_and_a_seed_split_across_platforms_is_flagged(tr
     assert "Not paired" not in markdown(tree_report, [])
 
 
+def test_a_seed_run_compiled_or_on_another_device_is_flagged_as_another_platform(tree):
+    """compile=true or another device changes the floats as another CPU does: such a seed
+    was paired silently before."""
+    for path in tree.glob("*/seed*/summary.json"):
+        summary = json.loads(path.read_text())
+        summary["platform"] = _platform("EPYC", threads=1)
+        path.write_text(json.dumps(summary))
+    for label, seed, field in (("ace-d", 1, {"compile": True}), ("ma-d", 3, {"device": "cuda"})):
+        path = tree / label / f"seed{seed}" / "config.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), **field}))
+    report = build_report(tree)
+    seen = {p["platform"]: p["runs"] for p in report["platforms"]["seen"]}
+    assert seen == {
+        "EPYC (AVX2), torch 2.14.1, 1 thread(s)": 10,
+        "EPYC (AVX2), torch 2.14.1, 1 thread(s), compiled": 1,
+        "EPYC (AVX2), torch 2.14.1, 1 thread(s), device cuda": 1,
+    }
+    assert report["platforms"]["mixed_seeds"] == [1, 3]
+
+
 def _edit_metrics(run_dir, episode: int, column: str, delta: float) -> None:
     path = run_dir / "metrics.csv"
     with open(path, newline="") as f:

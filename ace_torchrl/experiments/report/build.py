@@ -316,8 +316,9 @@ def _aw_variants(
 
 
 def _platforms(records: list[RunRecord]) -> dict[str, Any]:
-    """Which platforms (``summary.json``'s ``platform``) the runs ran on, and the seeds whose
-    methods ran on more than one: there a seed is not the same run up to the change."""
+    """Which platforms (``summary.json``'s ``platform``, and the config's ``device`` and
+    ``compile`` where not the defaults) the runs ran on, and the seeds whose methods ran on
+    more than one: there a seed is not the same run up to the change."""
     seen: dict[str, dict[str, Any]] = {}
     by_seed: dict[int, set[str]] = defaultdict(set)
     for r in records:
@@ -327,6 +328,11 @@ def _platforms(records: list[RunRecord]) -> dict[str, Any]:
             if platform is None
             else f"{platform['cpu']} ({platform['cpu_capability']}), torch "
             f"{platform['torch']}, {platform['torch_threads']} thread(s)"
+        )
+        # another device or a compiled update changes the floats as another CPU does
+        device = (r.config or {}).get("device", "cpu")
+        key += (f", device {device}" if device != "cpu" else "") + (
+            ", compiled" if (r.config or {}).get("compile") else ""
         )
         seen.setdefault(key, {"platform": key, "runs": 0})["runs"] += 1
         by_seed[r.seed].add(key)

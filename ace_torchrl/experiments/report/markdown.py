@@ -109,8 +109,9 @@ def _platform_lines(platforms: dict[str, Any] | None) -> list[str]:
         seeds = ", ".join(str(s) for s in platforms["mixed_seeds"])
         lines.append(
             f"- **Not paired by platform:** seed(s) {seeds} ran on more than one platform, so "
-            "their methods are not the same run up to the change (another CPU or thread "
-            "count re-draws the outcome); their paired differences compare different runs."
+            "their methods are not the same run up to the change (another CPU, thread "
+            "count, device or a compiled update re-draws the outcome); their paired "
+            "differences compare different runs."
         )
     return lines
 
