@@ -421,6 +421,35 @@ def test_unwritable_run_dir_is_refused_before_anything(tmp_path):
         Run(config(blocker / "run"))
 
 
+def test_metrics_rows_reach_the_disk_before_each_checkpoint_counts_them(tmp_path, monkeypatch):
+    """metrics.csv was only flushed: a power loss could keep a checkpoint (fsync'ed) and lose
+    the rows it counts, and the resumed run's record went on after a gap."""
+    import os
+
+    import ace_torchrl.experiments.recording as recording
+
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append(os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(recording.os, "fsync", fsync)
+    run_dir = tmp_path / "run"
+    Run(config(run_dir)).run()  # 60 episodes, checkpoints at 20, 40 and the end
+    assert synced.count("metrics.csv") == 3  # one per checkpoint (the last one kept)
+    assert [c.name for c in (run_dir / "checkpoints").iterdir()] == ["ckpt-000000060"]
+    # a record shorter than its checkpoint's count is refused, not resumed after a gap
+    (run_dir / "summary.json").unlink()
+    lines = (run_dir / "metrics.csv").read_text().splitlines(keepends=True)
+    (run_dir / "metrics.csv").write_text("".join(lines[:3]))
+    with pytest.raises(
+        ConfigError, match=r"holds 2 rows, fewer than the 6 its checkpoint ckpt-000000060 counts"
+    ):
+        Run.resume(run_dir)
+
+
 def test_resume_of_a_read_only_run_dir_is_refused_with_its_name(tmp_path, monkeypatch):
     """RUN_DIR/.lock cannot be made in a read-only directory: a raw PermissionError before."""
     import errno

@@ -27,6 +27,7 @@ import torch
 from ace_torchrl.experiments.checkpoint import (
     CheckpointError,
     clean_temporary,
+    io_reason,
     latest_checkpoint,
     lock_run_dir,
     unlock_run_dir,
@@ -166,6 +167,13 @@ class Persistence:
         Interrupted and uninterrupted runs therefore play the same episodes.
         """
         state = self.state_dict(replay_reset=replay_reset)
+        if self.metrics is not None:  # the rows it counts, on the disk before it is
+            try:
+                self.metrics.sync()
+            except OSError as err:
+                raise TrainingError(
+                    f"could not write metrics.csv ({io_reason(err)}); {self._last_good()}"
+                ) from err
 
         def fill(tmp: Path) -> None:
             torch.save(state, tmp / "state.pt")
@@ -237,6 +245,15 @@ class Persistence:
                 "before its first one): delete the directory and train it again"
             )
         state = torch.load(ckpt / "state.pt", weights_only=False)
+        counted = state["counters"]["metrics_rows"]
+        metrics = run_dir / "metrics.csv"
+        held = max(0, len(metrics.read_text().splitlines()) - 1) if metrics.exists() else 0
+        if held < counted:  # resumed, the run would go on after a gap in its rows
+            raise ConfigError(
+                f"{str(metrics)!r} holds {held} rows, fewer than the {counted} its checkpoint "
+                f"{ckpt.name} counts (rows lost in a crash, or the file edited): the resumed "
+                "run's record would have a gap; delete the directory and train it again"
+            )
         changed = sorted(  # run_dir: where the run is now; the rest of the bookkeeping: a
             # rerun of a sweep may have set it anew (config.json, then a kill before a checkpoint)
             k

@@ -72,6 +72,12 @@ class MetricsCSV:
         self._file.flush()
         self.rows += 1
 
+    def sync(self) -> None:
+        """Put the rows written so far on the disk (``fsync``): a checkpoint counts them
+        (``metrics_rows``), so they must outlive a power loss that the checkpoint outlives."""
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
     def _truncate(self, rows: int) -> None:
         """Keep the header and the first ``rows`` rows (a resume drops what came after its
         checkpoint), written atomically."""
