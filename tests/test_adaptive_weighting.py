@@ -356,3 +356,36 @@ class TestBadInput:
     def test_options(self, kw, exc, words):
         with pytest.raises(exc, match=words):
             AdaptiveWeightingLoss(single_agent_ddpg(), **kw)
+
+
+# ------------------------------------------------- the wrapper as a drop-in, in TorchRL code
+def test_a_saved_aw_loss_loads_into_a_fresh_one():
+    """TorchRL builds a loss's value estimator on its first forward: a fresh wrapper had no
+    place for ``loss._value_estimator.*`` (a bare DDPGLoss loads it)."""
+    batch = single_agent_batch()
+    aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=2)
+    aw(batch)
+    fresh = AdaptiveWeightingLoss(single_agent_ddpg(seed=1), m=2)
+    fresh.load_state_dict(aw.state_dict())
+    a, b = aw(batch.clone()), fresh(batch.clone())
+    for key in ("loss_actor", "loss_value"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+def test_value_estimator_calls_reach_the_wrapped_loss():
+    from torchrl.objectives import ValueEstimators
+
+    ddpg = single_agent_ddpg()
+    aw = AdaptiveWeightingLoss(ddpg)
+    assert aw.make_value_estimator(ValueEstimators.TD0, gamma=0.5) is aw  # raised before
+    assert aw.value_estimator is ddpg.value_estimator
+    assert float(ddpg.value_estimator.gamma) == 0.5
+
+
+def test_reset_parameters_recursive_resets_the_wrapped_networks():
+    ddpg = single_agent_ddpg()
+    aw = AdaptiveWeightingLoss(ddpg)
+    before = [p.detach().clone() for p in ddpg.actor_network_params.values(True, True)]
+    aw.reset_parameters_recursive()  # did nothing before
+    after = list(ddpg.actor_network_params.values(True, True))
+    assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True))

@@ -15,7 +15,7 @@ and reduces them itself as ``mean(w * loss)`` (eq. 12's ``1/M sum``).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -237,6 +237,38 @@ class AdaptiveWeightingLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         return  # AW has no value estimator of its own; the wrapped loss keeps its keys
+
+    # the value estimator and the parameters' reset are the wrapped loss's: TorchRL code
+    # calls them on the loss it trains with
+    def make_value_estimator(self, value_type=None, **hyperparams) -> AdaptiveWeightingLoss:
+        """The wrapped loss's :meth:`~torchrl.objectives.LossModule.make_value_estimator`."""
+        self.loss.make_value_estimator(value_type, **hyperparams)
+        return self
+
+    @property
+    def value_estimator(self):
+        """The wrapped loss's value estimator (its TD targets are AW's)."""
+        return self.loss.value_estimator
+
+    @value_estimator.setter
+    def value_estimator(self, value) -> None:
+        self.loss.value_estimator = value
+
+    def reset_parameters_recursive(self) -> None:
+        """Re-initialise the wrapped loss's networks, as on the bare loss (LossModule's
+        version looks only at modules outside ``_modules``, where the wrapped loss is)."""
+        self.loss.reset_parameters_recursive()
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], *args: Any, **kwargs: Any):
+        """``nn.Module.load_state_dict``, building the wrapped loss's default value estimator
+        first when the state holds one (TorchRL builds it on a loss's first forward, so a
+        fresh loss has no place for ``loss._value_estimator.*``), as TorchRL 0.15's
+        ``LossModule.load_state_dict`` does for a bare loss."""
+        if getattr(self.loss, "_value_estimator", None) is None and any(
+            str(key).startswith("loss._value_estimator.") for key in state_dict
+        ):
+            self.loss._default_value_estimator()
+        return super().load_state_dict(state_dict, *args, **kwargs)
 
     @property
     def in_keys(self) -> list[NestedKey]:
