@@ -132,6 +132,27 @@ def test_gradient_clipping_is_torchs_per_group_clipping_exactly():
         assert abs(float(norm) - agent.max_grad_norm) < 1e-4
 
 
+def test_clipping_leaves_a_group_without_gradients_alone():
+    """One loss backpropagated (a critic-only warm-up): torch's clipping passes an empty
+    group; ours raised ("Tensor list must have at least one tensor"), and with no gradient
+    at all too."""
+    _, agent, _ = setup()
+    _fill_grads(agent)
+    for p in agent.actor_params:
+        p.grad = None
+    critics = [p.grad.clone() for p in agent.critic_params]
+    norm = torch.nn.utils.get_total_norm(critics, foreach=True)
+    torch.nn.utils.clip_grads_with_norm_(
+        _with_grads(critics), agent.max_grad_norm, norm, foreach=True
+    )
+    agent._clip_gradients()
+    assert all(p.grad is None for p in agent.actor_params)
+    assert all(torch.equal(p.grad, c) for p, c in zip(agent.critic_params, critics, strict=True))
+    for p in agent.critic_params:
+        p.grad = None
+    agent._clip_gradients()  # nothing to clip
+
+
 def _with_grads(grads):
     params = [torch.nn.Parameter(torch.empty_like(g)) for g in grads]
     for p, g in zip(params, grads, strict=True):

@@ -269,7 +269,8 @@ class MADDPG:
             [p.grad for p in group["params"] if p.grad is not None]
             for group in self.optimizer.param_groups
         ]
-        norms = torch._foreach_norm([g for grads in groups for g in grads], 2.0)
+        flat = [g for grads in groups for g in grads]
+        norms = torch._foreach_norm(flat, 2.0) if flat else []  # (no tensors: it raises)
         totals, start = [], 0
         for grads in groups:
             part = norms[start : start + len(grads)]
@@ -286,7 +287,8 @@ class MADDPG:
         if self.max_grad_norm is not None:
             coefs = torch.clamp(float(self.max_grad_norm) / (totals + 1e-6), max=1.0)
             for grads, coef in zip(groups, coefs.unbind(), strict=True):
-                torch._foreach_mul_(grads, coef)
+                if grads:  # a group without gradients (one loss backpropagated) is left alone
+                    torch._foreach_mul_(grads, coef)
 
     # ------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
