@@ -73,6 +73,36 @@ def test_state_round_trip_never_fires_twice():
         EnvChangeHook(ChangeSchedule(100, (50,)), Recorder()).load_state_dict(hook.state_dict())
 
 
+class PhasedRecorder(Recorder):
+    """A Recorder that says its phase, as the package's envs do (``env.phase``)."""
+
+    phase = 0
+
+    def set_phase(self, index):
+        super().set_phase(index)
+        self.phase = index
+
+
+def test_a_state_from_before_the_change_puts_a_changed_env_back_in_phase_0():
+    """Rolling a live hook back to a pre-change state left its env in phase 1 (only a state
+    with a fired change set the env's phase), and the change then fired a second time."""
+    env, collector = PhasedRecorder(), Recorder()
+    fired = []
+    hook = EnvChangeHook(
+        ChangeSchedule(100, (40,)), env, collector=collector, on_change=lambda p, e: fired.append(e)
+    )
+    hook.step(20)
+    saved = hook.state_dict()
+    hook.step(60)
+    assert env.phase == 1 and fired == [60]
+    hook.load_state_dict(saved)
+    assert hook.phase == 0 and env.phase == 0 and collector.calls[-1] == ("reset",)
+    calls = len(env.calls)
+    fresh = EnvChangeHook(ChangeSchedule(100, (40,)), env)  # an env already in phase 0
+    fresh.load_state_dict(saved)
+    assert len(env.calls) == calls  # left alone: nothing to set, no reset
+
+
 def test_a_resumed_hook_plays_the_first_batch_in_the_phase_it_had_reached():
     # a collector built before the load has reset its worlds in phase 0; without a reset
     # the first batch after the resume was played in the old phase

@@ -191,9 +191,9 @@ def test_resuming_a_finished_run_without_its_summary_trains_no_further(tmp_path)
     (run_dir / "summary.json").unlink()
     again = Run.resume(run_dir).run().summary
     assert again["episodes"] == first["episodes"] == 60 and rows(run_dir) == before
-    # the final cross-play is evaluated again, its random opponents drawn afresh
-    assert comparable(again) == dict(comparable(first), final_eval=again["final_eval"])
-    assert set(again["final_eval"]) == set(first["final_eval"])
+    # the final cross-play evaluated again from the states it started from: the same draws
+    # (the end checkpoint held the states from after it before, and new opponents were drawn)
+    assert comparable(again) == comparable(first)
     assert latest_checkpoint(run_dir).name == "ckpt-000000060"
 
 

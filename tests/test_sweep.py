@@ -398,6 +398,18 @@ def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):
     assert not (tmp_path / "ablation").exists()
 
 
+def test_cli_sweep_refuses_a_runs_dir_that_is_a_file_before_anything_runs(tmp_path, capsys):
+    """Each run failed on it before ("is not writable: Not a directory"), and the sweep
+    exited 1 after starting them all."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for runs_dir in (blocker, blocker / "runs"):
+        code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0",
+                     "--runs-dir", str(runs_dir)])  # fmt: skip
+        assert code == 2
+        assert f"cannot hold runs: {str(blocker)!r} is a file" in capsys.readouterr().err
+
+
 def test_wandb_runs_of_a_sweep_share_a_group(tmp_path, monkeypatch):
     import ace_torchrl.experiments.runner as runner_module
 

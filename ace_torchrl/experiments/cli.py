@@ -52,7 +52,12 @@ def _parser() -> argparse.ArgumentParser:
         "--checkpoint-every", type=int, default=None, help="episodes between checkpoints"
     )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
-    train.add_argument("overrides", nargs="*", metavar="key=value", help="any TrainConfig field")
+    train.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="any TrainConfig field without an option of its own",
+    )
     resume = sub.add_parser("resume", help="continue a run from its newest complete checkpoint")
     resume.add_argument("run_dir")
     sweep = sub.add_parser(

@@ -158,15 +158,21 @@ class Persistence:
             },
         }
 
-    def checkpoint(self, *, replay_reset: bool = False) -> Path:
+    def checkpoint(
+        self, *, replay_reset: bool = False, state: dict[str, Any] | None = None
+    ) -> Path:
         """Write an atomic checkpoint of the whole run (see :mod:`.checkpoint`).
 
         Every checkpoint is taken at a batch boundary. A resume restores it, then resets the
         collector: where a regular checkpoint's run resets too, and where ``replay_reset``
         (a checkpoint no reset follows) replays the auto-reset the run had already made.
         Interrupted and uninterrupted runs therefore play the same episodes.
+
+        ``state``: a :meth:`state_dict` taken earlier at this batch boundary (the end
+        checkpoint's, from before the final cross-play); ``None`` takes it now.
         """
-        state = self.state_dict(replay_reset=replay_reset)
+        if state is None:
+            state = self.state_dict(replay_reset=replay_reset)
         if self.metrics is not None:  # the rows it counts, on the disk before it is
             try:
                 self.metrics.sync()

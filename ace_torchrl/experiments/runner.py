@@ -393,12 +393,15 @@ class Run(Persistence, ChangeActions, Records):
                     next_checkpoint = self._next_checkpoint()
                 last = time.perf_counter()
             self._elapsed = time.perf_counter() - start
+            # the end checkpoint's state from before the final cross-play draws its random
+            # opponents: a resume of it (summary.json deleted) evaluates the same draws again
+            end_state = self.state_dict() if cfg.keep_checkpoints else None
             summary = self._summary(self._elapsed)
             # summary.json first, then the end checkpoint: a kill between them resumes from the
             # previous checkpoint and rewrites the same summary
             write_atomic(summary_path, json.dumps(summary, indent=2))
             if cfg.keep_checkpoints:
-                self.checkpoint()
+                self.checkpoint(state=end_state)
             else:  # a finished run needs none (e.g. a sweep's, or the demo's)
                 shutil.rmtree(self.run_dir / "checkpoints", ignore_errors=True)
         except OSError as err:  # metrics.csv or summary.json: a full disk, say

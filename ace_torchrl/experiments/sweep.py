@@ -150,6 +150,7 @@ def plan(
     from ace_torchrl.experiments.checkpoint import latest_checkpoint
 
     _refuse_sweep_fields(options, "an option of every run")
+    _check_runs_dir(Path(runs_dir))
     jobs = []
     group = options.pop("wandb_group", None) or preset
     for label, method, overrides in parse_methods(methods):
@@ -175,6 +176,16 @@ def plan(
                 action = "train"
             jobs.append(Job(run_dir, config, action, label))
     return jobs
+
+
+def _check_runs_dir(root: Path) -> None:
+    """Refuse a ``runs_dir`` no run could be written under (a file, or a directory this
+    process may not write), before anything runs; each run failed on it before."""
+    nearest = next(p for p in (root, *root.parents) if p.exists() or p == p.parent)
+    if not nearest.is_dir():
+        raise ConfigError(f"runs_dir={str(root)!r} cannot hold runs: {str(nearest)!r} is a file")
+    if not os.access(nearest, os.W_OK | os.X_OK):
+        raise ConfigError(f"runs_dir={str(root)!r} is not writable ({str(nearest)!r})")
 
 
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:

@@ -175,8 +175,14 @@ class EnvChangeHook(TrainerHookBase):
             )
         self.episodes = int(state_dict["episodes"])
         self.fired = [(int(p), int(e)) for p, e in state_dict["fired"]]
-        if self.fired:  # the env must play the phase the run had reached
-            self.env.set_phase(self.fired[-1][0])
+        # the env must play the phase the run had reached: phase 0 too, for a state from
+        # before the first change loaded into a hook whose env has changed since (a rollback)
+        target = self.fired[-1][0] if self.fired else 0
+        current = getattr(self.env, "phase", None)
+        # an env that does not say its phase is set only when a change had fired
+        stale = current != target if isinstance(current, int) else bool(self.fired)
+        if stale:
+            self.env.set_phase(target)
             if self.collector is not None:  # its worlds were reset in the old phase
                 self.collector.reset()
 
