@@ -28,10 +28,11 @@ def quick_bootstraps():
     (a function-scoped patch would come after them)."""
     from ace_torchrl.metrics import aggregate
 
+    originals = {"RESAMPLES": aggregate.RESAMPLES, "RLIABLE_RESAMPLES": aggregate.RLIABLE_RESAMPLES}
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(aggregate, "RESAMPLES", 2_000)
         patch.setattr(aggregate, "RLIABLE_RESAMPLES", 25)
-        yield
+        yield originals  # for a test that must compute what the package computes
 
 
 def vmas_positions(env) -> dict[str, torch.Tensor]:

@@ -1,0 +1,34 @@
+"""The committed reports that have their run records beside them (``reports/<setting>/runs/``,
+``ace-torchrl export-records``) are what ``build_report`` makes of those records today: a
+change to the report's code that moves a committed figure fails here until the report is
+rebuilt (``ace-torchrl report reports/<setting>/runs --out reports/<setting>``). The
+bootstraps are seeded, so the figures are exact with the pinned SciPy, NumPy and rliable."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from ace_torchrl.experiments.report import build_report
+
+REPORTS = Path(__file__).resolve().parents[1] / "reports"
+
+
+@pytest.mark.parametrize(
+    "setting",
+    ["obstacles", pytest.param("continuous_2", marks=pytest.mark.slow)],  # ~30 s and ~80 s
+)
+def test_a_committed_report_is_what_its_records_give(setting, quick_bootstraps, monkeypatch):
+    from ace_torchrl.metrics import aggregate
+
+    for name, value in quick_bootstraps.items():  # the package's own resample counts
+        monkeypatch.setattr(aggregate, name, value)
+    runs = REPORTS / setting / "runs"
+    rebuilt = json.loads(json.dumps(build_report(runs), default=str))
+    committed = json.loads((REPORTS / setting / "summary.json").read_text())
+    assert committed.pop("runs_dir") == f"reports/{setting}/runs"  # built from the records
+    rebuilt.pop("runs_dir")  # the same directory, spelt absolutely here
+    differ = sorted(k for k in set(rebuilt) | set(committed) if rebuilt.get(k) != committed.get(k))
+    assert not differ, f"reports/{setting}/summary.json differs from its records in {differ}"
