@@ -295,5 +295,8 @@ class MADDPG:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load :meth:`state_dict`'s output in place. (Loading ``agent.loss`` yourself with
+        ``assign=True`` would replace its parameters: the optimiser and the soft update,
+        TorchRL's ``SoftUpdate`` too, would go on with the old tensors.)"""
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
