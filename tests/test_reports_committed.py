@@ -18,7 +18,11 @@ REPORTS = Path(__file__).resolve().parents[1] / "reports"
 
 @pytest.mark.parametrize(
     "setting",
-    ["obstacles", pytest.param("continuous_2", marks=pytest.mark.slow)],  # ~30 s and ~80 s
+    [  # ~20, ~20 and ~65 s
+        "obstacles",
+        pytest.param("compound", marks=pytest.mark.slow),
+        pytest.param("continuous_2", marks=pytest.mark.slow),
+    ],
 )
 def test_a_committed_report_is_what_its_records_give(setting, quick_bootstraps, monkeypatch):
     from ace_torchrl.metrics import aggregate
