@@ -29,7 +29,6 @@ import csv
 import importlib
 import itertools
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -44,23 +43,8 @@ class OldRule(OnlineSteadyState):
     """``OnlineSteadyState.update`` as it was before 2026-12-24: the band scaled by the level
     of the last ``hold`` episodes alone, its noise term their spread."""
 
-    def update(self, episode: float, value: float) -> bool:
-        if not math.isfinite(value):
-            return self.converged
-        self._ep.append(float(episode))
-        self._y.append(float(value))
-        ep = np.asarray(self._ep)
-        if ep[-1] - self.since < self.hold + self.window:
-            return self.converged
-        s = _ss.smooth(self._y, _ss._points(ep, self.window))
-        recent = ep > ep[-1] - self.hold
-        if recent.sum() < 2:
-            return self.converged
-        level, band, problem = _ss._settled(
-            ep[recent], s[recent], self.tolerance, self.noise, self.max_noise
-        )
-        self.converged = not problem and bool((np.abs(s[recent] - level) <= band).all())
-        return self.converged
+    def _judge(self, ep: np.ndarray, s: np.ndarray, recent: np.ndarray) -> tuple[float, float, str]:
+        return _ss._settled(ep[recent], s[recent], self.tolerance, self.noise, self.max_noise)
 
 
 def replay(rows: list[dict[str, str]], changes: list[int], rule: type) -> list[int]:

@@ -314,8 +314,14 @@ class OnlineSteadyState:
         recent = ep > ep[-1] - self.hold
         if recent.sum() < 2:
             return self.converged
-        # the offline rule's scale and noise, from the smoothed curve since the change
-        level, band, problem = _settled(
+        level, band, problem = self._judge(ep, s, recent)
+        self.converged = not problem and bool((np.abs(s[recent] - level) <= band).all())
+        return self.converged
+
+    def _judge(self, ep: np.ndarray, s: np.ndarray, recent: np.ndarray) -> tuple[float, float, str]:
+        """Level, band and problem ("" if none) of the last ``hold`` episodes (``recent``) of
+        the smoothed curve ``s`` since the change: the offline rule's scale and noise."""
+        return _settled(
             ep[recent],
             s[recent],
             self.tolerance,
@@ -324,8 +330,6 @@ class OnlineSteadyState:
             float(s.max() - s.min()),
             _jitter(s),
         )
-        self.converged = not problem and bool((np.abs(s[recent] - level) <= band).all())
-        return self.converged
 
     def state_dict(self) -> dict:
         return {
