@@ -6,6 +6,7 @@ BenchMARL 1.5.2 needs torchrl < 0.12, so these run in the low-end venv (`make te
 from __future__ import annotations
 
 import math
+import os
 import runpy
 import subprocess
 import sys
@@ -294,9 +295,32 @@ class TestCommandLine:
         "experiment.create_json=false",
     )
 
-    def _run(self, args, cwd):
+    def _run(self, args, cwd, env=None):
         cmd = [sys.executable, "-m", "ace_torchrl.integrations.benchmarl", *args]
-        return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+        return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600, env=env)
+
+    def test_benchmarls_defaults_are_fitted_to_the_task(self, tmp_path):
+        """Without experiment.max_n_frames and with BenchMARL's default loggers (csv, wandb)
+        on a machine with no wandb account: the run stops at the task's last episode, and
+        wandb logs offline instead of stopping with "No API key configured"."""
+        args = [
+            a
+            for a in self.TINY
+            if not a.startswith(("experiment.max_n_frames", "experiment.loggers"))
+        ]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+        env["HOME"] = str(tmp_path)  # no ~/.netrc: no wandb login
+        out = self._run(args, tmp_path, env=env)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert f"set for the task: experiment.max_n_frames={EPISODES * 25}" in out.stdout
+        assert "experiment.wandb_extra_kwargs.offline=true" in out.stdout
+        assert f"frames={EPISODES * 25} " in out.stdout
+        assert list(tmp_path.rglob("offline-run-*"))  # wandb's offline run, to `wandb sync`
+        # what the command line sets is left alone
+        out = self._run([*args, "experiment.max_n_frames=300", "experiment.loggers=[]"], tmp_path)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert "set for the task" not in out.stdout
+        assert "frames=300 " in out.stdout
 
     def test_one_command_runs_with_the_change(self, tmp_path):
         out = self._run(self.TINY, tmp_path)
