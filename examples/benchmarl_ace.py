@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--num-envs", type=int, default=20)
     parser.add_argument("--method", default="ace-d", choices=["ace-d", "es", "aw", "ma-d"])
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="demo_out/benchmarl")
     args = parser.parse_args(argv)
     experiment, callback = build(
@@ -82,11 +83,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         num_envs=args.num_envs,
         out=args.out,
         method=args.method,
+        seed=args.seed,
     )
     start = time.perf_counter()
     experiment.run()
     seconds = time.perf_counter() - start
     summary = {
+        "seed": experiment.seed,
         "frames": experiment.total_frames,
         "env_steps_per_s": round(experiment.total_frames / seconds),
         "changes_fired": callback.hook.fired,

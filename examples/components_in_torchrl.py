@@ -26,6 +26,8 @@ from ace_torchrl.envs import get_preset
 from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
 from ace_torchrl.trainers import EnvChangeHook
 
+GAMMA = 0.95  # the TD target's discount, and AW's return-to-go's: one gamma, as the runner's
+
 
 def group_loss(env, group: str) -> DDPGLoss:
     """TorchRL's tutorial DDPG for one group (its critic sees the group's agents)."""
@@ -73,7 +75,7 @@ def group_loss(env, group: str) -> DDPGLoss:
         done=(group, "done"),
         terminated=(group, "terminated"),
     )
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.95)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
     return loss
 
 
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     last: dict[str, float] = {}
     for batch in collector:
         hook.count(batch)
-        add_return_keys(batch, groups, gamma=0.99)  # AW's default rew_i is the return-to-go
+        add_return_keys(batch, groups, gamma=GAMMA)  # AW's default rew_i is the return-to-go
         buffer.extend(batch.reshape(-1))
         for g, loss in losses.items():
             loss.benchmark.update(batch, g)

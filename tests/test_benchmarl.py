@@ -188,8 +188,13 @@ class TestOneChange:
 
     def test_example_summary(self, tmp_path, capsys):
         summary = _example()["main"](
-            ["--episodes", "16", "--num-envs", "4", "--method", "ma-d", "--out", str(tmp_path)]
+            [
+                *("--episodes", "16", "--num-envs", "4", "--method", "ma-d", "--seed", "3"),
+                "--out",
+                str(tmp_path),
+            ]
         )
+        assert summary["seed"] == 3
         assert summary["changes_fired"] == [(1, 8)]
         assert summary["screening"] == {"adversary": None, "agent": None}  # plain MADDPG
         assert summary["env_steps_per_s"] > 0

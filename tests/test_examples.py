@@ -52,6 +52,8 @@ def test_dynamic_env_demo(tmp_path, capsys, monkeypatch, backend):
 
 
 def test_components_in_torchrl(capsys, monkeypatch):
+    from torchrl.objectives import DDPGLoss
+
     namespace = runpy.run_path(str(EXAMPLES / "components_in_torchrl.py"), run_name="example")
     main = namespace["main"]
     noise = []
@@ -62,9 +64,24 @@ def test_components_in_torchrl(capsys, monkeypatch):
             noise.append(self)
 
     monkeypatch.setitem(main.__globals__, "AdditiveGaussianModule", RecordedNoise)
+    # one discount for the TD target and AW's return-to-go, as the runner's (0.99 against 0.95)
+    gammas = {"td": set(), "aw": set()}
+    make_estimator, add_returns = DDPGLoss.make_value_estimator, namespace["add_return_keys"]
+
+    def estimator(self, *args, **kwargs):
+        gammas["td"].add(kwargs["gamma"])
+        return make_estimator(self, *args, **kwargs)
+
+    def returns(batch, groups, *, gamma):
+        gammas["aw"].add(gamma)
+        return add_returns(batch, groups, gamma=gamma)
+
+    monkeypatch.setattr(DDPGLoss, "make_value_estimator", estimator)
+    monkeypatch.setitem(main.__globals__, "add_return_keys", returns)
     with warnings.catch_warnings():  # torchrl 0.15's collector warns about unset transforms
         warnings.filterwarnings("error", message=".*auto_register_policy_transforms")
         last = main(["--episodes", "60", "--num-envs", "10"])
+    assert gammas["td"] == gammas["aw"] == {0.95}
     out = capsys.readouterr().out
     assert "phase 1  screening True" in out  # the hook fired and ES started
     assert set(last) == {"adversary", "agent"}
