@@ -137,12 +137,19 @@ def _sampler_can_sample(sampler: Any, storage: Any, batch_size: int) -> bool:
     A sampler with its own ``can_sample`` (``ChangePointSampler``) is asked. torchrl's
     ``SamplerWithoutReplacement`` (and its subclasses) with ``drop_last=True`` needs a whole
     batch stored, as its ``sample()`` refuses less; any other sampler needs the storage to hold
-    anything. (torchrl 0.15's ``SliceSampler`` and ``SamplerEnsemble`` rules, which count
-    trajectory windows and ensemble members, are not mirrored.)
+    anything. torchrl 0.15's ``SliceSampler`` and ``SamplerEnsemble`` rules, which count
+    trajectory windows and ensemble members, are not mirrored: for those samplers the answer
+    is refused (``NotImplementedError``) rather than a guess that ``sample()`` may contradict.
     """
     ask = getattr(sampler, "can_sample", None)
     if ask is not None:
         return bool(ask(storage, batch_size))
+    if isinstance(sampler, (_rb.SliceSampler, _rb.SamplerEnsemble)):
+        raise NotImplementedError(
+            f"can_sample() with a {type(sampler).__name__} needs torchrl >= 0.14 (installed: "
+            f"{'.'.join(map(str, TORCHRL_VERSION))}), whose sampler counts the trajectories or "
+            "members that can serve the batch; call sample() and catch its error instead"
+        )
     if isinstance(sampler, _rb.SamplerWithoutReplacement) and sampler.drop_last:
         return len(storage) >= batch_size
     return len(storage) > 0
@@ -252,7 +259,8 @@ def expand_like(tensor: Any, shape: Any) -> Any:
     ``[B]`` or ``[B, 1]`` tensor over a ``[B, N]`` loss is each sample's for all its agents.
 
     Raises:
-        RuntimeError: the shapes cannot be matched (``torch.Tensor.expand``'s error).
+        ValueError: ``tensor`` has more non-singleton dimensions than the loss (as torchrl's).
+        RuntimeError: the shapes cannot be matched otherwise (``torch.Tensor.expand``'s error).
 
     Examples:
         >>> import torch
@@ -262,6 +270,11 @@ def expand_like(tensor: Any, shape: Any) -> Any:
     ndim = len(shape)
     while tensor.ndim > ndim and tensor.shape[-1] == 1:
         tensor = tensor.squeeze(-1)
+    if tensor.ndim > ndim:
+        raise ValueError(
+            f"A mask or weight of shape {tuple(tensor.shape)} cannot be applied to a loss of "
+            f"shape {tuple(shape)}: the mask has more non-singleton dimensions than the loss"
+        )
     if tensor.ndim < ndim:
         tensor = tensor.reshape(tensor.shape + (1,) * (ndim - tensor.ndim))
     return tensor.expand(shape)

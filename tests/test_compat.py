@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import importlib.metadata as md
+import math
 
 import pytest
 import torch
 import torchrl.collectors
 import torchrl.data
+import torchrl.objectives
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, RandomSampler, SamplerWithoutReplacement
 
@@ -117,6 +119,25 @@ class TestCanSample:
         assert rb.can_sample()
         assert rb.sample()["x"].shape == (4,)
 
+    def test_the_shim_refuses_what_it_cannot_answer(self):
+        """A SliceSampler's answer counts trajectories (torchrl >= 0.14): the shim refused
+        nothing and said True for two 3-step trajectories, then sample() raised."""
+
+        class Shimmed(compat._CanSample, torchrl.data.TensorDictReplayBuffer):
+            pass
+
+        rb = Shimmed(
+            storage=LazyTensorStorage(10),
+            sampler=torchrl.data.SliceSampler(num_slices=2, traj_key="t"),
+            batch_size=20,
+        )
+        rb.extend(TensorDict({"t": torch.tensor([0, 0, 0, 1, 1, 1])}, [6]))
+        if compat.HAS_BUFFER_CAN_SAMPLE:  # torchrl's sampler answers: no 10-step slice
+            assert not rb.can_sample()
+        else:
+            with pytest.raises(NotImplementedError, match=r"SliceSampler needs torchrl >= 0.14"):
+                rb.can_sample()
+
     @pytest.mark.skipif(not compat.HAS_BUFFER_CAN_SAMPLE, reason="needs torchrl's can_sample")
     @pytest.mark.parametrize("stored", [0, 3, 4])
     @pytest.mark.parametrize(
@@ -157,3 +178,21 @@ def test_extension_flag_means_prioritized_sampling_works():
     )
     rb.extend(_items(8, 0.0))
     assert rb.sample()["x"].shape == (4,)
+
+
+class TestExpandLike:
+    CASES = (((4,), (4, 3)), ((4, 1), (4, 3)), ((4, 3, 1), (4, 3)), ((4, 1, 1), (4,)))
+
+    @pytest.mark.parametrize(("mask", "loss"), CASES)
+    def test_broadcasts_as_torchrl(self, mask, loss):
+        mask = torch.arange(math.prod(mask), dtype=torch.float).reshape(mask)
+        out = compat.expand_like(mask, loss)
+        assert out.shape == loss
+        expand = getattr(torchrl.objectives.LossModule, "_expand_loss_mask", None)
+        if expand is not None:  # torchrl >= 0.14 has its own: the same answer
+            assert torch.equal(out, expand(mask, torch.zeros(loss)))
+
+    def test_refuses_a_mask_with_more_dimensions_than_the_loss(self):
+        # torch's bare "expand" RuntimeError before; torchrl's ValueError and reason now
+        with pytest.raises(ValueError, match=r"more non-singleton dimensions than the loss"):
+            compat.expand_like(torch.ones(4, 3, 2), (4, 3))
