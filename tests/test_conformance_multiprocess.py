@@ -60,6 +60,31 @@ class TestMultiprocessWrites:
         assert len(rb) == 140 and rb.window_size == 40 and rb.can_sample()
         assert (torch.cat([rb.sample()["tag"] for _ in range(5)]) == 1).all()
 
+    @pytest.mark.parametrize("how", ["share()", "shared=True"])
+    def test_a_shared_buffer_over_a_private_storage_shares_its_content_at_fork(self, how):
+        """shared=True (or share()) over a plain LazyTensorStorage shared the window only: a
+        forked writer's slots entered it, and every screened draw read memory that this
+        process never got (uninitialised floats). The content is now shared at the fork."""
+        rb = ScreenedReplayBuffer(
+            storage=LazyTensorStorage(200), batch_size=8, shared=how == "shared=True"
+        )
+        rb.extend(items(100, 0))
+        if how == "share()":
+            rb.share(True)
+        rb.mark_change()
+        assert _run_writers(rb) == ["ok", "ok"]
+        assert len(rb) == 140 and rb.window_size == 40
+        assert (torch.cat([rb.sample()["tag"] for _ in range(5)]) == 1).all()
+
+    def test_a_shared_window_refuses_a_writer_whose_storage_is_its_own(self):
+        """The storage first filled in the child (no shared_init): its content is the
+        child's alone, so its slots must not enter the window the parent screens."""
+        rb = ScreenedReplayBuffer(storage=LazyTensorStorage(200), batch_size=8, shared=True)
+        rb.mark_change()
+        (answer,) = _run_writers(rb, n=1)
+        assert answer.startswith("RuntimeError") and "content is private" in answer
+        assert rb.window_size == 0
+
     def test_a_shared_init_storage_shares_the_window_by_itself(self):
         rb = ScreenedReplayBuffer(storage=LazyTensorStorage(200, shared_init=True), batch_size=8)
         assert rb.sampler.is_shared

@@ -11,7 +11,10 @@ or a spawn that pickles the sampler), if the sampler has seen its storage and th
 content is shared too (memory-mapped, or in shared memory: TorchRL's ``_fork_safe()``).
 TorchRL's ``ReplayBuffer.share()`` never reaches the sampler, so this is the only moment a plain
 buffer's window can be shared; a window over a private storage stays private, and the other
-process's writes are refused rather than recorded for data this process never gets.
+process's writes are refused rather than recorded for data this process never gets. A window
+shared on request (``ScreenedReplayBuffer(shared=True)``, ``share()``,
+``sampler.share_memory_()``) takes its storage's content into shared memory at the fork
+instead, and a process whose copy of the content is still private is refused.
 """
 
 from __future__ import annotations
@@ -78,6 +81,22 @@ def _content_shared(storage: Any) -> bool:
     )
 
 
+def _share_content(storage: Any) -> None:
+    """Put a tensor storage's CPU content into shared memory, so that a forked process's
+    writes reach this one: TorchRL's ``_share_memory_()`` where it has one (0.15), else the
+    same by hand."""
+    share = getattr(storage, "_share_memory_", None)
+    if share is not None:
+        share()
+        return
+    content = storage._storage
+    leaves = content.values(True, True) if is_tensor_collection(content) else tree_leaves(content)
+    for x in leaves:
+        cpu = isinstance(x, torch.Tensor) and x.device.type == "cpu"
+        if cpu and not isinstance(x, MemoryMappedTensor) and not x.is_shared():
+            x.share_memory_()
+
+
 class WindowState:
     """State, pickling and sharing of a :class:`~ace_torchrl.data.ChangePointSampler`'s window
     (the attributes ``_window``, ``_member``, ``_m``, ``_meta``, ``_capacity``, ``_min_window``,
@@ -119,7 +138,7 @@ class WindowState:
         the storage it last saw is one whose content the other process shares (a spawn's
         pickling puts an initialized tensor storage into shared memory by itself). Otherwise
         the copy refuses writes while screening."""
-        if self._shared or os.getpid() != self._owner_pid or self._capacity is None:
+        if os.getpid() != self._owner_pid or self._capacity is None:
             return
         storage = self._storage_ref() if self._storage_ref is not None else None
         if storage is None or not getattr(storage, "initialized", False):
@@ -128,22 +147,43 @@ class WindowState:
             return  # not a tensor storage (a ListStorage cannot be shared)
         if getattr(storage, "_compilable", False):
             return  # a compilable storage's writes stay in the process that makes them
-        if spawn or _content_shared(storage):
+        if self._shared:  # asked for (shared=True, share()): a forked writer's data must arrive
+            if not spawn and not _content_shared(storage):
+                _share_content(storage)
+        elif spawn or _content_shared(storage):
             self.share_memory_()
 
     def _check_process(self, action: str = "write") -> None:
         """While screening, refuse a write (or draw) that this process's window copy would get
-        wrong."""
-        if not self._shared and os.getpid() != self._owner_pid:
-            raise RuntimeError(
-                f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
-                "the window lives in the owner process's private memory, so this process cannot "
-                "follow it (the sampler had not seen a storage whose content is shared when the "
-                "process started). Share the buffer before starting the processes ("
-                "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
-                "for a plain buffer, whose storage must be shared too: shared_init=True or a "
-                "memory-mapped storage)."
-            )
+        wrong, or that would put slots in a shared window whose data stays in this process."""
+        if os.getpid() == self._owner_pid:
+            return
+        if self._shared:
+            storage = self._storage_ref() if self._storage_ref is not None else None
+            if (
+                storage is not None
+                and getattr(storage, "initialized", False)
+                and getattr(storage, "_storage", None) is not None
+                and not _content_shared(storage)
+            ):
+                raise RuntimeError(
+                    f"ChangePointSampler: a {action} from process {os.getpid()} while "
+                    "screening, into a window shared with the owner process, but this "
+                    "process's copy of the storage's content is private: the owner would "
+                    "screen slots whose data it never gets. Initialize the storage in the owner "
+                    "before starting the processes (it is then shared at the fork), or use "
+                    "shared_init=True or a memory-mapped storage."
+                )
+            return
+        raise RuntimeError(
+            f"ChangePointSampler: a {action} from process {os.getpid()} while screening, but "
+            "the window lives in the owner process's private memory, so this process cannot "
+            "follow it (the sampler had not seen a storage whose content is shared when the "
+            "process started). Share the buffer before starting the processes ("
+            "ScreenedReplayBuffer(shared=True) or rb.share(), or sampler.share_memory_() "
+            "for a plain buffer, whose storage must be shared too: shared_init=True or a "
+            "memory-mapped storage)."
+        )
 
     def state_dict(self) -> dict[str, Any]:
         n = self.window_size
