@@ -328,6 +328,27 @@ class TestEnsemble:
             batch = ens.sample()
             assert (batch[("index", "buffer_ids")] == 0).all() and (batch["tag"] == 1).all()
 
+    @pytest.mark.skipif(
+        TORCHRL_VERSION < (0, 14), reason="SamplerEnsemble(p='sampleable') is torchrl >= 0.14"
+    )
+    def test_sampleable_weights_with_the_default_min_window(self):
+        """The ensemble weighs members by a sub-batch (4) and then draws all its sub-batches
+        (8) from the member it picked twice: with min_window taken per call, that member
+        (window 6) raised WindowTooSmallError on every sample(). The default is now the
+        buffer's batch_size."""
+        members = []
+        for _ in range(2):
+            rb = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
+            rb.extend(items(50, 0))
+            rb.mark_change()
+            members.append(rb)
+        assert members[0].sampler.min_window == 4
+        members[0].extend(items(6, 1, start=500))  # member 1's window stays empty
+        ens = ReplayBufferEnsemble(*members, batch_size=8, p="sampleable")
+        for _ in range(5):
+            batch = ens.sample()
+            assert (batch[("index", "buffer_ids")] == 0).all() and (batch["tag"] == 1).all()
+
 
 class TestPrefetch:
     def test_a_change_drops_prefetched_batches(self):

@@ -42,7 +42,10 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
             (MADDPG's buffer size).
         sampler: a :class:`ChangePointSampler` (or a factory of one); default one that reads
             its capacity from the storage.
-        min_window: forwarded to the default sampler (default: the batch size).
+        min_window: forwarded to the default sampler; default the buffer's ``batch_size``
+            when one is given (a fixed threshold, so that a ``ReplayBufferEnsemble`` drawing
+            several sub-batches from one member honours the count it was told), else each
+            ``sample()``'s batch size.
         screened_key: forwarded to the default sampler (default ``None``: batches carry the
             same keys as with ``RandomSampler``).
         **kwargs: the rest of :class:`~torchrl.data.TensorDictReplayBuffer`'s arguments
@@ -80,6 +83,9 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
         if storage is None:
             storage = LazyTensorStorage(1_000_000)
         if sampler is None:
+            batch_size = kwargs.get("batch_size")
+            if min_window is None and type(batch_size) is int and batch_size > 0:
+                min_window = batch_size
             sampler = ChangePointSampler(min_window=min_window, screened_key=screened_key)
         elif min_window is not None or screened_key is not None:
             raise ValueError(

@@ -104,7 +104,9 @@ class ChangePointSampler(WindowState, Sampler):
 
     Keyword Args:
         min_window: smallest window that may be sampled from; default the requested batch
-            size (DESIGN.md 2.4).
+            size of each call (DESIGN.md 2.4; ``ScreenedReplayBuffer`` passes its
+            ``batch_size``). Give it in a ``ReplayBufferEnsemble``, which draws several
+            sub-batches from a member in one call.
         screened_key: if set, ``sample()`` reports under this key, per item, whether it came
             from the post-change window (default ``None``: no extra info, as ``RandomSampler``).
 
