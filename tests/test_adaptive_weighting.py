@@ -241,6 +241,9 @@ class TestAdaptiveWeightingLoss:
         torch.testing.assert_close(aw._sample_rewards(td, torch.Size([4, 3])), reward.squeeze(-1))
         with pytest.raises(ValueError, match="does not match the per-sample actor loss"):
             aw._sample_rewards(td, torch.Size([4, 4]))
+        # a per-agent reward for a per-sample loss: expand_like's ValueError, told as AW's
+        with pytest.raises(ValueError, match=r"set the reward key with set_keys\(reward="):
+            aw._sample_rewards(td, torch.Size([4]))
 
     def test_apply_visits_every_module_once(self):
         """``named_children`` lists the targets for SoftUpdate; ``apply`` (an initialiser, say)

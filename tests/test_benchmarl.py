@@ -326,12 +326,36 @@ class TestCommandLine:
         assert out.returncode == 0, out.stderr[-2000:]
         assert "set for the task" not in out.stdout
         assert "frames=300 " in out.stdout
+        # so are another length (max_n_iters) and a WANDB_MODE of the user's
+        out = self._run(
+            [*args, "experiment.max_n_iters=3"], tmp_path, {**env, "WANDB_MODE": "disabled"}
+        )
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert "set for the task" not in out.stdout
+        assert f"frames={3 * NUM_ENVS * 25} " in out.stdout
 
     def test_one_command_runs_with_the_change(self, tmp_path):
         out = self._run(self.TINY, tmp_path)
         assert out.returncode == 0, out.stderr[-2000:]
         assert "changes_fired=[(1, 8)]" in out.stdout
         assert "env_steps_per_s=" in out.stdout
+
+    def test_only_benchmarls_own_experiment_config_is_fitted(self, monkeypatch):
+        """`experiment=mine` brings its own max_n_frames: it is the user's, not replaced."""
+        from omegaconf import OmegaConf
+
+        from ace_torchrl.integrations.benchmarl.__main__ import _ace_defaults
+
+        monkeypatch.setenv("WANDB_MODE", "offline")
+        task = {"backend": "vmas", "episodes": None, "max_steps": 25, "reward": None}
+        cfg = OmegaConf.create(
+            {"task": task, "experiment": {"max_n_frames": 1000, "loggers": ["csv"]}}
+        )
+        assert _ace_defaults(cfg, "ablation", set(), "mine") == []
+        assert cfg.experiment.max_n_frames == 1000
+        assert _ace_defaults(cfg, "ablation", set(), "base_experiment") == [
+            "experiment.max_n_frames=750000"
+        ]
 
     def test_a_restored_run_reports_only_what_it_did(self, tmp_path):
         args = [

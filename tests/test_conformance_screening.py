@@ -349,6 +349,21 @@ class TestEnsemble:
             batch = ens.sample()
             assert (batch[("index", "buffer_ids")] == 0).all() and (batch["tag"] == 1).all()
 
+    def test_the_default_min_window_is_the_loading_buffers(self):
+        """The default stands in for None; it is not saved, so a buffer with another
+        batch_size that loads the state keeps its own (an explicit min_window is saved)."""
+        saved = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=32)
+        saved.extend(items(50, 0))
+        saved.mark_change()
+        loaded = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+        loaded.load_state_dict(saved.state_dict())
+        assert loaded.sampler.min_window == 8 and loaded.sampler.screening
+        explicit = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+        saved = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=32, min_window=5)
+        saved.extend(items(50, 0))
+        explicit.load_state_dict(saved.state_dict())
+        assert explicit.sampler.min_window == 5
+
 
 class TestPrefetch:
     def test_a_change_drops_prefetched_batches(self):

@@ -170,9 +170,10 @@ class WindowState:
                     f"ChangePointSampler: a {action} from process {os.getpid()} while "
                     "screening, into a window shared with the owner process, but this "
                     "process's copy of the storage's content is private: the owner would "
-                    "screen slots whose data it never gets. Initialize the storage in the owner "
-                    "before starting the processes (it is then shared at the fork), or use "
-                    "shared_init=True or a memory-mapped storage."
+                    "screen slots whose data it never gets. The content was not in shared "
+                    "memory when this process started: fill the storage in the owner first (it "
+                    "is then moved there at the fork, unless that failed, e.g. a full "
+                    "/dev/shm), or use shared_init=True or a memory-mapped storage."
                 )
             return
         raise RuntimeError(

@@ -83,10 +83,10 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
         if storage is None:
             storage = LazyTensorStorage(1_000_000)
         if sampler is None:
+            sampler = ChangePointSampler(min_window=min_window, screened_key=screened_key)
             batch_size = kwargs.get("batch_size")
             if min_window is None and type(batch_size) is int and batch_size > 0:
-                min_window = batch_size
-            sampler = ChangePointSampler(min_window=min_window, screened_key=screened_key)
+                sampler._default_min_window = batch_size  # fixed, not saved with the state
         elif min_window is not None or screened_key is not None:
             raise ValueError(
                 "min_window and screened_key are sampler options: pass them to ChangePointSampler"

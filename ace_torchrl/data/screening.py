@@ -145,6 +145,9 @@ class ChangePointSampler(WindowState, Sampler):
     """
 
     requires_shared_state = True
+    # a buffer's batch size standing in for min_window=None (set by ScreenedReplayBuffer): not
+    # in the state, so a buffer that loads this sampler's state keeps its own
+    _default_min_window: int | None = None
 
     def __init__(
         self,
@@ -185,8 +188,9 @@ class ChangePointSampler(WindowState, Sampler):
 
     @property
     def min_window(self) -> int | None:
-        """The smallest window that may be sampled from (``None``: the batch size)."""
-        return self._min_window
+        """The smallest window that may be sampled from (``None``: each call's batch size);
+        the buffer's batch size where ``ScreenedReplayBuffer`` set it as the default."""
+        return self._min_window if self._min_window is not None else self._default_min_window
 
     @property
     def num_changes(self) -> int:
@@ -398,7 +402,8 @@ class ChangePointSampler(WindowState, Sampler):
 
     # -------------------------------------------------------------------- read path
     def _required(self, batch_size: int) -> int:
-        return self._min_window if self._min_window is not None else batch_size
+        fixed = self.min_window
+        return fixed if fixed is not None else batch_size
 
     def can_sample(self, storage: Storage, batch_size: int) -> bool:
         self._see(storage)
@@ -457,5 +462,5 @@ class ChangePointSampler(WindowState, Sampler):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(screening={self.screening}, window_size={self.window_size}, "
-            f"capacity={self._capacity}, min_window={self._min_window})"
+            f"capacity={self._capacity}, min_window={self.min_window})"
         )

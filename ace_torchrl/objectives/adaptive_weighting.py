@@ -403,7 +403,7 @@ class AdaptiveWeightingLoss(LossModule):
         if reward.shape != shape:
             try:  # [B, 1] for [B]; a shared [B] or [B, 1] for per-agent [B, N]
                 reward = expand_like(reward, shape)
-            except RuntimeError:
+            except (RuntimeError, ValueError):
                 raise ValueError(
                     f"reward at {key} has shape {tuple(reward.shape)}, which does not match the "
                     f"per-sample actor loss {tuple(shape)}; set the reward key with "

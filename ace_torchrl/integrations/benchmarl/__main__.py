@@ -6,15 +6,19 @@ BenchMARL algorithm runs on the dynamic tasks this way (``algorithm=maddpg`` is 
 MA-D), and ``maddpg_ace`` on any BenchMARL task (without changes, ES and AW stay off).
 
 Two of BenchMARL's experiment defaults are adapted to an ``ace/<preset>`` task unless the
-command line sets them: ``experiment.max_n_frames`` becomes the task's schedule (its episodes
-x ``max_steps``, 750,000 frames for a paper-scale preset, not BenchMARL's 3,000,000, which
-would train 2.25M frames past the last change), and a ``wandb`` logger logs offline when there
+command line sets them: with BenchMARL's ``base_experiment`` and neither
+``experiment.max_n_frames`` nor ``experiment.max_n_iters`` given, ``max_n_frames`` becomes
+the task's schedule (its episodes x ``max_steps``, 750,000 frames for a paper-scale preset,
+not BenchMARL's 3,000,000, which would train 2.25M frames past the last change; the
+collector rounds it up to whole batches), and a ``wandb`` logger logs offline when there
 is no wandb account or no network (``wandb_extra_kwargs.offline``), as ``ace-torchrl train``
-does, instead of stopping with wandb's "No API key configured".
+does, instead of stopping with wandb's "No API key configured" (a ``WANDB_MODE`` in the
+environment, or ``offline``/``mode`` in ``wandb_extra_kwargs``, is left as it is).
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import hydra
@@ -27,17 +31,21 @@ from ace_torchrl.integrations.benchmarl import ENV_NAME, AceTagTask, EnvChangeCa
 from ace_torchrl.integrations.benchmarl.registry import CONF_DIR
 
 
-def _ace_defaults(cfg: DictConfig, preset: str, given: set[str]) -> list[str]:
+def _ace_defaults(cfg: DictConfig, preset: str, given: set[str], experiment: str) -> list[str]:
     """Fit BenchMARL's experiment defaults to the task (see the module docstring); returns
-    what was set, as overrides."""
+    what was set, as overrides. Only BenchMARL's own experiment config (``base_experiment``)
+    is fitted, and only where the command line sets neither ``max_n_frames`` nor
+    ``max_n_iters`` (another length the user chose)."""
     notes = []
-    if "experiment.max_n_frames" not in given:
+    lengths = {"experiment.max_n_frames", "experiment.max_n_iters"}
+    if experiment == "base_experiment" and not lengths & given:
         task = AceTagTask[preset.upper()].get_task(OmegaConf.to_container(cfg.task))
         frames = task.schedule().num_episodes * task.options.max_steps
         cfg.experiment.max_n_frames = frames
         notes.append(f"experiment.max_n_frames={frames}")
     extra = cfg.experiment.get("wandb_extra_kwargs") or {}
-    asked = "offline" in extra or "mode" in extra
+    # asked already: in the config, or by WANDB_MODE (offline, or disabled: no run at all)
+    asked = "offline" in extra or "mode" in extra or bool(os.environ.get("WANDB_MODE"))
     if "wandb" in cfg.experiment.loggers and not asked and not wandb_online():
         cfg.experiment.wandb_extra_kwargs = {**extra, "offline": True}
         notes.append("experiment.wandb_extra_kwargs.offline=true (no wandb account or network)")
@@ -53,7 +61,8 @@ def main(cfg: DictConfig) -> None:
     ace = task_name.split("/")[0] == ENV_NAME
     if ace:
         given = {o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task}
-        for note in _ace_defaults(cfg, task_name.split("/", 1)[1], given):
+        preset = task_name.split("/", 1)[1]
+        for note in _ace_defaults(cfg, preset, given, choices.experiment):
             print(f"set for the task: {note}")
     print(f"\nAlgorithm: {algorithm_name}, Task: {task_name}")
     print("\nLoaded config:\n")
