@@ -18,9 +18,11 @@ REPORTS = Path(__file__).resolve().parents[1] / "reports"
 
 @pytest.mark.parametrize(
     "setting",
-    [  # ~20, ~20 and ~65 s
+    [  # ~20, ~25, ~20, ~10 and ~65 s
         "obstacles",
         pytest.param("compound", marks=pytest.mark.slow),
+        pytest.param("agents_bunker", marks=pytest.mark.slow),
+        pytest.param("agents_bunker/mpe2", marks=pytest.mark.slow),
         pytest.param("continuous_2", marks=pytest.mark.slow),
     ],
 )
