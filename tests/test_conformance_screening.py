@@ -334,16 +334,18 @@ class TestEnsemble:
     def test_sampleable_weights_with_the_default_min_window(self):
         """The ensemble weighs members by a sub-batch (4) and then draws all its sub-batches
         (8) from the member it picked twice: with min_window taken per call, that member
-        (window 6) raised WindowTooSmallError on every sample(). The default is now the
-        buffer's batch_size."""
+        (window 6) raised WindowTooSmallError on every sample(). A draw now waits for at
+        most the buffer's batch_size; a smaller one still needs only its own size."""
         members = []
         for _ in range(2):
             rb = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=4)
             rb.extend(items(50, 0))
             rb.mark_change()
             members.append(rb)
-        assert members[0].sampler.min_window == 4
-        members[0].extend(items(6, 1, start=500))  # member 1's window stays empty
+        members[0].extend(items(1, 1, start=499))
+        assert members[0].can_sample(1) and not members[0].can_sample(2)  # as per call
+        members[0].extend(items(5, 1, start=500))  # member 1's window stays empty
+        assert members[0].can_sample(16)  # one batch of 4 is enough
         ens = ReplayBufferEnsemble(*members, batch_size=8, p="sampleable")
         for _ in range(5):
             batch = ens.sample()
@@ -357,7 +359,9 @@ class TestEnsemble:
         saved.mark_change()
         loaded = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
         loaded.load_state_dict(saved.state_dict())
-        assert loaded.sampler.min_window == 8 and loaded.sampler.screening
+        assert loaded.sampler.min_window is None and loaded.sampler.screening
+        loaded.extend(items(8, 1, start=500))
+        assert loaded.can_sample(32)  # its own batch of 8 caps the wait, not the saved 32
         explicit = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
         saved = ScreenedReplayBuffer(storage=LazyTensorStorage(100), batch_size=32, min_window=5)
         saved.extend(items(50, 0))

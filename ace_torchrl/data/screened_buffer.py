@@ -42,10 +42,11 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
             (MADDPG's buffer size).
         sampler: a :class:`ChangePointSampler` (or a factory of one); default one that reads
             its capacity from the storage.
-        min_window: forwarded to the default sampler; default the buffer's ``batch_size``
-            when one is given (a fixed threshold, so that a ``ReplayBufferEnsemble`` drawing
-            several sub-batches from one member honours the count it was told), else each
-            ``sample()``'s batch size.
+        min_window: forwarded to the default sampler; default each ``sample()``'s batch
+            size, but at most the buffer's ``batch_size`` when one is given: one batch of new
+            transitions is enough for any draw (so a ``ReplayBufferEnsemble``, which draws
+            several sub-batches from one member in one call, samples a member it counted as
+            able to serve one).
         screened_key: forwarded to the default sampler (default ``None``: batches carry the
             same keys as with ``RandomSampler``).
         **kwargs: the rest of :class:`~torchrl.data.TensorDictReplayBuffer`'s arguments
@@ -86,7 +87,7 @@ class ScreenedReplayBuffer(TensorDictReplayBuffer):
             sampler = ChangePointSampler(min_window=min_window, screened_key=screened_key)
             batch_size = kwargs.get("batch_size")
             if min_window is None and type(batch_size) is int and batch_size > 0:
-                sampler._default_min_window = batch_size  # fixed, not saved with the state
+                sampler._default_min_window = batch_size  # a draw's cap; not in the state
         elif min_window is not None or screened_key is not None:
             raise ValueError(
                 "min_window and screened_key are sampler options: pass them to ChangePointSampler"

@@ -104,9 +104,10 @@ class ChangePointSampler(WindowState, Sampler):
 
     Keyword Args:
         min_window: smallest window that may be sampled from; default the requested batch
-            size of each call (DESIGN.md 2.4; ``ScreenedReplayBuffer`` passes its
-            ``batch_size``). Give it in a ``ReplayBufferEnsemble``, which draws several
-            sub-batches from a member in one call.
+            size of each call (DESIGN.md 2.4), at most the buffer's ``batch_size`` in a
+            ``ScreenedReplayBuffer``. Give it in a plain buffer that is a
+            ``ReplayBufferEnsemble`` member: the ensemble draws several sub-batches from one
+            member in one call.
         screened_key: if set, ``sample()`` reports under this key, per item, whether it came
             from the post-change window (default ``None``: no extra info, as ``RandomSampler``).
 
@@ -145,7 +146,7 @@ class ChangePointSampler(WindowState, Sampler):
     """
 
     requires_shared_state = True
-    # a buffer's batch size standing in for min_window=None (set by ScreenedReplayBuffer): not
+    # with min_window=None, the most a draw waits for (ScreenedReplayBuffer's batch_size): not
     # in the state, so a buffer that loads this sampler's state keeps its own
     _default_min_window: int | None = None
 
@@ -188,9 +189,9 @@ class ChangePointSampler(WindowState, Sampler):
 
     @property
     def min_window(self) -> int | None:
-        """The smallest window that may be sampled from (``None``: each call's batch size);
-        the buffer's batch size where ``ScreenedReplayBuffer`` set it as the default."""
-        return self._min_window if self._min_window is not None else self._default_min_window
+        """The smallest window that may be sampled from (``None``: each call's batch size, at
+        most the buffer's where ``ScreenedReplayBuffer`` gave it one)."""
+        return self._min_window
 
     @property
     def num_changes(self) -> int:
@@ -402,8 +403,11 @@ class ChangePointSampler(WindowState, Sampler):
 
     # -------------------------------------------------------------------- read path
     def _required(self, batch_size: int) -> int:
-        fixed = self.min_window
-        return fixed if fixed is not None else batch_size
+        if self._min_window is not None:
+            return self._min_window
+        if self._default_min_window is not None:  # one buffer batch is enough for any draw
+            return min(batch_size, self._default_min_window)
+        return batch_size
 
     def can_sample(self, storage: Storage, batch_size: int) -> bool:
         self._see(storage)
@@ -462,5 +466,5 @@ class ChangePointSampler(WindowState, Sampler):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(screening={self.screening}, window_size={self.window_size}, "
-            f"capacity={self._capacity}, min_window={self.min_window})"
+            f"capacity={self._capacity}, min_window={self._min_window})"
         )
