@@ -410,15 +410,27 @@ def _edit_metrics(run_dir, episode: int, column: str, delta: float) -> None:
 
 
 def test_each_seed_is_checked_to_be_the_same_run_up_to_the_change(tree, tree_report):
-    # ma-s and ma-d train alike until the change; ace-d (AW) is a group of its own
-    assert tree_report["pairing"] == {"groups": [["ma-d", "ma-s"]], "pairs": 4, "unpaired": []}
-    assert "4 of 4 runs are identical to their seed's reference" in markdown(tree_report, [])
+    # ma-s, ma-d and ace-d train alike until the change: AW acts only from a change on (it
+    # was a group of its own, so ACE-D's pairing with MA-D, the headline one, went unchecked)
+    assert tree_report["pairing"] == {
+        "groups": [["ace-d", "ma-d", "ma-s"]],
+        "pairs": 8,
+        "unpaired": [],
+    }
+    assert "8 of 8 runs are identical to their seed's reference" in markdown(tree_report, [])
     _edit_metrics(tree / "ma-s" / "seed1", 4_000, "hunters_return", 1e-3)  # training, before
     _edit_metrics(tree / "ma-s" / "seed2", 10_000, "eval_TT_prey", 1e-3)  # the change's point
     _edit_metrics(tree / "ma-s" / "seed3", 10_500, "eval_TT_hunters", 5.0)  # after: allowed
-    _edit_metrics(tree / "ace-d" / "seed0", 500, "eval_TT_hunters", 5.0)  # no reference
+    _edit_metrics(tree / "ace-d" / "seed0", 500, "eval_TT_hunters", 5.0)  # AW's, before
     report = build_report(tree)
     assert report["pairing"]["unpaired"] == [
+        {
+            "run": "ace-d/seed0",
+            "against": "ma-d/seed0",
+            "seed": 0,
+            "episode": 500,
+            "change": CHANGE,
+        },
         {
             "run": "ma-s/seed1",
             "against": "ma-d/seed1",
@@ -435,7 +447,7 @@ def test_each_seed_is_checked_to_be_the_same_run_up_to_the_change(tree, tree_rep
         },
     ]
     text = markdown(report, [])
-    assert "2 of 4 runs are identical" in text
+    assert "5 of 8 runs are identical" in text
     assert "`ma-s/seed1` left `ma-d/seed1` at episode 4,000 (change at 10,000)" in text
     assert report["runs"] == tree_report["runs"]  # flagged, never dropped
 
@@ -445,9 +457,15 @@ def test_the_odd_run_is_named_even_when_it_is_ma_d(tree):
         write_run(tree, "es", seed, curve(25.0, 2000.0, seed))
     _edit_metrics(tree / "ma-d" / "seed0", 2_000, "prey_return", 1e-3)
     pairing = build_report(tree)["pairing"]
-    assert pairing["groups"] == [["es", "ma-d", "ma-s"]] and pairing["pairs"] == 8
+    assert pairing["groups"] == [["ace-d", "es", "ma-d", "ma-s"]] and pairing["pairs"] == 12
     assert pairing["unpaired"] == [
-        {"run": "ma-d/seed0", "against": "es/seed0", "seed": 0, "episode": 2_000, "change": CHANGE}
+        {
+            "run": "ma-d/seed0",
+            "against": "ace-d/seed0",
+            "seed": 0,
+            "episode": 2_000,
+            "change": CHANGE,
+        }
     ]
 
 

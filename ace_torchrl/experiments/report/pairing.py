@@ -2,7 +2,8 @@
 
 The paired comparisons assume that every method's seed s plays the same run until the first
 change. That holds by construction for methods that train alike until then (the same
-sampler family, with or without Adaptive Weighting, triggered by the schedule), on one
+sampler family, with or without Adaptive Weighting, which acts only from a change on, and
+triggered by the schedule), on one
 platform, when no resume drew other episodes. :func:`pairing` checks it on what the runs
 recorded: for each seed and each group of methods that train alike before the first change,
 the training returns and the evaluation curve up to that change must be identical. A run
@@ -51,14 +52,14 @@ def prefix_group(config: dict[str, Any]) -> str | None:
         return None
     if method.trigger != "schedule":
         return None
-    ignore = set(_NOT_BEFORE_THE_CHANGE)
-    if not method.adaptive_weighting:
-        ignore |= {k for k in config if k.startswith("aw_")}
+    # AW acts from a change on (AdaptiveWeightingLoss is exactly the wrapped loss until
+    # on_change(), its redraws on a stream of their own), so its settings act only after it
+    ignore = set(_NOT_BEFORE_THE_CHANGE) | {k for k in config if k.startswith("aw_")}
     if method.sampler != "per":
         ignore |= {k for k in config if k.startswith("per_")}
     kept = {k: v for k, v in config.items() if k not in ignore}
     family = "per" if method.sampler == "per" else "uniform"  # screening starts at a change
-    return json.dumps([family, method.adaptive_weighting, kept], sort_keys=True, default=str)
+    return json.dumps([family, kept], sort_keys=True, default=str)
 
 
 def _prefix(record: RunRecord, until: int) -> dict[str, np.ndarray]:
