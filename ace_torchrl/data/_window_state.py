@@ -62,6 +62,21 @@ def _share_before_fork() -> None:
 os.register_at_fork(before=_share_before_fork)
 
 
+def _private_leaves(storage: Any) -> list[torch.Tensor]:
+    """The tensor storage's CPU leaves that another process would not see written: neither in
+    shared memory nor memory-mapped."""
+    content = storage._storage
+    leaves = content.values(True, True) if is_tensor_collection(content) else tree_leaves(content)
+    return [
+        x
+        for x in leaves
+        if isinstance(x, torch.Tensor)
+        and x.device.type == "cpu"
+        and not x.is_shared()
+        and not isinstance(x, MemoryMappedTensor)
+    ]
+
+
 def _content_shared(storage: Any) -> bool:
     """Whether another process sees this tensor storage's writes: TorchRL's ``_fork_safe()``
     where it has one (0.15), else the same test: every CPU leaf memory-mapped or shared."""
@@ -70,15 +85,7 @@ def _content_shared(storage: Any) -> bool:
     fork_safe = getattr(storage, "_fork_safe", None)
     if fork_safe is not None:
         return bool(fork_safe())
-    content = storage._storage
-    leaves = content.values(True, True) if is_tensor_collection(content) else tree_leaves(content)
-    return all(
-        not isinstance(x, torch.Tensor)
-        or x.device.type != "cpu"
-        or x.is_shared()
-        or isinstance(x, MemoryMappedTensor)
-        for x in leaves
-    )
+    return not _private_leaves(storage)
 
 
 def _share_content(storage: Any) -> None:
@@ -89,12 +96,8 @@ def _share_content(storage: Any) -> None:
     if share is not None:
         share()
         return
-    content = storage._storage
-    leaves = content.values(True, True) if is_tensor_collection(content) else tree_leaves(content)
-    for x in leaves:
-        cpu = isinstance(x, torch.Tensor) and x.device.type == "cpu"
-        if cpu and not isinstance(x, MemoryMappedTensor) and not x.is_shared():
-            x.share_memory_()
+    for x in _private_leaves(storage):
+        x.share_memory_()
 
 
 class WindowState:
@@ -140,11 +143,9 @@ class WindowState:
         the copy refuses writes while screening."""
         if os.getpid() != self._owner_pid or self._capacity is None:
             return
-        storage = self._storage_ref() if self._storage_ref is not None else None
-        if storage is None or not getattr(storage, "initialized", False):
-            return
-        if getattr(storage, "_storage", None) is None or self._capacity >= 2**31:
-            return  # not a tensor storage (a ListStorage cannot be shared)
+        storage = self._seen_tensor_storage()
+        if storage is None or self._capacity >= 2**31:
+            return  # none yet, or not a tensor storage (a ListStorage cannot be shared)
         if getattr(storage, "_compilable", False):
             return  # a compilable storage's writes stay in the process that makes them
         if self._shared:  # asked for (shared=True, share()): a forked writer's data must arrive
@@ -153,19 +154,21 @@ class WindowState:
         elif spawn or _content_shared(storage):
             self.share_memory_()
 
+    def _seen_tensor_storage(self) -> Any:
+        """The storage this sampler last saw, if it is an initialized tensor storage."""
+        storage = self._storage_ref() if self._storage_ref is not None else None
+        if storage is None or not getattr(storage, "initialized", False):
+            return None
+        return storage if getattr(storage, "_storage", None) is not None else None
+
     def _check_process(self, action: str = "write") -> None:
         """While screening, refuse a write (or draw) that this process's window copy would get
         wrong, or that would put slots in a shared window whose data stays in this process."""
         if os.getpid() == self._owner_pid:
             return
         if self._shared:
-            storage = self._storage_ref() if self._storage_ref is not None else None
-            if (
-                storage is not None
-                and getattr(storage, "initialized", False)
-                and getattr(storage, "_storage", None) is not None
-                and not _content_shared(storage)
-            ):
+            storage = self._seen_tensor_storage()
+            if storage is not None and not _content_shared(storage):
                 raise RuntimeError(
                     f"ChangePointSampler: a {action} from process {os.getpid()} while "
                     "screening, into a window shared with the owner process, but this "
