@@ -515,6 +515,48 @@ def test_a_resumed_wandb_run_continues_the_same_wandb_run(tmp_path, monkeypatch)
     assert seen[-1].kwargs["run_id"] is None  # no wandb: no id
 
 
+class _Crash(BaseException):
+    """A crash in the middle of a run (not an ``Exception``: the logger's guard lets it by)."""
+
+
+class _StepRecorder:
+    def __init__(self, steps: list, crash_at: int | None = None) -> None:
+        self.steps, self.crash_at = steps, crash_at
+
+    def log_metrics(self, metrics, step=None) -> None:
+        self.steps.append(("train", step))
+        if step == self.crash_at:
+            raise _Crash
+
+    def log_scalar(self, name, value, step=None) -> None:
+        self.steps.append((name, step))
+
+
+def test_a_resume_sends_the_logger_no_step_twice(tmp_path, monkeypatch):
+    """A crash at episode 40 resumes from the checkpoint at 20 and plays 30 and 40 again
+    (metrics.csv drops its rows after the checkpoint); wandb or TensorBoard already has them,
+    so they are not sent again, and the logger gets every step once."""
+    import ace_torchrl.experiments.runner as runner_module
+    from ace_torchrl.experiments.recording import SafeLogger
+
+    first, second = [], []
+    loggers = iter(
+        [SafeLogger(_StepRecorder(first, crash_at=40)), SafeLogger(_StepRecorder(second))]
+    )
+    monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Crash):
+        Run(config(run_dir, logger="wandb")).run()
+    assert latest_checkpoint(run_dir).name == "ckpt-000000020"
+    assert [int(r["episodes"]) for r in rows(run_dir)] == [10, 20, 30, 40]
+    Run.resume(run_dir).run()
+    assert [int(r["episodes"]) for r in rows(run_dir)] == list(range(10, 61, 10))
+    train = [step for name, step in first + second if name == "train"]
+    assert train == list(range(10, 61, 10))  # 30 and 40 once, before the crash
+    assert [step for name, step in second if name == "train"] == [50, 60]
+    assert [s for name, s in first + second if name == "env/phase"] == [20]  # the change, once
+
+
 def test_a_run_directory_is_run_by_one_process_at_a_time(tmp_path):
     # before, a resume beside a live run trained it a second time, racing on its files
     run_dir = tmp_path / "run"

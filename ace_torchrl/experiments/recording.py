@@ -47,6 +47,8 @@ class MetricsCSV:
     ) -> None:
         self.path = Path(path)
         self.columns = list(columns)
+        #: The rows a resume dropped (written after its checkpoint, played again now).
+        self.dropped: list[dict[str, str]] = []
         if keep_rows is not None and self.path.exists():
             self._truncate(keep_rows)
         self.rows = max(0, len(self.path.read_text().splitlines()) - 1) if self.path.exists() else 0
@@ -82,6 +84,8 @@ class MetricsCSV:
         """Keep the header and the first ``rows`` rows (a resume drops what came after its
         checkpoint), written atomically."""
         lines = self.path.read_text().splitlines(keepends=True)
+        if len(lines) > rows + 1:
+            self.dropped = list(csv.DictReader(lines[:1] + lines[rows + 1 :]))
         write_atomic(self.path, "".join(lines[: rows + 1]))
 
     def close(self) -> None:
@@ -89,11 +93,21 @@ class MetricsCSV:
 
 
 class SafeLogger:
-    """A TorchRL logger whose failures are logged once and otherwise ignored."""
+    """A TorchRL logger whose failures are logged once and otherwise ignored, and which a
+    resume keeps from getting the steps it already has (:meth:`skip_through`)."""
 
     def __init__(self, logger: Any) -> None:
         self.logger = logger
         self._failed = False
+        self._skip_through: int | None = None
+
+    def skip_through(self, step: int) -> None:
+        """Send nothing logged at ``step`` or before: a resume plays again the steps after its
+        checkpoint, which the logger already has (a resume is identical row for row)."""
+        self._skip_through = step
+
+    def _skipped(self, step: int | None) -> bool:
+        return step is not None and self._skip_through is not None and step <= self._skip_through
 
     def _guard(self, name: str, *args: Any, **kwargs: Any) -> None:
         if self._failed:
@@ -109,10 +123,12 @@ class SafeLogger:
             )
 
     def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
-        self._guard("log_scalar", name, value, step=step)
+        if not self._skipped(step):
+            self._guard("log_scalar", name, value, step=step)
 
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
-        self._guard("log_metrics", dict(metrics), step=step)
+        if not self._skipped(step):
+            self._guard("log_metrics", dict(metrics), step=step)
 
     def log_hparams(self, cfg: Mapping[str, Any]) -> None:
         self._guard("log_hparams", dict(cfg))

@@ -333,6 +333,9 @@ class Run(Persistence, ChangeActions, Records):
             except OSError as err:
                 unlock_run_dir(self.__dict__.pop("_run_lock", None))
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
+            replayed = [int(r["episodes"]) for r in self.metrics.dropped if r.get("episodes")]
+            if self.logger is not None and replayed:  # it has them from before the crash
+                self.logger.skip_through(max(replayed))
         progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
