@@ -376,3 +376,76 @@ class TestCommandLine:
     def test_an_unknown_option_is_named(self, tmp_path):
         out = self._run([*self.TINY, "+algorithm.aw_mod=robust"], tmp_path)
         assert out.returncode != 0 and "aw_mod" in out.stderr
+
+
+class Phases(Callback):
+    """Per iteration: the phases the batch was played in (any algorithm)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.phases: list[list[int]] = []
+
+    def on_batch_collected(self, batch):
+        self.phases.append(sorted(batch["phase"].unique().tolist()))
+
+
+class TestBenchmark:
+    """AceBenchmark: BenchMARL's Benchmark, each ace/ experiment with its own change callback."""
+
+    @staticmethod
+    def _benchmark(tmp_path, **kwargs):
+        from benchmarl.algorithms import MaddpgConfig
+        from benchmarl.models import MlpConfig
+
+        from ace_torchrl.integrations.benchmarl import AceBenchmark
+
+        experiment, _ = _tiny(tmp_path)  # its task and config: 24 episodes, the change at 8
+        return AceBenchmark(
+            algorithm_configs=[MaddpgConfig.get_from_yaml(), MaddpgAceConfig.get_from_yaml()],
+            model_config=MlpConfig.get_from_yaml(),
+            tasks=[experiment.task],
+            seeds={0},
+            experiment_config=experiment.config,
+            **kwargs,
+        )
+
+    def test_each_experiment_fires_the_change_with_its_own_callbacks(self, tmp_path):
+        benchmark = self._benchmark(tmp_path, callbacks=[Phases])
+        experiments = list(benchmark.get_experiments())
+        assert [e.algorithm_config.associated_class().__name__ for e in experiments] == [
+            "Maddpg",
+            "MaddpgAce",
+        ]
+        for experiment in experiments:
+            assert [type(c) for c in experiment.callbacks] == [EnvChangeCallback, Phases]
+        assert experiments[0].callbacks[0] is not experiments[1].callbacks[0]
+        assert experiments[0].callbacks[1] is not experiments[1].callbacks[1]
+        for experiment in experiments:  # BenchMARL's MADDPG too: the task changes for both
+            experiment.run()
+            change, record = experiment.callbacks
+            assert change.hook.fired == [(1, 8)]
+            assert record.phases == [[0], [0], [1], [1], [1], [1]]
+        buffer = experiments[1].replay_buffers["adversary"]
+        assert buffer.screening and (buffer.sample()["phase"] == 1).all()
+
+    def test_run_sequential_runs_what_get_experiments_builds(self, tmp_path, monkeypatch):
+        ran = []
+        monkeypatch.setattr(Experiment, "run", lambda self: ran.append(self.callbacks))
+        self._benchmark(tmp_path).run_sequential()
+        assert [[type(c) for c in callbacks] for callbacks in ran] == [[EnvChangeCallback]] * 2
+
+    def test_a_static_task_gets_no_change_callback(self, tmp_path):
+        from benchmarl.environments import VmasTask
+
+        benchmark = self._benchmark(tmp_path, callbacks=[Phases])
+        made = benchmark.experiment_callbacks(VmasTask.BALANCE.get_from_yaml())
+        assert [type(c) for c in made] == [Phases]
+        made = benchmark.experiment_callbacks(AceTagTask.ABLATION)  # the enum, as Benchmark takes
+        assert [type(c) for c in made] == [EnvChangeCallback, Phases]
+
+    def test_a_callback_instead_of_a_factory_is_refused(self, tmp_path):
+        with pytest.raises(TypeError, match=r"callbacks\[0\] is .*Phases.*one per experiment"):
+            self._benchmark(tmp_path, callbacks=[Phases()])
+        benchmark = self._benchmark(tmp_path, callbacks=[lambda: "not a callback"])
+        with pytest.raises(TypeError, match="returned 'not a callback', not a benchmarl"):
+            benchmark.experiment_callbacks(AceTagTask.ABLATION)

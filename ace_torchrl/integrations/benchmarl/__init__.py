@@ -22,6 +22,9 @@ From Python, as any BenchMARL experiment, with the callback that fires the chang
     )
     experiment.run()
 
+A BenchMARL ``Benchmark`` of several algorithms, tasks and seeds: :class:`AceBenchmark`
+(each experiment on an ``ace/`` task gets its own change callback).
+
 Needs ``pip install "ace-torchrl[benchmarl]"`` (BenchMARL 1.5.2 runs on torchrl 0.11).
 """
 
@@ -35,6 +38,7 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
     ) from err
 
 from ace_torchrl.integrations.benchmarl.algorithm import MaddpgAce, MaddpgAceConfig
+from ace_torchrl.integrations.benchmarl.benchmark import AceBenchmark
 from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback
 from ace_torchrl.integrations.benchmarl.registry import ALGORITHM_NAME, CONF_DIR, register
 from ace_torchrl.integrations.benchmarl.task import (
@@ -48,6 +52,7 @@ __all__ = [
     "ALGORITHM_NAME",
     "CONF_DIR",
     "ENV_NAME",
+    "AceBenchmark",
     "AceTagClass",
     "AceTagTask",
     "AceTagTaskConfig",

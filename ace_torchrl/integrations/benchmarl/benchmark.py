@@ -1,0 +1,115 @@
+"""BenchMARL's :class:`~benchmarl.benchmark.Benchmark` for the dynamic ``ace/`` tasks.
+
+BenchMARL's ``Benchmark`` builds its experiments without callbacks, and a dynamic task
+changes only through :class:`~ace_torchrl.integrations.benchmarl.EnvChangeCallback`, so
+its experiments would run in phase 0 throughout. :class:`AceBenchmark` is the same
+benchmark whose every experiment on an ``ace/`` task gets its own change callback.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence, Set
+from typing import Any
+
+from benchmarl.algorithms.common import AlgorithmConfig
+from benchmarl.benchmark import Benchmark
+from benchmarl.environments import Task, TaskClass
+from benchmarl.experiment import Callback, Experiment, ExperimentConfig
+from benchmarl.models.common import ModelConfig
+
+from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback
+from ace_torchrl.integrations.benchmarl.task import AceTagClass, AceTagTask
+
+__all__ = ["AceBenchmark"]
+
+
+class AceBenchmark(Benchmark):
+    """A BenchMARL benchmark whose experiments on ``ace/`` tasks fire their changes.
+
+    Every experiment it yields (:meth:`get_experiments`, so ``run_sequential`` too) is
+    BenchMARL's own, built as ``Benchmark`` builds it, with callbacks added: a fresh
+    :class:`EnvChangeCallback` where the task is an ``ace/`` task (others get none), then
+    one callback from each of ``callbacks``. A callback holds its experiment's state (the
+    phase reached, the AW detectors), so none is shared between experiments: ``callbacks``
+    are factories, called once per experiment.
+
+    Args:
+        algorithm_configs: the algorithms, as BenchMARL's ``Benchmark`` takes them.
+        model_config: the policy model's config.
+        tasks: the tasks (``Task`` members or built ``TaskClass`` es).
+        seeds: the seeds.
+        experiment_config: the experiment config, shared by every experiment.
+        critic_model_config: the critic model's config (default: ``model_config``).
+        callbacks: zero-argument callables, each returning a new BenchMARL ``Callback``.
+
+    Examples:
+        >>> from benchmarl.algorithms import MaddpgConfig
+        >>> from benchmarl.experiment import ExperimentConfig
+        >>> from benchmarl.models import MlpConfig
+        >>> from ace_torchrl.integrations.benchmarl import (
+        ...     AceBenchmark, AceTagTask, MaddpgAceConfig)
+        >>> benchmark = AceBenchmark(
+        ...     algorithm_configs=[MaddpgConfig.get_from_yaml(), MaddpgAceConfig.get_from_yaml()],
+        ...     model_config=MlpConfig.get_from_yaml(),
+        ...     tasks=[AceTagTask.ABLATION.get_task({"episodes": 24})],
+        ...     seeds={0, 1},
+        ...     experiment_config=ExperimentConfig.get_from_yaml(),
+        ... )  # doctest: +ELLIPSIS
+        Created benchmark with 4 experiments.
+        >>> benchmark.run_sequential()  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        algorithm_configs: Sequence[AlgorithmConfig],
+        model_config: ModelConfig,
+        tasks: Sequence[Task | TaskClass],
+        seeds: Set[int],
+        experiment_config: ExperimentConfig,
+        critic_model_config: ModelConfig | None = None,
+        *,
+        callbacks: Sequence[Callable[[], Callback]] = (),
+    ) -> None:
+        for i, factory in enumerate(callbacks):
+            if not callable(factory) or isinstance(factory, Callback):
+                raise TypeError(
+                    f"AceBenchmark: callbacks[{i}] is {factory!r}; give a zero-argument "
+                    "callable that returns a new Callback (e.g. the class), one per experiment"
+                )
+        super().__init__(
+            algorithm_configs,
+            model_config,
+            tasks,
+            seeds,
+            experiment_config,
+            critic_model_config=critic_model_config,
+        )
+        self.callbacks = tuple(callbacks)
+
+    def experiment_callbacks(self, task: Any) -> list[Callback]:
+        """The new callbacks of one experiment on ``task``."""
+        made = [EnvChangeCallback()] if isinstance(task, (AceTagClass, AceTagTask)) else []
+        for factory in self.callbacks:
+            callback = factory()
+            if not isinstance(callback, Callback):
+                raise TypeError(
+                    f"AceBenchmark: a callbacks factory returned {callback!r}, not a "
+                    "benchmarl.experiment.Callback"
+                )
+            made.append(callback)
+        return made
+
+    def get_experiments(self) -> Iterator[Experiment]:
+        """Yields one experiment at a time, in ``Benchmark``'s order, each with its callbacks."""
+        for algorithm_config in self.algorithm_configs:
+            for task in self.tasks:
+                for seed in self.seeds:
+                    yield Experiment(
+                        task=task,
+                        algorithm_config=algorithm_config,
+                        seed=seed,
+                        model_config=self.model_config,
+                        critic_model_config=self.critic_model_config,
+                        config=self.experiment_config,
+                        callbacks=self.experiment_callbacks(task),
+                    )
