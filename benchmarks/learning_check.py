@@ -5,8 +5,10 @@ layout) cannot be checked to float tolerance: the runs diverge chaotically. It m
 the learning outcome where it was instead. This reads a tree of fresh runs (``ma-d`` seeds
 0-2 on the ablation preset, made with the changed code) and checks that their mean hunters'
 and prey's final level after the change, and the final cross-play against a random
-opponent (TR: the hunters, RT: the prey), lie inside the 95% intervals of the committed
-report made with the old code (``reports/ablation/summary.json``).
+opponent (TR: the hunters, RT: the prey), lie inside the 95% intervals of a committed
+report (by default ``reports/ablation/summary.json``, rerun on 2026-12-24; the one made
+before #11's update paths, which the checks in docs/performance.md used, is
+``git show 9f98da3:reports/ablation/summary.json``).
 
     ace-torchrl sweep --preset ablation --methods ma-d --seeds 0-2 --runs-dir /tmp/check
     python benchmarks/learning_check.py /tmp/check/ablation   # last line: one JSON object

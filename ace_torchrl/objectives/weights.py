@@ -57,10 +57,10 @@ MODE_BOUNDS: dict[str, tuple[float, float]] = {
 #: or its episode's return; the benchmark is always computed on the same scale.
 AW_REWARDS: tuple[str, ...] = ("step", "return_to_go", "episode_return")
 #: The defaults of :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss` and the runner.
-#: Chosen by measurement at 5 seeds (``reports/ablation/``, docs "Results"): ``one_plus`` and
-#: ``rew_i="step"`` lift ACE-D's hunters' final level above these defaults only with weaker
-#: prey, and in the cross-play against random opponents no variant beats them for either team;
-#: ``robust`` is also the only mode whose weight means the same thing for any sign of reward.
+#: Chosen by measurement at 5 seeds (``reports/ablation/``, docs "Results"): in the first
+#: ablation no variant beat them for either team against random opponents; in its rerun
+#: (2026-12-24) ``one_plus``'s prey do, with a lower hunters' level. ``robust`` is the only
+#: mode whose weight means the same thing for any sign of reward.
 DEFAULT_AW_MODE: AWMode = "robust"
 DEFAULT_AW_REWARD: AWReward = "return_to_go"
 
