@@ -22,13 +22,14 @@ BESIDE = {"ablation": ("mpe2/runs", "mpe2")}
 
 @pytest.mark.parametrize(
     "setting",
-    [  # ~20, ~25, ~20, ~10, ~65 and ~90 s
+    [  # ~20, ~25, ~20, ~10, ~65, ~90 and ~12 s
         "obstacles",
         pytest.param("compound", marks=pytest.mark.slow),
         pytest.param("agents_bunker", marks=pytest.mark.slow),
         pytest.param("agents_bunker/mpe2", marks=pytest.mark.slow),
         pytest.param("continuous_2", marks=pytest.mark.slow),
         pytest.param("ablation", marks=pytest.mark.slow),
+        pytest.param("continuous_1/mpe2", marks=pytest.mark.slow),
     ],
 )
 def test_a_committed_report_is_what_its_records_give(setting, quick_bootstraps, monkeypatch):
