@@ -34,16 +34,23 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "benchmarl_ace.py"
 NUM_ENVS, EPISODES = 4, 24  # 6 iterations of one episode per world; the change at episode 8
 
 
-class Record(Callback):
-    """Per iteration: the phases the batch was played in, and AW's switch during training."""
+class Phases(Callback):
+    """Per iteration: the phases the batch was played in (any algorithm)."""
 
     def __init__(self) -> None:
         super().__init__()
         self.phases: list[list[int]] = []
-        self.aw_active: dict[str, list[float]] = {}
 
     def on_batch_collected(self, batch):
         self.phases.append(sorted(batch["phase"].unique().tolist()))
+
+
+class Record(Phases):
+    """Per iteration: the phases the batch was played in, and AW's switch during training."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.aw_active: dict[str, list[float]] = {}
 
     def on_train_end(self, training_td, group):
         self.aw_active.setdefault(group, []).append(float(training_td["aw_active"].mean()))
@@ -376,17 +383,6 @@ class TestCommandLine:
     def test_an_unknown_option_is_named(self, tmp_path):
         out = self._run([*self.TINY, "+algorithm.aw_mod=robust"], tmp_path)
         assert out.returncode != 0 and "aw_mod" in out.stderr
-
-
-class Phases(Callback):
-    """Per iteration: the phases the batch was played in (any algorithm)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.phases: list[list[int]] = []
-
-    def on_batch_collected(self, batch):
-        self.phases.append(sorted(batch["phase"].unique().tolist()))
 
 
 class TestBenchmark:
