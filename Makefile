@@ -102,6 +102,9 @@ LOW_RUN_ONCE := --ignore=tests/test_torchrl_rb_suite.py \
 	--deselect tests/test_resume.py::test_sigterm_writes_a_checkpoint_and_says_how_to_resume \
 	--deselect tests/test_resume.py::test_a_real_sigterm_is_caught \
 	--deselect tests/test_resume.py::test_a_resume_sends_the_logger_no_step_twice \
+	--deselect tests/test_resume.py::test_a_second_crash_before_the_next_checkpoint_sends_no_step_twice \
+	--deselect tests/test_resume.py::test_a_resume_that_logs_elsewhere_sends_the_replayed_steps \
+	--deselect tests/test_resume.py::test_a_change_is_logged_after_its_metrics_row \
 	--deselect tests/test_resume.py::test_sigterm_then_resume_equals_the_uninterrupted_run \
 	--deselect tests/test_resume.py::test_sigterm_at_a_change_between_checkpoints_then_resume_equals_the_uninterrupted_run
 test-low: $(LOW_STAMP)

@@ -389,7 +389,7 @@ class TestBenchmark:
     """AceBenchmark: BenchMARL's Benchmark, each ace/ experiment with its own change callback."""
 
     @staticmethod
-    def _benchmark(tmp_path, **kwargs):
+    def _benchmark(tmp_path, more_tasks=(), **kwargs):
         from benchmarl.algorithms import MaddpgConfig
         from benchmarl.models import MlpConfig
 
@@ -399,7 +399,7 @@ class TestBenchmark:
         return AceBenchmark(
             algorithm_configs=[MaddpgConfig.get_from_yaml(), MaddpgAceConfig.get_from_yaml()],
             model_config=MlpConfig.get_from_yaml(),
-            tasks=[experiment.task],
+            tasks=[experiment.task, *more_tasks],
             seeds={0},
             experiment_config=experiment.config,
             **kwargs,
@@ -445,3 +445,18 @@ class TestBenchmark:
         benchmark = self._benchmark(tmp_path, callbacks=[lambda: "not a callback"])
         with pytest.raises(TypeError, match="returned 'not a callback', not a benchmarl"):
             benchmark.experiment_callbacks(AceTagTask.ABLATION)
+
+    def test_callback_factories_may_come_from_a_generator(self, tmp_path):
+        benchmark = self._benchmark(tmp_path, callbacks=(f for f in [Phases]))
+        made = benchmark.experiment_callbacks(AceTagTask.ABLATION)
+        assert [type(c) for c in made] == [EnvChangeCallback, Phases]
+
+    def test_a_change_outside_the_frames_is_refused_before_any_experiment(self, tmp_path):
+        # the 24-episode experiment config cannot hold the full ablation's change at 10,000:
+        # refused at construction, not after the first task's experiments have trained
+        with pytest.raises(
+            ValueError,
+            match=r"AceBenchmark: change 1 of task ablation is at "
+            r"episode 10000 .*raise experiment.max_n_frames",
+        ):
+            self._benchmark(tmp_path, more_tasks=[AceTagTask.ABLATION])

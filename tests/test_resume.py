@@ -557,6 +557,82 @@ def test_a_resume_sends_the_logger_no_step_twice(tmp_path, monkeypatch):
     assert [s for name, s in first + second if name == "env/phase"] == [20]  # the change, once
 
 
+def test_a_second_crash_before_the_next_checkpoint_sends_no_step_twice(tmp_path, monkeypatch):
+    """Pre-empted twice: the first attempt sent 30 and 40, the second (from 20) was killed
+    after its row 30; the third (from 20 again, 30 the only row dropped) still skips 40,
+    the first attempt's: the mark is kept in the run directory, not read off metrics.csv."""
+    import ace_torchrl.experiments.runner as runner_module
+    from ace_torchrl.experiments.recording import MetricsCSV, SafeLogger
+
+    sent: list = []
+    loggers = iter(
+        [SafeLogger(_StepRecorder(sent, crash_at=40))]
+        + [SafeLogger(_StepRecorder(sent)) for _ in range(2)]
+    )
+    monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Crash):
+        Run(config(run_dir, logger="wandb")).run()
+    write = MetricsCSV.write
+
+    def killed_after_30(self, row):
+        write(self, row)
+        if row["episodes"] == 30:
+            raise _Crash
+
+    monkeypatch.setattr(MetricsCSV, "write", killed_after_30)
+    with pytest.raises(_Crash):
+        Run.resume(run_dir).run()
+    assert [int(r["episodes"]) for r in rows(run_dir)] == [10, 20, 30]
+    monkeypatch.setattr(MetricsCSV, "write", write)
+    Run.resume(run_dir).run()
+    assert [int(r["episodes"]) for r in rows(run_dir)] == list(range(10, 61, 10))
+    assert [step for name, step in sent if name == "train"] == list(range(10, 61, 10))
+    assert json.loads((run_dir / "logged_through.json").read_text())["through"] == 40
+
+
+def test_a_resume_that_logs_elsewhere_sends_the_replayed_steps(tmp_path, monkeypatch):
+    """A run that logged to one wandb project and resumes into another (a sweep rerun with
+    another --wandb-project): the new one has none of the first attempt's steps, so none is
+    skipped."""
+    import ace_torchrl.experiments.runner as runner_module
+    from ace_torchrl.experiments.recording import SafeLogger
+
+    first, second = [], []
+    loggers = iter(
+        [SafeLogger(_StepRecorder(first, crash_at=40)), SafeLogger(_StepRecorder(second))]
+    )
+    monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Crash):
+        Run(config(run_dir, logger="wandb")).run()
+    Run.resume(run_dir, bookkeeping={"wandb_project": "elsewhere"}).run()
+    assert [step for name, step in second if name == "train"] == [30, 40, 50, 60]
+
+
+def test_a_change_is_logged_after_its_metrics_row(tmp_path, monkeypatch):
+    """``env/phase`` goes to the logger after its row is in metrics.csv: a kill between the
+    two leaves the change out of the logger, and the resume (which replays the row) sends it;
+    the other order would send it twice."""
+    import ace_torchrl.experiments.runner as runner_module
+    from ace_torchrl.experiments.recording import MetricsCSV, SafeLogger
+
+    order: list = []
+    write = MetricsCSV.write
+
+    def noted(self, row):
+        write(self, row)
+        order.append(("row", row["episodes"]))
+
+    monkeypatch.setattr(MetricsCSV, "write", noted)
+    monkeypatch.setattr(
+        runner_module, "make_logger", lambda *a, **kw: SafeLogger(_StepRecorder(order))
+    )
+    Run(config(tmp_path / "run", logger="wandb")).run()
+    change = order.index(("env/phase", 20))
+    assert order[change - 2 : change] == [("row", 20), ("train", 20)]
+
+
 def test_a_run_directory_is_run_by_one_process_at_a_time(tmp_path):
     # before, a resume beside a live run trained it a second time, racing on its files
     run_dir = tmp_path / "run"

@@ -9,20 +9,30 @@
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import os
 import socket
 import urllib.parse
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.checkpoint import write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
-__all__ = ["LOGGERS", "MetricsCSV", "SafeLogger", "make_logger", "wandb_online", "wandb_run_id"]
+__all__ = [
+    "LOGGERS",
+    "MetricsCSV",
+    "SafeLogger",
+    "log_destination",
+    "logged_through",
+    "make_logger",
+    "wandb_online",
+    "wandb_run_id",
+]
 
 _log = logging.getLogger("ace_torchrl")
 
@@ -43,14 +53,19 @@ class MetricsCSV:
     """
 
     def __init__(
-        self, path: str | Path, columns: Sequence[str], *, keep_rows: int | None = None
+        self,
+        path: str | Path,
+        columns: Sequence[str],
+        *,
+        keep_rows: int | None = None,
+        on_drop: Callable[[list[dict[str, str]]], None] | None = None,
     ) -> None:
         self.path = Path(path)
         self.columns = list(columns)
         #: The rows a resume dropped (written after its checkpoint, played again now).
         self.dropped: list[dict[str, str]] = []
         if keep_rows is not None and self.path.exists():
-            self._truncate(keep_rows)
+            self._truncate(keep_rows, on_drop)
         self.rows = max(0, len(self.path.read_text().splitlines()) - 1) if self.path.exists() else 0
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._file = self.path.open("a", newline="")
@@ -80,12 +95,14 @@ class MetricsCSV:
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def _truncate(self, rows: int) -> None:
+    def _truncate(self, rows: int, on_drop: Callable[[list[dict[str, str]]], None] | None) -> None:
         """Keep the header and the first ``rows`` rows (a resume drops what came after its
-        checkpoint), written atomically."""
+        checkpoint), written atomically; ``on_drop`` sees the dropped rows before they go."""
         lines = self.path.read_text().splitlines(keepends=True)
         if len(lines) > rows + 1:
             self.dropped = list(csv.DictReader(lines[:1] + lines[rows + 1 :]))
+        if on_drop is not None:
+            on_drop(self.dropped)
         write_atomic(self.path, "".join(lines[: rows + 1]))
 
     def close(self) -> None:
@@ -140,6 +157,59 @@ class SafeLogger:
                 experiment.finish()
             except Exception as err:  # pragma: no cover - best effort
                 _log.warning("logger finish failed: %s", err)
+
+
+#: Where a run keeps the last step its logger's destination has (:func:`logged_through`).
+LOGGED_THROUGH_FILE = "logged_through.json"
+
+
+def log_destination(config: Any) -> dict[str, Any]:
+    """Where a run's logger sends its steps: the kind, and for wandb the project and group
+    (the run id is the run directory's own, :func:`wandb_run_id`)."""
+    if config.logger != "wandb":
+        return {"logger": config.logger}
+    return {"logger": "wandb", "project": config.wandb_project, "group": config.wandb_group}
+
+
+def logged_through(
+    run_dir: str | Path, destination: Mapping[str, Any], replayed: Sequence[int] = ()
+) -> int | None:
+    """The last step that ``destination`` (the run's logger: kind, wandb project and group)
+    already has, or ``None``; kept in ``RUN_DIR/logged_through.json`` (written atomically).
+
+    A resume plays again the steps after its checkpoint (``replayed``: those of the rows it
+    dropped from ``metrics.csv``). The mark is the highest step ever replayed for this
+    destination, so a second crash before the next checkpoint still skips what the first
+    attempt sent. A resume that logs somewhere else (another ``logger``, ``wandb_project`` or
+    ``wandb_group``) starts the mark afresh: the new destination has none of those steps.
+
+    Examples:
+        >>> import tempfile
+        >>> run_dir = tempfile.mkdtemp()
+        >>> wandb = {"logger": "wandb", "project": "p", "group": "g"}
+        >>> logged_through(run_dir, wandb) is None  # a fresh run
+        True
+        >>> logged_through(run_dir, wandb, [30, 40])  # a crash at 40, resumed from 20
+        40
+        >>> logged_through(run_dir, wandb, [30])  # killed again at 30, resumed from 20
+        40
+        >>> logged_through(run_dir, {"logger": "tensorboard"}, [30]) is None  # elsewhere now
+        True
+    """
+    path = Path(run_dir) / LOGGED_THROUGH_FILE
+    destination = dict(destination)
+    through = max(replayed, default=None)
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):  # none yet (a fresh run, or one from an older version)
+        saved = None
+    if isinstance(saved, dict):
+        if saved.get("destination") != destination:
+            through = None  # another destination: it has none of the earlier steps
+        elif isinstance(saved.get("through"), int):
+            through = max(saved["through"], through if through is not None else saved["through"])
+    write_atomic(path, json.dumps({"destination": destination, "through": through}) + "\n")
+    return through
 
 
 def wandb_online(timeout: float = 2.0) -> bool:

@@ -54,7 +54,13 @@ from ace_torchrl.experiments.persistence import (
     TrainingError,
     restore_signal_handlers,
 )
-from ace_torchrl.experiments.recording import MetricsCSV, make_logger, wandb_run_id
+from ace_torchrl.experiments.recording import (
+    MetricsCSV,
+    log_destination,
+    logged_through,
+    make_logger,
+    wandb_run_id,
+)
 from ace_torchrl.experiments.run_records import (
     METRIC_COLUMNS,
     Records,
@@ -251,7 +257,7 @@ class Run(Persistence, ChangeActions, Records):
             self.env,
             on_change=self._on_change if self.method.trigger == "schedule" else (),
             collector=self.collector,
-            logger=self.logger,
+            logger=None,  # run() logs each change's env/phase after its metrics.csv row
         )
         aw_stats = self.agent.aw.stat_keys if self.agent.aw is not None else []
         self._log_keys = (*LOG_KEYS, *(k for k in aw_stats if k not in LOG_KEYS))
@@ -326,16 +332,26 @@ class Run(Persistence, ChangeActions, Records):
         cfg = self.config
         total = self.schedule.num_episodes
         if self.metrics is None:
+            through: list[int | None] = []  # the last step the logger has from before
+
+            def mark(dropped: list[dict[str, str]]) -> None:  # noted before the rows go
+                replayed = [int(r["episodes"]) for r in dropped if r.get("episodes")]
+                through.append(logged_through(self.run_dir, log_destination(cfg), replayed))
+
             try:
                 self.metrics = MetricsCSV(
-                    self.run_dir / "metrics.csv", METRIC_COLUMNS, keep_rows=self._metrics_keep_rows
+                    self.run_dir / "metrics.csv",
+                    METRIC_COLUMNS,
+                    keep_rows=self._metrics_keep_rows,
+                    on_drop=mark,
                 )
+                if not through:  # a fresh run: its destination noted, no step yet
+                    mark([])
             except OSError as err:
                 unlock_run_dir(self.__dict__.pop("_run_lock", None))
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
-            replayed = [int(r["episodes"]) for r in self.metrics.dropped if r.get("episodes")]
-            if self.logger is not None and replayed:  # it has them from before the crash
-                self.logger.skip_through(max(replayed))
+            if self.logger is not None and through[0] is not None:
+                self.logger.skip_through(through[0])
         progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
@@ -367,15 +383,17 @@ class Run(Persistence, ChangeActions, Records):
                 losses, skipped, n_updates = self._train_step(batch.numel())
 
                 evaluation = self._maybe_evaluate(phase)  # before a change fires: the phase played
-                self.hook.step(self.episodes)
+                fired = self.hook.step(self.episodes)
                 row = self._row(phase, finished, losses, n_updates, skipped, start)
                 row["env_steps_per_s"] = batch.numel() / max(collect_s, 1e-9)
                 row.update(evaluation)
                 self.metrics.write(row)
-                if self.logger is not None:
+                if self.logger is not None:  # after the row: a resume replays what it lacks
                     self.logger.log_metrics(
                         {f"train/{k}": v for k, v in row.items() if _finite(v)}, step=self.episodes
                     )
+                    for new_phase in fired:
+                        self.logger.log_scalar("env/phase", new_phase, step=self.episodes)
                 self._phase_wall[phase] += time.perf_counter() - last
                 progress.update(finished["count"])
                 progress.set_postfix(

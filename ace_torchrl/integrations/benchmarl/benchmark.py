@@ -17,7 +17,7 @@ from benchmarl.environments import Task, TaskClass
 from benchmarl.experiment import Callback, Experiment, ExperimentConfig
 from benchmarl.models.common import ModelConfig
 
-from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback
+from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback, check_experiment
 from ace_torchrl.integrations.benchmarl.task import AceTagClass, AceTagTask
 
 __all__ = ["AceBenchmark"]
@@ -32,6 +32,11 @@ class AceBenchmark(Benchmark):
     one callback from each of ``callbacks``. A callback holds its experiment's state (the
     phase reached, the AW detectors), so none is shared between experiments: ``callbacks``
     are factories, called once per experiment.
+
+    Before any experiment is built, a change of an ``ace/`` task that falls outside an
+    algorithm's frames (``experiment_config.max_n_frames``, shared by every experiment and
+    not fitted to the task's schedule) is refused, naming the task and the change, as
+    :class:`EnvChangeCallback` would refuse it only when that experiment starts.
 
     Args:
         algorithm_configs: the algorithms, as BenchMARL's ``Benchmark`` takes them.
@@ -48,13 +53,16 @@ class AceBenchmark(Benchmark):
         >>> from benchmarl.models import MlpConfig
         >>> from ace_torchrl.integrations.benchmarl import (
         ...     AceBenchmark, AceTagTask, MaddpgAceConfig)
+        >>> task = AceTagTask.ABLATION.get_from_yaml()  # 30,000 episodes of 25 steps
+        >>> experiment_config = ExperimentConfig.get_from_yaml()
+        >>> experiment_config.max_n_frames = 30_000 * 25  # the task's schedule, not the default
         >>> benchmark = AceBenchmark(
         ...     algorithm_configs=[MaddpgConfig.get_from_yaml(), MaddpgAceConfig.get_from_yaml()],
         ...     model_config=MlpConfig.get_from_yaml(),
-        ...     tasks=[AceTagTask.ABLATION.get_task({"episodes": 24})],
+        ...     tasks=[task],
         ...     seeds={0, 1},
-        ...     experiment_config=ExperimentConfig.get_from_yaml(),
-        ... )  # doctest: +ELLIPSIS
+        ...     experiment_config=experiment_config,
+        ... )
         Created benchmark with 4 experiments.
         >>> benchmark.run_sequential()  # doctest: +SKIP
     """
@@ -70,6 +78,7 @@ class AceBenchmark(Benchmark):
         *,
         callbacks: Sequence[Callable[[], Callback]] = (),
     ) -> None:
+        callbacks = tuple(callbacks)  # a generator is read once
         for i, factory in enumerate(callbacks):
             if not callable(factory) or isinstance(factory, Callback):
                 raise TypeError(
@@ -84,7 +93,20 @@ class AceBenchmark(Benchmark):
             experiment_config,
             critic_model_config=critic_model_config,
         )
-        self.callbacks = tuple(callbacks)
+        self.callbacks = callbacks
+        for task in self.tasks:
+            built = task.get_task() if isinstance(task, Task) else task
+            if not isinstance(built, AceTagClass):
+                continue
+            for algorithm_config in self.algorithm_configs:
+                check_experiment(
+                    built.schedule(),
+                    built.name,
+                    built.max_steps(None),
+                    experiment_config,
+                    algorithm_config.on_policy(),
+                    "AceBenchmark",
+                )
 
     def experiment_callbacks(self, task: Any) -> list[Callback]:
         """The new callbacks of one experiment on ``task``."""

@@ -39,6 +39,30 @@ class _Envs:
             env.set_phase(index)
 
 
+def check_experiment(
+    schedule: Any, task_name: str, max_steps: int, config: Any, on_policy: bool, who: str
+) -> None:
+    """Refuse (``ValueError``, naming ``who`` and the change) an experiment whose change
+    falls outside its frames, or which collects with grad (its rollouts carry on from their
+    last step, so a change could not be played from the next batch on)."""
+    frames = config.get_max_n_frames(on_policy)
+    for i, episode in enumerate(schedule.change_episodes, 1):
+        if episode * max_steps >= frames:
+            raise ValueError(
+                f"{who}: change {i} of task {task_name.lower()} is at episode "
+                f"{episode} (frame {episode * max_steps} at {max_steps} steps an episode), "
+                f"outside the experiment's max frames {frames} ({frames // max_steps} "
+                "episodes): raise experiment.max_n_frames or set the task's episodes to "
+                "the experiment's"
+            )
+    if config.collect_with_grad:
+        raise ValueError(
+            f"{who}: experiment.collect_with_grad=true collects without a "
+            "collector, continuing each rollout from its last step, so a change could "
+            "not be played from the next batch on: set experiment.collect_with_grad=false"
+        )
+
+
 class EnvChangeCallback(Callback):
     """Fire the task's scheduled changes after the iteration's training, then reset the collector.
 
@@ -85,23 +109,9 @@ class EnvChangeCallback(Callback):
                     "ace/<preset> task or pass schedule="
                 )
             schedule = exp.task.schedule()
-        max_steps = exp.max_steps
-        frames = exp.config.get_max_n_frames(exp.on_policy)
-        for i, episode in enumerate(schedule.change_episodes, 1):
-            if episode * max_steps >= frames:
-                raise ValueError(
-                    f"EnvChangeCallback: change {i} of task {exp.task.name.lower()} is at episode "
-                    f"{episode} (frame {episode * max_steps} at {max_steps} steps an episode), "
-                    f"outside the experiment's max frames {frames} ({frames // max_steps} "
-                    "episodes): raise experiment.max_n_frames or set the task's episodes to "
-                    "the experiment's"
-                )
-        if exp.config.collect_with_grad:
-            raise ValueError(
-                "EnvChangeCallback: experiment.collect_with_grad=true collects without a "
-                "collector, continuing each rollout from its last step, so a change could "
-                "not be played from the next batch on: set experiment.collect_with_grad=false"
-            )
+        check_experiment(
+            schedule, exp.task.name, exp.max_steps, exp.config, exp.on_policy, "EnvChangeCallback"
+        )
         env = exp.collector.env
         self._set_up_aw_stop()
         self.hook = EnvChangeHook(
