@@ -513,3 +513,23 @@ def test_aw_switch_off_replay_reproduces_the_committed_records_and_finds_them_st
     assert all(r["replay_matches"] == ["old"] for r in result["runs"])
     assert all(r["logged"] for r in result["runs"])  # AW switched off in every one
     assert result["same_run"] == 0
+
+
+def test_bootstrap_coverage_measures_the_percentile_intervals_shortfall(capsys):
+    result = _run("bootstrap_coverage.py", ["--trials", "200", "--n", "5", "20"], capsys)
+    normal = result["coverage"]["normal"]
+    # at 5 seeds the reports' percentile interval holds the mean far less than 95% of the
+    # time, Student's t about 95%; with 20 seeds the gap closes
+    assert normal["5"]["percentile"] < 0.9 < normal["5"]["t"]
+    assert (
+        normal["5"]["t"] - normal["5"]["percentile"]
+        > normal["20"]["t"] - normal["20"]["percentile"]
+    )
+    claims = {(c["report"], c["change"], c["claim"]): c for c in result["decided_claims"]}
+    trapped = claims["obstacles", 1, "trapped"]  # judged again on the committed records
+    assert trapped["verdict"] == "contradicted" and trapped["t_verdict"] == "cannot be judged"
+    low, high = trapped["t"]
+    assert low < trapped["percentile"][0] and high > trapped["percentile"][1]  # wider
+    assert claims["compound", 1, "speed"]["stands"]
+    with pytest.raises(SystemExit):
+        _run("bootstrap_coverage.py", ["--n", "1"], capsys)

@@ -72,6 +72,22 @@ def test_a_full_ring_round_trips(tmp_path):
     assert rb2._writer._cursor == rb._writer._cursor
 
 
+def test_nested_batch_dims_come_back(tmp_path):
+    # a multi-agent group keeps its agent dim ([rows, 3]) through a dump into a fresh buffer;
+    # before, the restored storage was rebuilt flat and sampled "agents" as [batch]
+    rb = _buffer(batch_size=4)
+    data = _data(10)
+    data["agents"] = TensorDict(
+        {"obs": torch.randn(10, 3, 2), "id": {"x": torch.randn(10, 3, 5, 1)}}, [10, 3]
+    )
+    data["agents", "id"].batch_size = [10, 3, 5]
+    rb.extend(data)
+    restored = _restored(rb, tmp_path, 10, batch_size=4)
+    assert restored.storage._storage["agents"].batch_size == rb.storage._storage["agents"].shape
+    assert restored.storage._storage["agents", "id"].batch_size == torch.Size([1000, 3, 5])
+    assert restored.sample()["agents"].batch_size == torch.Size([4, 3])
+
+
 def test_torchrl_format_still_loads(tmp_path):
     """A checkpoint written by TorchRL's own checkpointer (an older run) resumes."""
     old = _buffer(compact=False)

@@ -184,3 +184,32 @@ class TestMultiprocessWrites:
     def test_sharing_needs_a_bounded_capacity(self):
         with pytest.raises(ValueError, match="capacity=None"):
             ChangePointSampler().share_memory_()
+
+
+def test_a_pickled_shared_sampler_is_a_private_copy_in_another_process(tmp_path):
+    """A shared sampler saved with pickle (not handed to a process being started) comes back
+    as a copy with its own window, owned by the process that loads it. Before, it kept the
+    shared flag and the first owner's pid, and every screened draw in a new process raised
+    ("a draw from process ... into a window shared with the owner ...")."""
+    import pickle
+    import subprocess
+    import sys
+
+    rb = ScreenedReplayBuffer(storage=LazyTensorStorage(200), batch_size=8, shared=True)
+    rb.extend(items(100, 0))
+    rb.share(True)
+    rb.mark_change()
+    rb.extend(items(20, 1, start=500))
+    path = tmp_path / "sampler.pkl"
+    path.write_bytes(pickle.dumps(rb.sampler))
+    code = (
+        "import os, pickle, sys; s = pickle.loads(open(sys.argv[1], 'rb').read()); "
+        "s._check_process('draw'); "
+        "print(s.is_shared, s._owner_pid == os.getpid(), s.window_size, s.screening)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "True", "20", "True"]
+    assert rb.sampler.is_shared  # the original is unchanged

@@ -247,8 +247,9 @@ class WindowState:
         state = super().__getstate__()
         state["_storage_ref"] = None  # a weak reference: not picklable
         del state["_m"]  # a numpy view: rebuilt from _meta
-        if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector
-            state["_meta"] = self._m.tolist()
+        if get_spawning_popen() is None:  # a copy (pickle, deepcopy): its own state vector,
+            state["_meta"] = self._m.tolist()  # and its window comes back private
+            state["_shared"] = False
         elif not self._shared:
             state["_owner_pid"] = -1  # a copy for another process: it must not take writes
         return state

@@ -42,7 +42,8 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
     """Dump a tensor storage's filled rows only; load them back into the same storage.
 
     The format is one raw file per leaf (``<key path>.bin``) and ``filled_rows.json``
-    (keys, dtypes, trailing shapes, the storage's length). A resumed buffer samples exactly
+    (keys, dtypes, trailing shapes, the nested tensordicts' batch dims, the storage's
+    length). A resumed buffer samples exactly
     what the dumped one held (``tests/test_checkpointing.py``). Such a directory loads only
     through this checkpointer: a buffer with TorchRL's default one stops at the missing
     ``storage_metadata.json`` (``FileNotFoundError``); give it ``checkpointer=
@@ -95,7 +96,17 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
                     "shape": list(tensor.shape[1:]),
                 }
             )
-        meta = {"len": length, "capacity": int(storage._storage.shape[0]), "leaves": leaves}
+        nested = [  # a nested tensordict's own batch dims (an agent dim) come back with it
+            {"key": list(key) if isinstance(key, tuple) else [key], "batch": list(td.shape[1:])}
+            for key, td in storage._storage.items(include_nested=True)
+            if is_tensor_collection(td)
+        ]
+        meta = {
+            "len": length,
+            "capacity": int(storage._storage.shape[0]),
+            "leaves": leaves,
+            "nested": nested,
+        }
         (path / META).write_text(json.dumps(meta))
 
     def loads(self, storage: Any, path: str | Path) -> None:
@@ -113,13 +124,11 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
             if not length:
                 storage._len = 0
                 return
-            first = TensorDict(
-                {
-                    tuple(leaf["key"]): torch.from_numpy(self._read(path, leaf, 0, 1))[0]
-                    for leaf in meta["leaves"]
-                },
-                batch_size=[],
-            )
+            first = TensorDict(batch_size=[])
+            for sub in sorted(meta.get("nested", []), key=lambda n: len(n["key"])):
+                first.set(tuple(sub["key"]), TensorDict(batch_size=sub["batch"]))
+            for leaf in meta["leaves"]:
+                first.set(tuple(leaf["key"]), torch.from_numpy(self._read(path, leaf, 0, 1))[0])
             storage._init(first)
         for leaf in meta["leaves"]:
             dest = storage._storage.get(tuple(leaf["key"]))

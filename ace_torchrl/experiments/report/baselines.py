@@ -16,22 +16,30 @@ from typing import Any
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord
 from ace_torchrl.metrics import paired_difference
 
-__all__ = ["BASELINES", "COMPARED", "baselines", "cross_play", "effect"]
+__all__ = ["BASELINES", "COMPARED", "MIN_VERDICT_SEEDS", "baselines", "cross_play", "effect"]
 
 #: The non-paper baselines, in the order the reports list them.
 BASELINES = ("reset-buffer", "reset-nets", "per")
 #: The methods compared with MA-D and with each baseline.
 COMPARED = ("es", "aw", "ace-d")
+#: The fewest paired seeds a verdict (or a helps/hurts) is given on. With 3 or fewer, every
+#: resample that draws one seed's value throughout has probability >= 1/27 > 2.5%, so the 95%
+#: percentile interval is the seeds' range: "supported" would only say that every seed lies
+#: on one side.
+MIN_VERDICT_SEEDS = 4
 
 
 def effect(stat: dict[str, Any] | None) -> str:
-    """``helps`` / ``hurts`` when the paired 95% interval excludes 0, else ``no clear effect``.
+    """``helps`` / ``hurts`` when the paired 95% interval excludes 0, else ``no clear effect``;
+    on fewer than :data:`MIN_VERDICT_SEEDS` pairs, ``too few seeds`` (as a verdict is).
 
     Examples:
         >>> effect({"mean": 1.2, "low": 0.3, "high": 2.0, "n": 5})
         'helps'
         >>> effect({"mean": -0.1, "low": -0.4, "high": 0.2, "n": 5})
         'no clear effect'
+        >>> effect({"mean": 1.2, "low": 0.3, "high": 2.0, "n": 2})  # the two seeds' range
+        'too few seeds, n=2'
         >>> effect(None)
         'not run'
     """
@@ -40,6 +48,8 @@ def effect(stat: dict[str, Any] | None) -> str:
     low, high = stat.get("low"), stat.get("high")
     if low is None or high is None:
         return f"no interval (n={stat.get('n', 0)})"
+    if stat.get("n", 0) < MIN_VERDICT_SEEDS:
+        return f"too few seeds, n={stat['n']}"
     if low > 0:
         return "helps"
     if high < 0:

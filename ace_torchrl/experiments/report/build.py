@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ace_torchrl.experiments.report.baselines import baselines, cross_play
+from ace_torchrl.experiments.report.baselines import MIN_VERDICT_SEEDS, baselines, cross_play
 from ace_torchrl.experiments.report.pairing import pairing
 from ace_torchrl.experiments.report.paper import PAPER
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
@@ -64,12 +64,6 @@ def _run_metrics(r: RunRecord, **kw: Any) -> dict[str, Any]:
 
 def _by_seed(entries: list[dict], seg: int, team: str, key: str) -> dict[int, Any]:
     return {e["seed"]: e["segments"][seg][team][key] for e in entries if len(e["segments"]) > seg}
-
-
-#: The fewest paired seeds a verdict is given on. With 3 or fewer, every resample that draws
-#: one seed's value throughout has probability >= 1/27 > 2.5%, so the 95% percentile
-#: interval is the seeds' range: "supported" would only say that every seed lies on one side.
-MIN_VERDICT_SEEDS = 4
 
 
 def _verdict(stat: dict[str, Any], threshold: float, *, at_most: bool = False) -> dict[str, Any]:
@@ -383,7 +377,10 @@ def build_report(runs_dir: str | Path, **steady_kwargs: Any) -> dict[str, Any]:
         ],
         "ci": "95% bootstrap intervals (scipy.stats.bootstrap, percentile, 10,000 resamples; "
         "paired over seeds for comparisons); IQM and probability of improvement from rliable "
-        "(stratified bootstrap); k from lifelines' Kaplan-Meier with censoring",
+        "(stratified bootstrap); k from lifelines' Kaplan-Meier with censoring. At 5 seeds a "
+        "percentile bootstrap is too narrow: on normal data its '95%' interval holds the mean "
+        "83% of the time (Student's t: 94%; benchmarks/bootstrap_coverage.py), so a verdict "
+        "other than 'cannot be judged' is weaker evidence than 95%",
         "per_run": per_run,
         "tables": tables,
         "claims": [c for t in tables for c in t["claims"]],

@@ -175,7 +175,9 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "settled only (shown beside, never instead). **k**: episodes from the change to the "
         "steady-state start; a seed that never settles is right-censored at the segment's "
         "length (Kaplan-Meier, lifelines).",
-        "- Comparisons are **paired**: seed s is the same run up to the change for every method; "
+        "- Comparisons are **paired by seed**: seed s starts every method from the same networks "
+        "and environment seeds, and is the same run up to the change for the methods that train "
+        "alike until then (checked below; not `per`, whose sampler differs from the start); "
         "differences are per seed, bootstrapped paired. IQM and P(> MA-D) are rliable's.",
         f"- {report['ci']}.",
         f"- {report['ma_s']}",
