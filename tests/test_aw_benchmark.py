@@ -63,10 +63,25 @@ class TestRewardBenchmark:
     def test_state_round_trip(self):
         b = RewardBenchmark(m=3, reward="step")
         b.add_episodes([ep(1.0, 2.0), ep(3.0), ep(4.0)])
-        c = RewardBenchmark(m=1)
+        c = RewardBenchmark(m=1, reward="step")
         c.load_state_dict(b.state_dict())
-        assert c.reward == "step" and c.stats == b.stats and c.value == b.value
+        assert c.m == 3 and c.stats == b.stats and c.value == b.value
         assert [v.tolist() for v in c.state_dict()["recent"]] == [[1.0, 2.0], [3.0], [4.0]]
+
+    def test_a_state_for_another_reward_is_refused(self):
+        # the AW loss reads the reward its benchmark was built for: a window of return-to-go
+        # values restored under a loss that reads per-step rewards would weigh one against
+        # the other's statistics
+        b = RewardBenchmark(m=3, reward="return_to_go")
+        b.add_episodes([ep(1.0, 2.0)])
+        c = RewardBenchmark(m=3, reward="step")
+        with pytest.raises(
+            ValueError,
+            match=r"saved with reward='return_to_go', this "
+            r"benchmark has reward='step'",
+        ):
+            c.load_state_dict(b.state_dict())
+        assert c.stats is None  # nothing restored
 
     def test_teams_read_out_per_agent(self):
         teams = TeamRewardBenchmarks({"adversary": 2, "agent": 1}, m=1, reward="step")

@@ -163,6 +163,24 @@ class TestRefusedBeforeTraining:
             _rebuilt(experiment, algorithm=algorithm, callbacks=[EnvChangeCallback()])
 
 
+class TestEvaluationSeed:
+    def test_the_evaluation_env_does_not_replay_the_training_starts(self, tmp_path):
+        """BenchMARL seeds both envs with the experiment's seed; an ace env draws its starts
+        from its own generator, so evaluation replayed the training resets' starts."""
+        experiment, _ = _tiny(tmp_path)
+        twin = experiment.task.get_env_fun(
+            experiment.config.evaluation_episodes, True, experiment.seed, "cpu"
+        )()  # what the evaluation env was before the callback reseeded it
+        key = ("adversary", "observation")
+        assert not torch.equal(experiment.test_env.reset()[key], twin.reset()[key])
+        experiment.config.evaluation_static = True  # BenchMARL's own seeding, left as it is
+        static = _rebuilt(experiment, callbacks=[EnvChangeCallback()])
+        twin = experiment.task.get_env_fun(
+            experiment.config.evaluation_episodes, True, static.seed, "cpu"
+        )()
+        assert torch.equal(static.test_env.reset()[key], twin.reset()[key])
+
+
 class TestOneChange:
     def test_fires_once_after_the_iteration_that_reaches_it(self, finished):
         _, callback, record = finished

@@ -277,8 +277,16 @@ class RewardBenchmark:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the window; a state saved for another ``rew_i`` (``reward``) is refused,
+        since the AW loss reads its rewards by this benchmark's kind, set at construction."""
+        saved = check_reward(state["reward"])
+        if saved != self.reward:
+            raise ValueError(
+                f"RewardBenchmark.load_state_dict: the state was saved with reward={saved!r}, "
+                f"this benchmark has reward={self.reward!r} (its loss reads that reward): "
+                f"build it with reward={saved!r}, or start without the state"
+            )
         self.m = int(state["m"])
-        self.reward = check_reward(state["reward"])
         self._recent = deque((torch.as_tensor(v) for v in state["recent"]), maxlen=self.m)
         self._since_refresh = int(state["since_refresh"])
         self._stats = None if state["stats"] is None else BenchmarkStats(*state["stats"])

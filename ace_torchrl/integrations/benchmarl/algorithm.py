@@ -57,9 +57,10 @@ class MaddpgAce(Maddpg):
             (``None``: no limit).
         aw_stop: ``"steady"``: each group's AW switches off once its team's episode-reward
             curve has settled since the change (:class:`~ace_torchrl.metrics.OnlineSteadyState`,
-            fed by :class:`~ace_torchrl.integrations.benchmarl.EnvChangeCallback`, as the
-            runner's ``aw_stop="steady"``); ``"never"``: only ``aw_max_duration`` or the next
-            change ends it.
+            fed by :class:`~ace_torchrl.integrations.benchmarl.EnvChangeCallback`, the
+            runner's detector; the runner has one AW loss for both teams and switches it off
+            once both curves have settled, here each group's is its own); ``"never"``: only
+            ``aw_max_duration`` or the next change ends it.
         **kwargs: BenchMARL's MADDPG options and ``experiment``.
 
     BenchMARL builds it from its config, inside an ``Experiment``

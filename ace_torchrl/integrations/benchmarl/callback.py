@@ -17,6 +17,7 @@ import torch
 from benchmarl.experiment.callback import Callback
 from tensordict import TensorDictBase
 
+from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
 from ace_torchrl.metrics import OnlineSteadyState
 from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys, episode_values
 from ace_torchrl.trainers import EnvChangeHook
@@ -76,6 +77,11 @@ class EnvChangeCallback(Callback):
     fired changes are saved in BenchMARL's checkpoint (the ES and AW state is in the
     buffers' and losses' own state) and restored with it.
 
+    The evaluation env is seeded with the experiment's seed plus ``EVAL_SEED_OFFSET`` (as
+    the package's runner seeds its own), unless ``experiment.evaluation_static`` is set:
+    BenchMARL seeds both envs alike, and an ace env draws its episodes' starts from its own
+    generator, so evaluation would replay the training envs' starts.
+
     Before training, a schedule whose change falls outside the experiment's frames is
     refused, naming the change, and so is ``collect_with_grad=true`` (its rollouts carry on
     from the last step, so a change could not take effect at the next batch).
@@ -113,6 +119,11 @@ class EnvChangeCallback(Callback):
             schedule, exp.task.name, exp.max_steps, exp.config, exp.on_policy, "EnvChangeCallback"
         )
         env = exp.collector.env
+        if not exp.config.evaluation_static:  # else BenchMARL seeds it with its own seed
+            # BenchMARL seeds the evaluation env with the experiment's seed, as the training
+            # env: an ace env draws its starts from its own generator, so evaluation would
+            # replay the training resets' starts; its seed is offset, as the runner's is
+            exp.test_env.set_seed(exp.seed + EVAL_SEED_OFFSET)
         self._set_up_aw_stop()
         self.hook = EnvChangeHook(
             schedule,
