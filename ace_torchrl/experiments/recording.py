@@ -30,6 +30,7 @@ __all__ = [
     "log_destination",
     "logged_through",
     "make_logger",
+    "open_metrics",
     "wandb_online",
     "wandb_run_id",
 ]
@@ -210,6 +211,30 @@ def logged_through(
             through = max(saved["through"], through if through is not None else saved["through"])
     write_atomic(path, json.dumps({"destination": destination, "through": through}) + "\n")
     return through
+
+
+def open_metrics(
+    run_dir: str | Path,
+    columns: Sequence[str],
+    keep_rows: int | None,
+    destination: Mapping[str, Any],
+) -> tuple[MetricsCSV, int | None]:
+    """A run's ``metrics.csv``, and the last step its logger's destination already has.
+
+    ``keep_rows``: a resume's (its checkpoint's row count; ``None`` for a fresh run). The rows
+    after them are dropped, and their steps noted first (:func:`logged_through`), so a kill in
+    between loses no mark.
+    """
+    through: list[int | None] = []
+
+    def mark(dropped: list[dict[str, str]]) -> None:
+        replayed = [int(r["episodes"]) for r in dropped if r.get("episodes")]
+        through.append(logged_through(run_dir, destination, replayed))
+
+    metrics = MetricsCSV(Path(run_dir) / "metrics.csv", columns, keep_rows=keep_rows, on_drop=mark)
+    if not through:  # a fresh run: its destination noted, no step yet
+        mark([])
+    return metrics, through[0]
 
 
 def wandb_online(timeout: float = 2.0) -> bool:

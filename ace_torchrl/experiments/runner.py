@@ -57,8 +57,8 @@ from ace_torchrl.experiments.persistence import (
 from ace_torchrl.experiments.recording import (
     MetricsCSV,
     log_destination,
-    logged_through,
     make_logger,
+    open_metrics,
     wandb_run_id,
 )
 from ace_torchrl.experiments.run_records import (
@@ -332,26 +332,15 @@ class Run(Persistence, ChangeActions, Records):
         cfg = self.config
         total = self.schedule.num_episodes
         if self.metrics is None:
-            through: list[int | None] = []  # the last step the logger has from before
-
-            def mark(dropped: list[dict[str, str]]) -> None:  # noted before the rows go
-                replayed = [int(r["episodes"]) for r in dropped if r.get("episodes")]
-                through.append(logged_through(self.run_dir, log_destination(cfg), replayed))
-
-            try:
-                self.metrics = MetricsCSV(
-                    self.run_dir / "metrics.csv",
-                    METRIC_COLUMNS,
-                    keep_rows=self._metrics_keep_rows,
-                    on_drop=mark,
+            try:  # a resume drops the rows after its checkpoint, which the logger has
+                self.metrics, through = open_metrics(
+                    self.run_dir, METRIC_COLUMNS, self._metrics_keep_rows, log_destination(cfg)
                 )
-                if not through:  # a fresh run: its destination noted, no step yet
-                    mark([])
             except OSError as err:
                 unlock_run_dir(self.__dict__.pop("_run_lock", None))
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
-            if self.logger is not None and through[0] is not None:
-                self.logger.skip_through(through[0])
+            if self.logger is not None and through is not None:
+                self.logger.skip_through(through)
         progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
