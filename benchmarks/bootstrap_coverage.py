@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from ace_torchrl.experiments.report.build import _verdict
 from ace_torchrl.metrics import mean_ci
 
 REPORTS = Path(__file__).resolve().parent.parent / "reports"
@@ -80,18 +81,8 @@ def decided_claims() -> list[dict]:
                 scale = abs(np.mean([a[s] for s in seeds]))
             t = stats.ttest_1samp(diff, 0.0).confidence_interval(0.95)
             low, high = t.low / scale, t.high / scale
-            if at_most:
-                verdict = (
-                    "supported"
-                    if high <= threshold
-                    else ("contradicted" if low > threshold else "cannot be judged")
-                )
-            else:
-                verdict = (
-                    "supported"
-                    if low >= threshold
-                    else ("contradicted" if high < threshold else "cannot be judged")
-                )
+            stat = {"mean": float(diff.mean() / scale), "low": low, "high": high, "n": len(seeds)}
+            verdict = _verdict(stat, threshold, at_most=at_most)["verdict"]  # the reports' rule
             rows.append(
                 {
                     "report": path.parent.name,

@@ -531,5 +531,7 @@ def test_bootstrap_coverage_measures_the_percentile_intervals_shortfall(capsys):
     low, high = trapped["t"]
     assert low < trapped["percentile"][0] and high > trapped["percentile"][1]  # wider
     assert claims["compound", 1, "speed"]["stands"]
-    with pytest.raises(SystemExit):
-        _run("bootstrap_coverage.py", ["--n", "1"], capsys)
+    for bad in (["--n", "1"], ["--trials", "0"]):
+        with pytest.raises(SystemExit):
+            _run("bootstrap_coverage.py", bad, capsys)
+    assert "--trials must be at least 1, got 0" in capsys.readouterr().err

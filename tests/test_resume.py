@@ -532,21 +532,30 @@ class _StepRecorder:
         self.steps.append((name, step))
 
 
-def test_a_resume_sends_the_logger_no_step_twice(tmp_path, monkeypatch):
-    """A crash at episode 40 resumes from the checkpoint at 20 and plays 30 and 40 again
-    (metrics.csv drops its rows after the checkpoint); wandb or TensorBoard already has them,
-    so they are not sent again, and the logger gets every step once."""
+def _crashed_at_40(tmp_path, monkeypatch, *later: list) -> tuple[Path, list]:
+    """A wandb run that crashed at episode 40 (its checkpoint at 20): the steps its logger got,
+    and each later ``Run``'s logger writing into the next list of ``later``."""
     import ace_torchrl.experiments.runner as runner_module
     from ace_torchrl.experiments.recording import SafeLogger
 
-    first, second = [], []
+    first: list = []
     loggers = iter(
-        [SafeLogger(_StepRecorder(first, crash_at=40)), SafeLogger(_StepRecorder(second))]
+        [SafeLogger(_StepRecorder(first, crash_at=40))]
+        + [SafeLogger(_StepRecorder(steps)) for steps in later]
     )
     monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
     run_dir = tmp_path / "run"
     with pytest.raises(_Crash):
         Run(config(run_dir, logger="wandb")).run()
+    return run_dir, first
+
+
+def test_a_resume_sends_the_logger_no_step_twice(tmp_path, monkeypatch):
+    """A crash at episode 40 resumes from the checkpoint at 20 and plays 30 and 40 again
+    (metrics.csv drops its rows after the checkpoint); wandb or TensorBoard already has them,
+    so they are not sent again, and the logger gets every step once."""
+    second: list = []
+    run_dir, first = _crashed_at_40(tmp_path, monkeypatch, second)
     assert latest_checkpoint(run_dir).name == "ckpt-000000020"
     assert [int(r["episodes"]) for r in rows(run_dir)] == [10, 20, 30, 40]
     Run.resume(run_dir).run()
@@ -561,18 +570,10 @@ def test_a_second_crash_before_the_next_checkpoint_sends_no_step_twice(tmp_path,
     """Pre-empted twice: the first attempt sent 30 and 40, the second (from 20) was killed
     after its row 30; the third (from 20 again, 30 the only row dropped) still skips 40,
     the first attempt's: the mark is kept in the run directory, not read off metrics.csv."""
-    import ace_torchrl.experiments.runner as runner_module
-    from ace_torchrl.experiments.recording import MetricsCSV, SafeLogger
+    from ace_torchrl.experiments.recording import MetricsCSV
 
-    sent: list = []
-    loggers = iter(
-        [SafeLogger(_StepRecorder(sent, crash_at=40))]
-        + [SafeLogger(_StepRecorder(sent)) for _ in range(2)]
-    )
-    monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
-    run_dir = tmp_path / "run"
-    with pytest.raises(_Crash):
-        Run(config(run_dir, logger="wandb")).run()
+    later: list = []
+    run_dir, first = _crashed_at_40(tmp_path, monkeypatch, later, later)
     write = MetricsCSV.write
 
     def killed_after_30(self, row):
@@ -587,7 +588,7 @@ def test_a_second_crash_before_the_next_checkpoint_sends_no_step_twice(tmp_path,
     monkeypatch.setattr(MetricsCSV, "write", write)
     Run.resume(run_dir).run()
     assert [int(r["episodes"]) for r in rows(run_dir)] == list(range(10, 61, 10))
-    assert [step for name, step in sent if name == "train"] == list(range(10, 61, 10))
+    assert [step for name, step in first + later if name == "train"] == list(range(10, 61, 10))
     assert json.loads((run_dir / "logged_through.json").read_text())["through"] == 40
 
 
@@ -595,17 +596,8 @@ def test_a_resume_that_logs_elsewhere_sends_the_replayed_steps(tmp_path, monkeyp
     """A run that logged to one wandb project and resumes into another (a sweep rerun with
     another --wandb-project): the new one has none of the first attempt's steps, so none is
     skipped."""
-    import ace_torchrl.experiments.runner as runner_module
-    from ace_torchrl.experiments.recording import SafeLogger
-
-    first, second = [], []
-    loggers = iter(
-        [SafeLogger(_StepRecorder(first, crash_at=40)), SafeLogger(_StepRecorder(second))]
-    )
-    monkeypatch.setattr(runner_module, "make_logger", lambda *a, **kw: next(loggers))
-    run_dir = tmp_path / "run"
-    with pytest.raises(_Crash):
-        Run(config(run_dir, logger="wandb")).run()
+    second: list = []
+    run_dir, _ = _crashed_at_40(tmp_path, monkeypatch, second)
     Run.resume(run_dir, bookkeeping={"wandb_project": "elsewhere"}).run()
     assert [step for name, step in second if name == "train"] == [30, 40, 50, 60]
 

@@ -208,7 +208,7 @@ def logged_through(
         if saved.get("destination") != destination:
             through = None  # another destination: it has none of the earlier steps
         elif isinstance(saved.get("through"), int):
-            through = max(saved["through"], through if through is not None else saved["through"])
+            through = saved["through"] if through is None else max(saved["through"], through)
     write_atomic(path, json.dumps({"destination": destination, "through": through}) + "\n")
     return through
 
