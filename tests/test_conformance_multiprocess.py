@@ -109,6 +109,9 @@ class TestMultiprocessWrites:
         assert answers[0].startswith("RuntimeError") and "share" in answers[0]
         assert not sampler.is_shared  # it had seen no storage when the process started
         assert sampler.window_size == 0 and not rb.can_sample()  # no wrong data served
+        # TorchRL's buffer wrote before it told the sampler: the rows are in the shared storage
+        # (the documented order), but never in the window
+        assert len(rb) == 120
 
     @pytest.mark.parametrize("method", ["fork", "spawn"])
     def test_a_plain_buffer_shares_the_window_when_processes_start(self, method, tmp_path):

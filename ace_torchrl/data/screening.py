@@ -98,6 +98,12 @@ class ChangePointSampler(WindowState, Sampler):
     :class:`~ace_torchrl.data.ScreenedReplayBuffer` does all of this, and also drops prefetched
     batches at a change, follows ``rb[i] = ...`` writes and shares the window with the buffer.
 
+    Writes from other processes enter a window in shared memory (:meth:`share_memory_`); a
+    private window refuses them with a ``RuntimeError`` while screening. A plain TorchRL buffer
+    writes before it tells its sampler, so the refused rows are in the storage by then (a shared
+    storage's length and cursor have moved) but never in the window: screened draws never
+    serve them, and after screening they are drawn like any other row.
+
     Args:
         capacity: the storage's capacity; default: read from the storage when the sampler first
             sees it. A value that differs from the storage's ``max_size`` is refused then.
