@@ -102,6 +102,19 @@ class TestSteadyState:
         y[EP == 5000] = np.nan
         assert steady_state(EP, y, change=10_000).settled
 
+    def test_the_noise_gate_is_inert_at_its_default_and_bites_below_it(self):
+        """The reference stretch lies inside the segment, so its standard deviation is at most
+        half the segment's range (Popoviciu), and the scale is at least that range: "noisy"
+        cannot happen at max_noise=0.5, as the docs say. Below 0.5 it can."""
+        rng = np.random.default_rng(0)
+        reasons, low = set(), set()
+        for _ in range(300):
+            y = rng.standard_normal(len(EP)) * rng.choice([0.1, 5.0, 20.0])
+            y[EP > 25_000] += 20.0 * rng.standard_normal((EP > 25_000).sum())  # a wild tail
+            reasons.add(steady_state(EP, y, change=10_000).reason)
+            low.add(steady_state(EP, y, change=10_000, max_noise=0.2).reason)
+        assert "noisy" not in reasons and "noisy" in low, (reasons, low)
+
     def test_an_empty_curve_is_an_empty_segment(self):
         s = steady_state([], [], change=10_000)
         assert s.k == 0 and s.end == 10_000 and s.censored and s.final_level is None

@@ -13,9 +13,14 @@ point-to-point noise (from the MAD of its first differences, blind to a smooth t
 so the band scales with the curve's own excursion even where the level is near 0 (shaped returns), and a noisy end widens it.
 The start may lie anywhere in the segment: there is no ceiling. A segment that never leaves
 the band is settled from its first point. A segment that does not settle (its reference
-stretch is noisier than ``max_noise`` of the scale, or still trends by more than the band)
-(or its settled stretch drifts by more than the band) is **right-censored**: ``k`` is the segment's length and ``settled`` is False, so that
-survival estimates (:func:`ace_torchrl.metrics.kaplan_meier`) count it, never drop it.
+stretch still trends by more than the band, its settled stretch drifts by more than the band,
+or its last point lies outside the band) is **right-censored**: ``k`` is the segment's length
+and ``settled`` is False, so that survival estimates (:func:`ace_torchrl.metrics.kaplan_meier`)
+count it, never drop it. A reference stretch whose standard deviation exceeds ``max_noise`` of
+the scale is censored too (``reason="noisy"``), but at the default ``max_noise=0.5`` this never
+happens: the stretch lies inside the segment, whose range is at most the scale, and a set of
+values within a range of ``span`` has a standard deviation of at most ``span / 2``
+(Popoviciu's inequality). Only a ``max_noise`` below 0.5 makes the gate bite.
 
 A segment holding a non-finite point (a diverged curve) was never seen to its end: it is
 censored at its first such point (``reason="non-finite"``) with no final level.
@@ -158,7 +163,9 @@ def steady_state(
         final_fraction: fraction of the segment whose mean is the final level.
         tolerance: band half-width relative to ``max(|level|, span)``.
         noise: band half-width in standard deviations of the curve's noise.
-        max_noise: a reference stretch noisier than ``max_noise`` of the scale: censored.
+        max_noise: a reference stretch whose standard deviation exceeds ``max_noise`` of the
+            scale: censored (``reason="noisy"``). Inert at 0.5 or above, the default: that
+            standard deviation is at most half the segment's range (see the module docstring).
         min_points: fewer points in the segment: ``reason="short"``, censored (``k`` the
             segment's length, not settled) with the final level of the points it has, so
             that the seed still counts in every statistic.
@@ -268,9 +275,10 @@ class OnlineSteadyState:
 
     Fed one point at a time (episode count, team return), it reports converged once the
     smoothed curve of the last ``hold`` episodes is settled by the same rule as the offline
-    tail (not noisy, no trend beyond the band, the band scaled by the larger of the level and
-    the smoothed curve's span since the change, its noise term the curve's point-to-point
-    jitter) and has stayed inside that band for all of them. The runner uses it to switch Adaptive Weighting off (DESIGN.md 2.3).
+    tail (no trend beyond the band, the band scaled by the larger of the level and the smoothed
+    curve's span since the change, its noise term the curve's point-to-point jitter; the
+    ``max_noise`` gate as offline, inert at its default) and has stayed inside that band for
+    all of them. The runner uses it to switch Adaptive Weighting off (DESIGN.md 2.3).
 
     Examples:
         >>> d = OnlineSteadyState(hold=2000, window=500)
@@ -345,7 +353,8 @@ class OnlineSteadyState:
 
 
 def local_optimum_degree(stable_reward: float | None, ma_s_reward: float | None) -> float | None:
-    """``sigma = (R - r) / r``, ``r`` the MA-S stable reward on the same phase (eq. 16)."""
+    """``sigma = (R - r) / |r|``, ``r`` the MA-S stable reward on the same phase (eq. 16, with
+    ``|r|`` in the denominator so that the sign means the same for negative returns)."""
     if stable_reward is None or ma_s_reward is None or ma_s_reward == 0:
         return None
     return (stable_reward - ma_s_reward) / abs(ma_s_reward)
@@ -357,7 +366,7 @@ def trapped(sigma: float | None, tau: float = 0.2) -> bool | None:
 
 
 def reward_growth_rate(stable_reward: float | None, ma_d_reward: float | None) -> float | None:
-    """``(R - R_MA-D) / R_MA-D`` (Table 3)."""
+    """``(R - R_MA-D) / |R_MA-D|`` (Table 3; ``|.|`` as in :func:`local_optimum_degree`)."""
     if stable_reward is None or ma_d_reward is None or ma_d_reward == 0:
         return None
     return (stable_reward - ma_d_reward) / abs(ma_d_reward)
