@@ -156,3 +156,8 @@ def test_an_env_error_is_not_blamed_on_env_options(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err
     assert code == 2 and "device='cuda' was asked for but CUDA is not available" in err
     assert "env_options" not in err
+    # with env_options given, the device is still the field named (it was blamed on them)
+    options = 'env_options={"mpe_faithful": true}'
+    code = main(["train", "--run-dir", str(tmp_path / "r2"), "--device", "cuda", *TINY, options])
+    err = capsys.readouterr().err
+    assert code == 2 and "device='cuda' was asked for" in err and "env_options" not in err

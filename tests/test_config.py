@@ -71,7 +71,11 @@ BAD = [
     (["batch_size=ten"], "batch_size", "expected int"),
     (["share_params=maybe"], "share_params", "expected bool"),
     (["compile=fast"], "compile", "expected bool"),
-    (['env_options={"bogus": 1}'], "env_options", "unknown scenario option(s) ['bogus']"),
+    (['env_options={"bogus": 1}'], "env_options", "['bogus'] are not vmas options"),
+    # the run's own arguments: a TypeError ("multiple values") from the env before
+    (['env_options={"num_envs": 4}'], "env_options", "['num_envs'] are not vmas options"),
+    (['env_options={"vectorized": true}'], "env_options", "['vectorized'] are not vmas"),
+    (['env_options={"observe_vel": 1}'], "observe_vel", "must be a bool"),
     (["env_options=[1"], "env_options", "expected dict"),
     (["seed=3"], "seed", "use the --option form"),
     (["tau"], "tau", "must look like key=value"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 
 import pytest
 import torch
@@ -184,6 +185,15 @@ def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
     offline = list((result.run_dir / "wandb").glob("offline-run-*"))
     assert offline, list(result.run_dir.iterdir())
     assert (result.run_dir / "metrics.csv").exists()
+
+
+def test_wandb_disabled_by_the_user_writes_no_wandb_files(tmp_path, monkeypatch):
+    """WANDB_MODE=disabled was overwritten with "offline" (for every later run in the
+    process too), and the run wrote an offline wandb run anyway."""
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    result = Run(tiny(tmp_path, logger="wandb", method="ma-d")).run()
+    assert not (result.run_dir / "wandb").exists() and (result.run_dir / "metrics.csv").exists()
+    assert os.environ["WANDB_MODE"] == "disabled"
 
 
 def test_wandb_online_dials_a_self_hosted_servers_own_port(tmp_path, monkeypatch):

@@ -105,6 +105,22 @@ class TestPlan:
             plan("ablation", "ma-d:aw_mode=paper_signed", "0", tmp_path)
         assert not (tmp_path / "ablation").exists()
 
+    def test_a_methods_own_wandb_group_wins(self, tmp_path):
+        """It raised a TypeError ("multiple values for keyword argument 'wandb_group'")."""
+        jobs = plan("ablation", "ma-d:wandb_group=mine,es", "0", tmp_path, **TINY)
+        assert [j.config.wandb_group for j in jobs] == ["mine", "ablation"]
+        jobs = plan("ablation", "ma-d:wandb_group=mine,es", "0", tmp_path, wandb_group="g")
+        assert [j.config.wandb_group for j in jobs] == ["mine", "g"]
+
+    def test_a_device_this_machine_lacks_is_refused_before_a_local_sweep_starts(
+        self, tmp_path, monkeypatch
+    ):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+        jobs = plan("ablation", "ma-d", "0", tmp_path, device="cuda", **TINY)  # Ray's may have it
+        with pytest.raises(ConfigError, match="device='cuda' was asked for"):
+            run_sweep(jobs, workers=1)
+        assert not (tmp_path / "ablation").exists()
+
     def test_finished_skipped_interrupted_resumed_dead_restarted(self, tmp_path):
         root = tmp_path / "ablation"
         (root / "ma-d" / "seed0").mkdir(parents=True)
@@ -390,6 +406,10 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-d:episodes=120", "--seeds", "0"], "(--episodes)"),
         (["--methods", "ma-d,es:backend=mpe", "--seeds", "0"], "(--backend)"),
         (["--methods", "ma-d", "--seeds", f"{2**32 - 10_000}"], "an int from 0 to 4294957295"),
+        # accepted and ignored before
+        (["--methods", "ma-d", "--seeds", "0", "--ray-address", "x:1"], "add --executor ray"),
+        # planned as runs before, then every worker failed on it (exit 1)
+        (["--methods", "ma-d", "--seeds", "0", 'env_options={"bogus": true}'], "['bogus']"),
     ],
 )
 def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):

@@ -18,6 +18,13 @@ BACKENDS: tuple[str, ...] = ("vmas", "mpe")
 
 _VMAS_OPTIONS = VMAS_TAG_FLAGS | {"prey_boundary_penalty", "continuous_actions"}
 _MPE_OPTIONS = frozenset({"shape_agent_rew", "shape_adversary_rew", "vectorized"})
+_COUNTS = frozenset({"num_hunters", "num_prey", "num_obstacles", "mpe_faithful"})
+#: Per backend, the keyword options of :func:`make_tag_env` a run's ``env_options`` may set
+#: (the run passes ``num_envs``, ``seed``, ``device`` and ``max_steps`` itself).
+ENV_OPTIONS: dict[str, frozenset[str]] = {
+    "vmas": _VMAS_OPTIONS | _COUNTS,
+    "mpe": _MPE_OPTIONS | _COUNTS,
+}
 
 
 def _check_device(device: str | torch.device) -> torch.device:

@@ -98,8 +98,15 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 
 def clean_temporary(run_dir: Path) -> None:
-    """Remove what an interrupted write left behind."""
+    """Remove what an interrupted write left behind. A checkpoint set aside for a rewrite of
+    its episode (``.old-ckpt-*``) goes back in place if the new one never arrived."""
     root = Path(run_dir) / "checkpoints"
+    for old in sorted(root.glob(".old-ckpt-*")) if root.exists() else []:
+        final = root / old.name.removeprefix(".old-").rsplit("-", 1)[0]
+        if not final.exists() and (old / MARKER).exists():
+            os.rename(old, final)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
     for tmp in root.glob(".tmp-*") if root.exists() else []:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -142,10 +149,14 @@ def write_checkpoint(
         fill(tmp)
         (tmp / MARKER).write_text(str(episodes))
         _fsync_tree(tmp)
-        if final.exists():  # a re-written checkpoint of the same episode (e.g. after resume)
-            shutil.rmtree(final)
+        displaced = None
+        if final.exists():  # a re-written checkpoint of the same episode (e.g. after resume):
+            displaced = root / f".old-{final.name}-{os.getpid()}"  # set aside, not deleted,
+            os.rename(final, displaced)  # until the new one is in place (clean_temporary)
         os.rename(tmp, final)
         _fsync_dir(root)
+        if displaced is not None:
+            shutil.rmtree(displaced, ignore_errors=True)
     except (OSError, RuntimeError) as err:  # torch.save's writer fails with RuntimeError
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(err, OSError):

@@ -177,6 +177,8 @@ def _print_summary(summary: dict) -> None:
 def _sweep(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.sweep import parse_methods, plan, resolve_workers, run_sweep
 
+    if args.executor == "local" and args.ray_address is not None:
+        raise ConfigError("--ray-address is a Ray option: add --executor ray")
     options = parse_overrides(args.overrides)
     _refuse_option_fields(options, _SWEEP_OPTION_FIELDS)
     for _, _, overrides in parse_methods(args.methods):  # would silently beat the options

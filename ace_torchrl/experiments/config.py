@@ -246,12 +246,16 @@ def _is_num(v: Any) -> bool:
 
 def check_here(cfg: TrainConfig) -> None:
     """What this process needs to train ``cfg``, beyond a valid config (``ConfigError``
-    else): torchrl's C++ extension for prioritized replay. ``Run`` checks it before it
-    writes anything, and a local sweep before it starts any run; a sweep that only skips
-    finished runs, or runs them on Ray's workers, needs nothing here."""
+    else): the CUDA device it names, torchrl's C++ extension for prioritized replay. ``Run``
+    checks it before it writes anything, and a local sweep before it starts any run; a sweep
+    that only skips finished runs, or runs them on Ray's workers, needs nothing here."""
+    import torch
+
     from ace_torchrl import compat
     from ace_torchrl.experiments.methods import METHODS
 
+    if cfg.device != "cpu" and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device!r} was asked for but CUDA is not available here")
     if METHODS[cfg.method].sampler == "per" and not compat.HAS_TORCHRL_EXTENSION:
         raise ConfigError(
             f"method={cfg.method!r} uses prioritized replay, which needs torchrl's C++ "
@@ -262,6 +266,7 @@ def check_here(cfg: TrainConfig) -> None:
 def validate(cfg: TrainConfig) -> None:
     """Check every field's type and range, and the names it refers to; ``ConfigError`` else."""
     from ace_torchrl.envs import BACKENDS, PRESETS
+    from ace_torchrl.envs.factory import ENV_OPTIONS
     from ace_torchrl.envs.presets import REWARDS
     from ace_torchrl.experiments.methods import METHODS
     from ace_torchrl.experiments.recording import LOGGERS
@@ -448,12 +453,13 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("progress", "keep_checkpoints", "share_params", "compile"):
         value = getattr(cfg, name)
         _require(isinstance(value, bool), name, value, "true or false")
-    _require(
-        isinstance(cfg.env_options, dict),
-        "env_options",
-        cfg.env_options,
-        "a dict of scenario options",
+    _require(isinstance(cfg.env_options, dict), "env_options", cfg.env_options, "a dict")
+    allowed = ENV_OPTIONS[cfg.backend]
+    unknown = sorted(set(cfg.env_options) - allowed)
+    why = (
+        f"{unknown} are not {cfg.backend} options (num_envs, seed, device, max_steps are the run's)"
     )
+    _require(not unknown, "env_options", cfg.env_options, f"{why}; it takes {sorted(allowed)}")
 
 
 def _check_episode_grid(cfg: TrainConfig, preset: Any) -> None:

@@ -108,7 +108,7 @@ class Persistence:
         resolved = cfg.to_dict()
         resolved["resolved_schedule"] = self.schedule.to_dict()
         resolved["schema"] = schema()
-        (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, sort_keys=True))
+        write_atomic(run_dir / "config.json", json.dumps(resolved, indent=2, sort_keys=True))
         return run_dir
 
     # ------------------------------------------------------------- checkpoints
@@ -153,6 +153,7 @@ class Persistence:
                 "torch": torch.get_rng_state(),
                 "numpy": np.random.get_state(),
                 "python": random.getstate(),
+                "cuda": _cuda_rng_state(),
                 "env": env_rng,
                 "eval_env": None if self._eval_env is None else self._eval_env.get_rng_state(),
             },
@@ -216,7 +217,10 @@ class Persistence:
         config_path = run_dir / "config.json"
         if not config_path.exists():
             raise ConfigError(f"{str(run_dir)!r} is not a run directory (no config.json)")
-        saved = json.loads(config_path.read_text())
+        try:
+            saved = json.loads(config_path.read_text())
+        except ValueError as err:
+            raise ConfigError(f"{str(config_path)!r} is not a whole config ({err})") from None
         diff = schema_difference(saved.pop("schema", {}))
         if diff:
             raise ConfigError(
@@ -250,7 +254,9 @@ class Persistence:
                 f"{str(run_dir)!r} has no complete checkpoint to resume from (the run stopped "
                 "before its first one): delete the directory and train it again"
             )
-        state = torch.load(ckpt / "state.pt", weights_only=False)
+        # on the CPU first: a CUDA run's checkpoint opens on a host without CUDA too (and is
+        # refused there, naming the device); the modules' load_state_dict moves it back
+        state = torch.load(ckpt / "state.pt", weights_only=False, map_location="cpu")
         counted = state["counters"]["metrics_rows"]
         metrics = run_dir / "metrics.csv"
         held = max(0, len(metrics.read_text().splitlines()) - 1) if metrics.exists() else 0
@@ -314,6 +320,7 @@ class Persistence:
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
+        _restore_cuda_rng(rng.get("cuda"))  # absent from checkpoints made before it was kept
         self.env.set_rng_state(rng["env"])
         self.collector.reset()  # where the interrupted run went on after this checkpoint
 
@@ -329,6 +336,19 @@ class Persistence:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, stop)
         return previous
+
+
+def _cuda_rng_state() -> list[torch.Tensor] | None:
+    """Every CUDA generator's state where this process has used CUDA, else ``None``: a CUDA
+    run draws its exploration noise there (TorchRL's noise modules sit on the device)."""
+    return torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+
+
+def _restore_cuda_rng(states: list[torch.Tensor] | None) -> None:
+    """Set the CUDA generators back to ``states`` (``None``: a CPU run's checkpoint)."""
+    if states and torch.cuda.is_available():
+        for device, state in enumerate(states[: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(state, device)
 
 
 def restore_signal_handlers(previous: dict[int, Any]) -> None:

@@ -300,6 +300,9 @@ def make_logger(
 
         logger = SafeLogger(TensorboardLogger(exp_name, log_dir=str(run_dir / "tensorboard")))
     else:
+        if os.environ.get("WANDB_MODE", "").lower() == "disabled":  # the user's own switch
+            _log.info("wandb: WANDB_MODE=disabled; metrics.csv only")
+            return None
         import wandb
 
         from ace_torchrl.compat import WandbLogger

@@ -25,7 +25,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from ace_torchrl.experiments.checkpoint import lock_run_dir, unlock_run_dir
+from ace_torchrl.experiments.checkpoint import clean_temporary, lock_run_dir, unlock_run_dir
 from ace_torchrl.experiments.config import (
     BOOKKEEPING_FIELDS,
     RESUME_BOOKKEEPING,
@@ -147,8 +147,6 @@ def plan(
 
     ``options`` are :class:`~ace_torchrl.experiments.TrainConfig` fields for every run.
     """
-    from ace_torchrl.experiments.checkpoint import latest_checkpoint
-
     _refuse_sweep_fields(options, "an option of every run")
     _check_runs_dir(Path(runs_dir))
     jobs = []
@@ -163,19 +161,23 @@ def plan(
                 seed=seed,
                 run_dir=str(run_dir),
                 progress=False,
-                wandb_group=group,
-                **{**options, **overrides},
+                **{"wandb_group": group, **options, **overrides},  # a method's own group wins
             )
             validate(config)
             _check_same_run(run_dir, config)
-            if (run_dir / "summary.json").exists():
-                action = "skip"
-            elif (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
-                action = "resume"
-            else:
-                action = "train"
-            jobs.append(Job(run_dir, config, action, label))
+            jobs.append(Job(run_dir, config, _train_action(run_dir), label))
     return jobs
+
+
+def _train_action(run_dir: Path) -> str:
+    """``skip`` a finished run, ``resume`` one with a checkpoint, else ``train`` it."""
+    from ace_torchrl.experiments.checkpoint import latest_checkpoint
+
+    if (run_dir / "summary.json").exists():
+        return "skip"
+    if (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
+        return "resume"
+    return "train"
 
 
 def _check_runs_dir(root: Path) -> None:
@@ -244,13 +246,21 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
     torch.set_num_threads(threads)
     run_dir = Path(config["run_dir"])
     try:
+        if action == "train" and run_dir.exists():  # died before its first checkpoint
+            lock = lock_run_dir(run_dir)  # unless another process is running it
+            try:  # looked at again under the lock: another sweep over this tree may have
+                clean_temporary(run_dir)  # finished it, or checkpointed it, since (and a
+                action = _train_action(run_dir)  # checkpoint set aside by a kill is back)
+                if action == "skip":
+                    summary = json.loads((run_dir / "summary.json").read_text())
+                    return {"ok": True, "skipped": True, "summary": summary, "pid": os.getpid()}
+                if action == "train":
+                    shutil.rmtree(run_dir)  # start again
+            finally:
+                unlock_run_dir(lock)
         if action == "resume":  # with this sweep's bookkeeping, which may differ
             run = Run.resume(run_dir, bookkeeping={k: config[k] for k in RESUME_BOOKKEEPING})
         else:
-            if run_dir.exists():  # died before its first checkpoint: start again
-                lock = lock_run_dir(run_dir)  # unless another process is running it
-                shutil.rmtree(run_dir)
-                unlock_run_dir(lock)
             run = Run(TrainConfig.from_dict(config))
         return {"ok": True, "summary": run.run().summary, "pid": os.getpid()}
     except Exception as err:  # one failed run never stops a sweep
@@ -332,6 +342,8 @@ def _collect(future: Future, job: Job) -> None:
         job.result = future.result()
     except Exception as err:  # the worker died (killed for memory, a crash)
         job.result = _lost(err)
+    except KeyboardInterrupt as err:  # hit by Ctrl-C before the run set its own handlers
+        job.result = {"ok": False, "error": f"interrupted before it started ({err!r})"}
 
 
 def _run_local(todo: list[Job], workers: int, threads: int) -> None:
@@ -370,7 +382,7 @@ def _run_local(todo: list[Job], workers: int, threads: int) -> None:
             for process in list(getattr(pool, "_processes", {}).values()):
                 with contextlib.suppress(OSError, ValueError):  # already gone
                     os.kill(process.pid, signal.SIGINT)
-            for future, job in running.items():  # a second Ctrl-C stops waiting for them
+            for future, job in running.items():  # each stops after its checkpoint
                 _collect(future, job)
             raise
 
@@ -387,10 +399,13 @@ def run_sweep(
     ``local``: a process pool of ``workers`` (default: :func:`resolve_workers`'s, one per
     core as memory allows), each run with ``cores // workers`` torch threads. ``ray``: one
     Ray task per run (``ray.init()`` locally, or ``ray_address`` for a cluster; ``pip
-    install ace-torchrl[ray]``).
+    install ace-torchrl[ray]``). Ray runs as many at once as its cluster has CPUs for, each
+    task asking for ``threads`` of them (``workers`` sets no limit there).
     """
     if executor not in EXECUTORS:
         raise ConfigError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    if executor == "local" and ray_address is not None:
+        raise ConfigError(f"ray_address={ray_address!r} is a Ray option: use executor='ray'")
     workers, threads = resolve_workers(workers)
     todo = [j for j in jobs if j.action != "skip"]
     for job in jobs:

@@ -238,7 +238,9 @@ class RewardBenchmark:
         self._since_refresh += k
         if self._since_refresh >= self.m:
             self._since_refresh %= self.m
-            self._stats = BenchmarkStats.of(torch.cat(list(self._recent)))
+            recent = list(self._recent)  # a restored window may sit on another device
+            device = recent[-1].device  # (a CUDA run's state mapped to the CPU, say)
+            self._stats = BenchmarkStats.of(torch.cat([v.to(device) for v in recent]))
             return True
         return False
 
