@@ -539,3 +539,17 @@ def test_a_seed_recorded_twice_is_named_never_overwritten(tmp_path):
     assert "ma-d/seed1" in problems
     assert problems["ma-d/seed7"] == "its directory says seed 7, its config.json seed 2"
     assert report["seeds"]["ma-d"] == [0, 2, 3]
+
+
+def test_a_verdict_without_an_interval_says_why():
+    """With 5 paired seeds the reason read as if seeds were missing; the cause is a zero
+    baseline (a relative statistic with no value) or an interval with non-finite bounds."""
+    from ace_torchrl.experiments.report.build import _verdict
+    from ace_torchrl.metrics import paired_difference
+
+    seeds = range(5)
+    zero = paired_difference({s: 1.0 + s for s in seeds}, {s: 0.0 for s in seeds}, relative=True)
+    v = _verdict(zero, 0.25)
+    assert v["verdict"] == "cannot be judged" and "baseline's mean is 0" in v["reason"]
+    one = _verdict(paired_difference({0: 1.0}, {0: 2.0}), 0.25)
+    assert one["reason"] == "1 paired seed(s): no interval"

@@ -71,6 +71,8 @@ def _verdict(stat: dict[str, Any], threshold: float, *, at_most: bool = False) -
     n, low, high = stat.get("n", 0), stat.get("low"), stat.get("high")
     if stat.get("mean") is None or n < 2 or low is None:
         why = f"{n} paired seed(s): no interval"
+        if n >= 2:  # enough seeds: the relative statistic itself has no value or no interval
+            why += " (the baseline's mean is 0, or the bootstrap's bounds are not finite)"
         return {"verdict": "cannot be judged", "reason": why}
     if n < MIN_VERDICT_SEEDS:
         why = (
