@@ -307,6 +307,47 @@ class TestCheckpoint:
         assert (restored.collector.env.rollout(2)["phase"] == 1).all()  # the env's phase too
         restored.close()
 
+    def test_a_state_from_before_the_change_puts_both_envs_back(self, tmp_path):
+        """The callback's two envs did not say their phase, so the hook, loading a state from
+        before the first change, left both in phase 1 while it counted phase 0: the change
+        would fire a second time."""
+        from ace_torchrl.integrations.benchmarl.callback import _Envs
+        from ace_torchrl.trainers import EnvChangeHook
+
+        experiment, _ = _tiny(tmp_path)
+        envs = _Envs(experiment.collector.env, experiment.test_env)
+        hook = EnvChangeHook(experiment.task.schedule(), envs)
+        before = hook.state_dict()
+        hook.step(EPISODES // 2)  # past the change at episode 8
+        assert envs.phase == 1 and hook.fired
+        hook.load_state_dict(before)
+        assert envs.phase == 0 and [e.phase for e in envs.envs] == [0, 0]
+        envs.envs[1].set_phase(1)  # the two disagree: the hook puts them back in step
+        assert envs.phase == -1
+        hook.load_state_dict(before)
+        assert [e.phase for e in envs.envs] == [0, 0]
+        experiment.close()
+
+    def test_a_task_whose_envs_cannot_change_phase_is_refused_by_name(self, tmp_path):
+        from types import SimpleNamespace
+
+        from ace_torchrl.envs import ChangeSchedule
+
+        experiment, _ = _tiny(tmp_path)
+        plain = SimpleNamespace(  # a task given a schedule= whose envs have no phases
+            task=SimpleNamespace(name="VMAS_NAVIGATION"),
+            collector=SimpleNamespace(env=object()),
+            test_env=object(),
+            max_steps=experiment.max_steps,
+            config=experiment.config,
+            on_policy=False,
+        )
+        callback = EnvChangeCallback(schedule=ChangeSchedule(24, (8,)))
+        callback.experiment = plain  # an AttributeError ('phases') before
+        with pytest.raises(TypeError, match="VMAS_NAVIGATION's envs cannot change phase"):
+            callback.on_setup()
+        experiment.close()
+
 
 class TestCommandLine:
     TINY = (

@@ -215,7 +215,7 @@ class WindowState:
         min_window = int(state_dict.get("min_window", -1))
         if min_window > 0:
             self._min_window = min_window
-        window = torch.as_tensor(state_dict.get("window", ()), dtype=torch.long).reshape(-1)
+        window = torch.as_tensor(state_dict.get("window", ())).to("cpu", torch.long).reshape(-1)
         window = _first_occurrences(window[window >= 0])
         self._end_screening()
         if capacity > 0 and self._capacity is None:

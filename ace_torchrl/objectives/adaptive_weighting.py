@@ -463,4 +463,4 @@ class AdaptiveWeightingLoss(LossModule):
         self.max_duration = state["max_duration"]
         self.eps = float(state["eps"])
         self.benchmark.load_state_dict(state["benchmark"])
-        self._generator.set_state(state["generator"])
+        self._generator.set_state(state["generator"].cpu())  # a state loaded onto a GPU too

@@ -2,7 +2,7 @@
 
 BenchMARL's ``benchmarl/run.py`` with this package's algorithm and tasks registered, and,
 for an ``ace/<preset>`` task, the :class:`EnvChangeCallback` that fires its changes. Any
-BenchMARL algorithm runs on the dynamic tasks this way (``algorithm=maddpg`` is the paper's
+BenchMARL algorithm for continuous actions runs on the dynamic tasks this way (``algorithm=maddpg`` is the paper's
 MA-D), and ``maddpg_ace`` on any BenchMARL task (without changes, ES and AW stay off).
 
 Two of BenchMARL's experiment defaults are adapted to an ``ace/<preset>`` task unless the

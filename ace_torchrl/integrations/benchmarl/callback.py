@@ -35,6 +35,13 @@ class _Envs:
         self.envs = envs
         self.phases = envs[0].phases
 
+    @property
+    def phase(self) -> int:
+        """The phase both envs will play (-1 where they differ): the hook reads it when it
+        loads a state, to put the envs back in the phase that state had reached."""
+        phases = {int(env.phase) for env in self.envs}
+        return phases.pop() if len(phases) == 1 else -1
+
     def set_phase(self, index: int) -> None:
         for env in self.envs:
             env.set_phase(index)
@@ -112,9 +119,14 @@ class EnvChangeCallback(Callback):
             if not hasattr(exp.task, "schedule"):
                 raise TypeError(
                     f"EnvChangeCallback: task {exp.task.name} has no change schedule; use an "
-                    "ace/<preset> task or pass schedule="
+                    "ace/<preset> task (or a task whose envs have phases, with schedule=)"
                 )
             schedule = exp.task.schedule()
+        if not all(hasattr(e, "set_phase") for e in (exp.collector.env, exp.test_env)):
+            raise TypeError(
+                f"EnvChangeCallback: task {exp.task.name}'s envs cannot change phase (no "
+                "set_phase): use an ace/<preset> task"
+            )
         check_experiment(
             schedule, exp.task.name, exp.max_steps, exp.config, exp.on_policy, "EnvChangeCallback"
         )
