@@ -128,6 +128,20 @@ def test_other_storages_go_through_torchrl(tmp_path):
     assert len(rb2) == len(rb)
 
 
+def test_non_tensor_fields_go_through_torchrl_and_come_back(tmp_path):
+    """A string field was written as an empty sub-tensordict and came back as ``{}``."""
+    rb = _buffer()
+    data = _data(4)
+    data.set_non_tensor(("next", "tag"), "hello")
+    rb.extend(data)
+    rb.dumps(tmp_path)
+    assert not (tmp_path / "storage" / "filled_rows.json").exists()
+    restored = _buffer()
+    restored.loads(tmp_path)
+    assert restored[0:2]["next", "tag"] == ["hello", "hello"]
+    assert torch.equal(restored[0:4]["obs"], data["obs"])
+
+
 def test_more_rows_than_the_storage_holds_are_refused_by_name(tmp_path):
     rb = _buffer(capacity=100)
     rb.extend(_data(60))

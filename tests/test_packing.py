@@ -175,3 +175,20 @@ def test_an_extend_with_other_leaves_than_the_first_is_refused():
     with pytest.raises(KeyError, match=r"missing: \['phase'\]"):
         rb.extend(transitions(4).exclude("phase"))
     assert len(rb) == 4
+
+
+def test_a_batch_sampled_from_another_buffer_reads_back_with_this_buffers_index():
+    """Its "index" (the other buffer's slots) was packed, and `rb[i]` returned it in place of
+    this buffer's own slots (a prioritized buffer would update the wrong ones)."""
+    src = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+    src.extend(TensorDict({"obs": torch.arange(100.0) + 1000}, [100]))
+    batch = src.sample()
+    assert batch["index"].max() > 7  # slots this 10-slot buffer does not have
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(10), batch_size=4, transform=PackTransitions()
+    )
+    rb.extend(batch)
+    out = rb[torch.arange(8)]
+    assert out["index"].tolist() == list(range(8))
+    assert torch.equal(out["obs"], batch["obs"])
+    assert [k for k, _, _ in rb.transform[0]._layout] == ["obs"]

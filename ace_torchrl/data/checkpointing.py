@@ -10,7 +10,7 @@ leaf with ordinary file writes (the page cache holds them, not the process) and 
 back in chunks. It is a TorchRL storage checkpointer: pass it as the replay buffer's
 ``checkpointer=`` and ``rb.dumps`` / ``rb.loads`` use it.
 Anything it does not handle (a storage with more than one batch dimension, a list storage,
-a dtype numpy cannot write) goes through TorchRL's own checkpointer, and a directory written
+a dtype numpy cannot write, non-tensor fields) goes through TorchRL's own checkpointer, and a directory written
 by TorchRL's checkpointer loads as before.
 """
 
@@ -22,13 +22,21 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, is_tensor_collection
+from tensordict import TensorDict, is_non_tensor, is_tensor_collection
 from torchrl.data.replay_buffers.checkpointers import TensorStorageCheckpointer
 
 __all__ = ["FilledRowsCheckpointer"]
 
 META = "filled_rows.json"
 _CHUNK_BYTES = 64 * 2**20  # rows are read back this many bytes at a time
+
+
+def _has_non_tensor(data: Any) -> bool:
+    """Whether a tensordict holds non-tensor data (``NonTensorData``) anywhere."""
+    for value in data.values():
+        if is_non_tensor(value) or (is_tensor_collection(value) and _has_non_tensor(value)):
+            return True
+    return False
 
 
 def _numpy_dtype(dtype: torch.dtype) -> np.dtype | None:
@@ -69,8 +77,8 @@ class FilledRowsCheckpointer(TensorStorageCheckpointer):
         data = getattr(storage, "_storage", None)
         if self._save_hooks or self._load_hooks or not is_tensor_collection(data):
             return False
-        if getattr(storage, "ndim", 1) != 1:
-            return False
+        if getattr(storage, "ndim", 1) != 1 or _has_non_tensor(data):
+            return False  # non-tensor fields (strings): TorchRL's checkpointer keeps them
         leaves = data.values(include_nested=True, leaves_only=True)
         return all(_numpy_dtype(t.dtype) is not None and not t.is_cuda for t in leaves)
 

@@ -35,7 +35,9 @@ class PackTransitions(Transform):
     The rows are float32, or float64 when a leaf is float64, so every float leaf round-trips
     exactly. Integer leaves do while they fit the row's mantissa (2**24 for float32 rows:
     phases, step counts); a larger one is refused, and so are complex leaves. Boolean leaves
-    (done flags) are stored as bits, 24 to a float, exactly.
+    (done flags) are stored as bits, 24 to a float, exactly. Only tensor leaves are stored:
+    non-tensor data (``NonTensorData``, e.g. strings) is not, and a buffer's ``"index"`` is
+    left to the buffer.
 
     Args:
         packed_key: where the packed row lives in the storage.
@@ -129,8 +131,12 @@ class PackTransitions(Transform):
         return sum(sizes) + math.ceil(bits / self.BITS)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # "index" is a buffer's slot (a batch sampled from another buffer carries it): never
+        # packed, so that this buffer's own index reaches its reads (unless an old layout has it)
         if self._layout is None:
-            self._learn(tensordict)
+            self._learn(tensordict.exclude("index"))
+        if not any(unravel_key(k) == "index" for k, _, _ in self._layout):
+            tensordict = tensordict.exclude("index")
         lead = tensordict.batch_size
         self._check_keys(tensordict)
         parts, flags = [], []

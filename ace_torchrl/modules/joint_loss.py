@@ -5,9 +5,11 @@ keys, parameters, targets, value estimator, ``loss_value``/``loss_actor``/``forw
 contracts and outputs, so ``SoftUpdate`` and :class:`~ace_torchrl.objectives.AdaptiveWeightingLoss`
 work on it unchanged). Only the inside of ``loss_value`` and ``loss_actor`` differs: for a
 :class:`~ace_torchrl.modules.JointActor` and :class:`~ace_torchrl.modules.JointCritic` with
-TD(0) targets, they run the same tensor operations in the same order as ``DDPGLoss`` does
-through its TensorDict machinery (``select``, ``to_module`` parameter swaps, ``step_mdp``),
-on the joint tensors and the parameter tensors directly. On top:
+TD(0) targets, they compute what ``DDPGLoss`` computes through its TensorDict machinery
+(``select``, ``to_module`` parameter swaps, ``step_mdp``), on the joint tensors and the
+parameter tensors directly: the same operations, except that the critic's first layer is
+one matrix product, so the two agree up to float rounding (about 1e-7;
+``tests/test_equivalence.py``). On top:
 
 * inside ``forward`` (:meth:`JointDDPGLoss.share_first_layer`), the actor loss's critic
   pass reuses the value loss's first-layer pre-activations (the same sampled observations,

@@ -107,8 +107,9 @@ class AdaptiveWeightingLoss(LossModule):
             gives the weights 0, 1 and 2 by the sign of ``rew_i - median``.
         seed: seeds the generator of the ``"paper_signed"`` and ``"one_plus"`` redraws.
 
-    The ``rew_i`` key follows the wrapped loss's reward unless set here:
-    ``aw.set_keys(reward=...)`` (e.g. ``"return_to_go"``, written by
+    The ``rew_i`` key is the wrapped loss's reward key as it is when the wrapper is built
+    (set the loss's keys first: a later ``loss.set_keys(reward=...)`` does not reach it), unless
+    set here: ``aw.set_keys(reward=...)`` (e.g. ``"return_to_go"``, written by
     :func:`~ace_torchrl.objectives.add_return_keys`; the benchmark must read the same kind).
 
     Examples:
