@@ -122,14 +122,14 @@ class EnvChangeCallback(Callback):
                     "ace/<preset> task (or a task whose envs have phases, with schedule=)"
                 )
             schedule = exp.task.schedule()
+        check_experiment(
+            schedule, exp.task.name, exp.max_steps, exp.config, exp.on_policy, "EnvChangeCallback"
+        )
         if not all(hasattr(e, "set_phase") for e in (exp.collector.env, exp.test_env)):
             raise TypeError(
                 f"EnvChangeCallback: task {exp.task.name}'s envs cannot change phase (no "
                 "set_phase): use an ace/<preset> task"
             )
-        check_experiment(
-            schedule, exp.task.name, exp.max_steps, exp.config, exp.on_policy, "EnvChangeCallback"
-        )
         env = exp.collector.env
         if not exp.config.evaluation_static:  # else BenchMARL seeds it with its own seed
             # BenchMARL seeds the evaluation env with the experiment's seed, as the training
