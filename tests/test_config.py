@@ -153,3 +153,21 @@ def test_prioritized_replay_without_torchrls_extension_is_refused_before_the_run
     err = capsys.readouterr().err.strip()
     assert code == 2 and "method='per' uses prioritized replay" in err, err
     assert "C++ extension" in err and not run_dir.exists()
+
+
+def test_check_here_names_the_device_as_the_env_factory_does(monkeypatch):
+    """One device check for a run's start and the env factory: a missing CUDA or a CUDA index
+    beyond the machine is a ``ConfigError`` naming the device, before anything is written."""
+    import torch
+
+    from ace_torchrl.experiments.config import check_here
+
+    check_here(TrainConfig(device="cpu"))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match="device='cuda:0' was asked for but CUDA is not"):
+        check_here(TrainConfig(device="cuda:0"))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    check_here(TrainConfig(device="cuda:1"))
+    with pytest.raises(ConfigError, match="device='cuda:2' was asked for but this machine has 2"):
+        check_here(TrainConfig(device="cuda:2"))

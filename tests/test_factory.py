@@ -116,3 +116,10 @@ def test_env_classes_refuse_bad_counts_directly(name):
         MPETagEnv(num_obstacles=-1)
     with pytest.raises(ValueError, match="phase index must be an int in"):
         PRESETS[name].make_env("vmas", num_envs=1).set_phase(2)
+
+
+def test_a_cuda_index_beyond_the_machine_is_refused(no_build, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=r"device='cuda:1' was asked for but this machine has 1"):
+        make_tag_env("vmas", device="cuda:1")

@@ -249,13 +249,14 @@ def check_here(cfg: TrainConfig) -> None:
     else): the CUDA device it names, torchrl's C++ extension for prioritized replay. ``Run``
     checks it before it writes anything, and a local sweep before it starts any run; a sweep
     that only skips finished runs, or runs them on Ray's workers, needs nothing here."""
-    import torch
-
     from ace_torchrl import compat
+    from ace_torchrl.envs.factory import _check_device
     from ace_torchrl.experiments.methods import METHODS
 
-    if cfg.device != "cpu" and not torch.cuda.is_available():
-        raise ConfigError(f"device={cfg.device!r} was asked for but CUDA is not available here")
+    try:
+        _check_device(cfg.device)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     if METHODS[cfg.method].sampler == "per" and not compat.HAS_TORCHRL_EXTENSION:
         raise ConfigError(
             f"method={cfg.method!r} uses prioritized replay, which needs torchrl's C++ "
