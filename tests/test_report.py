@@ -188,6 +188,14 @@ def test_files_written_pngs_and_markdown(tree_report, tmp_path):
     } <= names
     md = (out / "summary.md").read_text()
     assert "## Verdicts" in md and "| ace-d | 4 |" in md and "censored" in md
+    # ACE-D settles sooner than MA-S here: its k rel. cell is negative, the speed claim's
+    # estimate positive, and the header says which sign is sooner
+    k_rel = tree_report["tables"][0]["teams"]["hunters"]["ace-d"]["vs_ma-s"]["k_rel"]["mean"]
+    speed = next(c for c in tree_report["claims"] if c["key"] == "speed")
+    assert k_rel < 0 and speed["stat"]["mean"] == pytest.approx(-k_rel)
+    assert "vs MA-S: k rel. (< 0: sooner)" in md and "(k - k_MA-S) / k_MA-S" in md
+    ace_row = next(line for line in md.splitlines() if line.startswith("| ace-d | 4 |"))
+    assert ace_row.rstrip(" |").split("| ")[-1].startswith("-")
     assert json.loads((out / "summary.json").read_text())["reward"] == "shaped"
 
 

@@ -38,7 +38,8 @@ def _km(stat: dict[str, Any]) -> str:
 def _table(rows: dict[str, Any]) -> list[str]:
     lines = [
         "| method | n | final level | IQM | R (settled seeds) | settled | k: KM median [95%] | "
-        "vs MA-D: level diff | vs MA-D: rel. | P(> MA-D) | vs MA-S: rel. (sigma) | vs MA-S: k rel. |",
+        "vs MA-D: level diff | vs MA-D: rel. | P(> MA-D) | vs MA-S: rel. (sigma) | "
+        "vs MA-S: k rel. (< 0: sooner) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, row in rows.items():
@@ -175,6 +176,11 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "settled only (shown beside, never instead). **k**: episodes from the change to the "
         "steady-state start; a seed that never settles is right-censored at the segment's "
         "length (Kaplan-Meier, lifelines).",
+        "- Relative columns are ratios of the seed means: **vs MA-D: rel.** is (level - "
+        "level_MA-D) / |level_MA-D|, **vs MA-S: rel. (sigma)** (level - level_MA-S) / "
+        "|level_MA-S|, **vs MA-S: k rel.** (k - k_MA-S) / k_MA-S, negative when the method "
+        "settles sooner (the speed claim's (k_MA-S - k_ACE-D) / k_MA-S is ACE-D's cell "
+        "negated).",
         "- Comparisons are **paired by seed**: seed s starts every method from the same networks "
         "and environment seeds, and is the same run up to the change for the methods that train "
         "alike until then (checked below; not `per`, whose sampler differs from the start); "
