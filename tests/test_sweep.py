@@ -67,6 +67,20 @@ class TestParsing:
             ("es-8x8", "es", {"num_cells": (8, 8)}),
         ]
 
+    def test_different_runs_sharing_a_label_are_told_apart_by_their_keys(self):
+        # both were 'ace-d-256' and refused as "the same run twice"
+        assert parse_methods("ace-d:batch_size=256,ace-d:num_envs=256,ma-d") == [
+            ("ace-d-batch_size_256", "ace-d", {"batch_size": 256}),
+            ("ace-d-num_envs_256", "ace-d", {"num_envs": 256}),
+            ("ma-d", "ma-d", {}),
+        ]
+        # a label another run's value spells out: refused, naming it
+        text = "ace-d:aw_mode=robust,ace-d:aw_stop=robust,ace-d:wandb_group=aw_mode_robust"
+        with pytest.raises(
+            ConfigError, match=r"two runs the label\(s\) \['ace-d-aw_mode_robust'\]"
+        ):
+            parse_methods(text)
+
     @pytest.mark.parametrize(
         ("text", "message"),
         [
@@ -74,6 +88,7 @@ class TestParsing:
             ("ma-d,maddpg", "'maddpg' is not a method"),
             ("ace-d:num_cells=32,32,maddpg", "'maddpg' is not a method"),
             ("ma-d,ma-d", "names the same run twice"),
+            ("ace-d:aw_mode=robust;seed=1,ace-d:seed=1;aw_mode=robust", "same run twice"),
             ("ace-d:aw_mode", "key=value"),
         ],
     )

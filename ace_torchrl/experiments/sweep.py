@@ -91,7 +91,10 @@ def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
     """``"ma-d,ace-d:aw_mode=one_plus"`` -> ``[(label, method, overrides), ...]``.
 
     A method's overrides are separated by ``;``; a value may hold commas
-    (``ace-d:num_cells=32,32``), and a tuple's label part joins it with ``x``.
+    (``ace-d:num_cells=32,32``), and a tuple's label part joins it with ``x``. Two
+    different runs whose values would give one label (``aw_mode=X`` and ``aw_stop=X``)
+    are labelled by ``key_value`` instead; the same run named twice, in any order of its
+    overrides, is refused.
 
     Examples:
         >>> parse_methods("ma-d,ace-d:aw_mode=one_plus")
@@ -119,9 +122,18 @@ def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
         overrides = parse_overrides(rest.split(";")) if rest else {}
         label = "-".join([name, *(_label_part(v) for v in overrides.values())])
         out.append((label, name, overrides))
-    labels = [label for label, _, _ in out]
-    if len(set(labels)) != len(labels):
+    runs = [(name, sorted(overrides.items(), key=lambda kv: kv[0])) for _, name, overrides in out]
+    if any(run in runs[:i] for i, run in enumerate(runs)):
         raise ConfigError(f"methods: {text!r} names the same run twice")
+    labels = [label for label, _, _ in out]
+    for i, (label, name, overrides) in enumerate(out):
+        if labels.count(label) > 1:  # different runs, one label: name the keys too
+            parts = (f"{k}_{_label_part(v)}" for k, v in overrides.items())
+            out[i] = ("-".join([name, *parts]), name, overrides)
+    labels = [label for label, _, _ in out]
+    shared = sorted({label for label in labels if labels.count(label) > 1})
+    if shared:  # a key_value label that another run's value spells out
+        raise ConfigError(f"methods: {text!r} gives two runs the label(s) {shared}")
     return out
 
 
