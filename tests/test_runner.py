@@ -147,8 +147,13 @@ def test_a_new_method_is_one_entry(tmp_path):
         Method("bad", "x", on_change=("mark_change",))
 
 
-def test_refuses_to_overwrite_a_run(tmp_path):
+def test_refuses_to_overwrite_a_run(tmp_path, monkeypatch):
     Run(tiny(tmp_path)).run()
+
+    def no_env(self, **kwargs):
+        raise AssertionError("the env was built for a run that is refused")
+
+    monkeypatch.setattr(Run, "_make_env", no_env)  # refused before any build
     with pytest.raises(ValueError, match="already holds a run"):
         Run(tiny(tmp_path))
 

@@ -82,7 +82,9 @@ class Persistence:
     resume, signal handling. Mixed into ``Run``; it reads the run's attributes."""
 
     # ----------------------------------------------------------- run directory
-    def _prepare_run_dir(self) -> Path:
+    def _fresh_run_dir(self) -> Path:
+        """The directory a new run writes to; ``ConfigError`` if it already holds a run. Only
+        reads, so a run checks it before it builds anything (the env included)."""
         cfg = self.config
         run_dir = (
             Path(cfg.run_dir)
@@ -94,6 +96,11 @@ class Persistence:
                 f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
                 f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
             )
+        return run_dir
+
+    def _prepare_run_dir(self) -> Path:
+        run_dir = self._fresh_run_dir()  # checked again: another process may have started
+        cfg = self.config
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
             probe = run_dir / f".write-test-{os.getpid()}"

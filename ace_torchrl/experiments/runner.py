@@ -180,6 +180,8 @@ class Run(Persistence, ChangeActions, Records):
         preset = get_preset(cfg.preset)
         self.preset: Preset = preset if cfg.episodes is None else preset.with_episodes(cfg.episodes)
         self.schedule = self.preset.schedule
+        if not _resuming:
+            self._fresh_run_dir()  # a directory that holds a run is refused before any build
         torch.manual_seed(cfg.seed)
         self.env = self._make_env(num_envs=cfg.num_envs, seed=cfg.seed)  # may refuse env_options
         # nothing is written before this point
