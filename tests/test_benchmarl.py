@@ -405,6 +405,9 @@ class TestCommandLine:
         assert out.returncode == 0, out.stderr[-2000:]
         assert "changes_fired=[(1, 8)]" in out.stdout
         assert "env_steps_per_s=" in out.stdout
+        # the task's options are checked by AceTagClass: BenchMARL's "without type checks"
+        # warning (it looks for a TaskConfig in its own package only) is not printed
+        assert "TaskConfig python dataclass not found" not in out.stderr
 
     def test_only_benchmarls_own_experiment_config_is_fitted(self, monkeypatch):
         """`experiment=mine` brings its own max_n_frames: it is the user's, not replaced."""

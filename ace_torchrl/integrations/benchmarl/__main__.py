@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 import hydra
 from benchmarl.hydra_config import load_experiment_from_hydra
@@ -68,7 +69,11 @@ def main(cfg: DictConfig) -> None:
     print("\nLoaded config:\n")
     print(OmegaConf.to_yaml(cfg))
     callbacks = [EnvChangeCallback()] if ace else []
-    experiment = load_experiment_from_hydra(cfg, task_name=task_name, callbacks=callbacks)
+    with warnings.catch_warnings():
+        if ace:  # BenchMARL looks for a TaskConfig only in its own package; the task's options
+            # are checked by AceTagClass.options, so "loaded without type checks" is untrue
+            warnings.filterwarnings("ignore", message="TaskConfig python dataclass not found")
+        experiment = load_experiment_from_hydra(cfg, task_name=task_name, callbacks=callbacks)
     # what a restored experiment (experiment.restore_file=...) had done before this process
     frames_before, iters_before = experiment.total_frames, experiment.n_iters_performed
     start = time.perf_counter()
