@@ -11,7 +11,7 @@ from test_report import curve, write_run, write_tree
 
 from ace_torchrl.experiments import ConfigError
 from ace_torchrl.experiments.cli import main
-from ace_torchrl.experiments.records import RECORD_FILES, export_records
+from ace_torchrl.experiments.records import DIVERGED_FILE, RECORD_FILES, export_records
 from ace_torchrl.experiments.report import build_report
 from ace_torchrl.experiments.sweep import plan
 
@@ -93,3 +93,30 @@ def test_cli_export_records(tree, tmp_path, capsys):
     assert "12 copied, 0 unchanged, 1 unfinished" in text and "unfinished: ma-d/seed9" in text
     assert main(["export-records", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_diverged_run_is_recorded_and_the_rebuilt_report_still_names_it(tree, tmp_path):
+    """A run stopped on a NaN has no summary.json: its record (with diverged.json) is kept, so
+    the report from the records lists the seed as diverged, as the original tree's does."""
+    run = write_run(tree, "ace-d", 4, curve(29.0, 1000.0, 4), summary=False)
+    (run / DIVERGED_FILE).write_text(
+        json.dumps({"what": "loss_value became nan", "episode": 12000, "updates": 2900})
+    )
+    out = tmp_path / "records"
+    done = export_records(tree, out)
+    assert done.diverged == ["ace-d/seed4"] and "ace-d/seed4" in done.copied
+    assert [u.split(" ")[0] for u in done.unfinished] == ["ma-d/seed9"]  # still running: not
+    kept = sorted(p.name for p in (out / "ace-d" / "seed4").iterdir())
+    assert kept == ["config.json", DIVERGED_FILE, "metrics.csv"]
+    for root in (tree, out):
+        (excluded,) = [e for e in build_report(root)["excluded"] if "ace-d/seed4" in e["run"]]
+        assert excluded["problem"].startswith("diverged: loss_value became nan at episode 12000")
+    assert export_records(tree, out).unchanged.count("ace-d/seed4") == 1
+    # rerun to its end elsewhere: the finished record replaces the diverged one (--overwrite)
+    (run / DIVERGED_FILE).unlink()
+    (run / "summary.json").write_text(json.dumps({"episodes": 30_000, "changes": []}))
+    with pytest.raises(ConfigError, match="ace-d/seed4 is already recorded"):
+        export_records(tree, out)
+    export_records(tree, out, overwrite=True)
+    kept = sorted(p.name for p in (out / "ace-d" / "seed4").iterdir())
+    assert kept == sorted(RECORD_FILES)

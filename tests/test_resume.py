@@ -18,6 +18,7 @@ from conftest import tiny_config
 
 from ace_torchrl.experiments import ConfigError, Run, TrainConfig
 from ace_torchrl.experiments.checkpoint import CheckpointError, latest_checkpoint
+from ace_torchrl.experiments.report.runs import _read_run
 from ace_torchrl.experiments.runner import Interrupted, TrainingError
 
 TIMING = {"wall_s", "env_steps_per_s"}  # the only columns that may differ between two runs
@@ -274,7 +275,16 @@ def test_nan_in_a_reward_stops_with_its_name_and_episode(tmp_path):
         match=r"the reward of group 'agent' became nan at episode 30.*last good checkpoint is .*ckpt-000000020",
     ):
         run.run()
+    # recorded as diverged, which a report tells from a run still going
+    diverged = json.loads((tmp_path / "run" / "diverged.json").read_text())
+    assert diverged["what"] == "the reward of group 'agent' became nan"
+    assert diverged["episode"] == 30 and diverged["updates"] == run.updates
+    record = _read_run(tmp_path / "run", "ma-d")
+    assert record.problem.startswith(
+        "diverged: the reward of group 'agent' became nan at episode 30"
+    )
     assert Run.resume(tmp_path / "run").episodes == 20  # still loadable
+    assert not (tmp_path / "run" / "diverged.json").exists()  # going on again
 
 
 def test_nan_in_a_loss_or_gradient_stops_before_touching_the_parameters(tmp_path):

@@ -255,6 +255,8 @@ def _export_records(args: argparse.Namespace) -> int:
         f"records: {len(done.copied)} copied, {len(done.unchanged)} unchanged, "
         f"{len(done.unfinished)} unfinished (not copied)"
     )
+    for name in done.diverged:
+        print(f"  diverged (recorded, a report lists it): {name}")
     for name in done.unfinished:
         print(f"  unfinished: {name}")
     print(f"records directory: {done.out}")

@@ -11,6 +11,7 @@ write the same ``metrics.csv`` and ``summary.json`` (``tests/test_resume.py``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -43,6 +44,7 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
+from ace_torchrl.experiments.records import DIVERGED_FILE
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -111,12 +113,21 @@ class Persistence:
                 f"run_dir={str(run_dir)!r} is not writable: {err.strerror or err}"
             ) from None
         self._run_lock = _lock(run_dir)  # held until run() ends (two trains of one directory)
+        (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # an older run's, left in the directory
         self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
         resolved = cfg.to_dict()
         resolved["resolved_schedule"] = self.schedule.to_dict()
         resolved["schema"] = schema()
         write_atomic(run_dir / "config.json", json.dumps(resolved, indent=2, sort_keys=True))
         return run_dir
+
+    def _record_divergence(self, err: Exception) -> None:
+        """``diverged.json``: what turned non-finite, at which episode and update. A report
+        lists the run as diverged, not as one still going; best effort (the run is failing
+        already: a full disk must not hide its error)."""
+        record = {"what": str(err), "episode": self.episodes, "updates": self.updates}
+        with contextlib.suppress(OSError):
+            write_atomic(self.run_dir / DIVERGED_FILE, json.dumps(record, indent=2))
 
     # ------------------------------------------------------------- checkpoints
     def _next_checkpoint(self) -> int | None:
@@ -293,6 +304,7 @@ class Persistence:
             write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
         run = cls(config, _resuming=True)
         run._restore(ckpt, state)
+        (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
         return run
 
     def _restore(self, ckpt: Path, state: dict[str, Any]) -> None:

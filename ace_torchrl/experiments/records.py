@@ -22,11 +22,16 @@ from pathlib import Path
 from ace_torchrl.experiments.checkpoint import write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
-__all__ = ["RECORD_FILES", "Exported", "export_records"]
+__all__ = ["DIVERGED_FILE", "RECORD_FILES", "Exported", "export_records"]
 
 #: A run's record, in the order it is written: ``summary.json`` (what marks a run finished)
 #: last, so an interrupted export never leaves a record that looks finished.
 RECORD_FILES = ("config.json", "metrics.csv", "summary.json")
+#: Written by a run that stopped on a non-finite reward, loss or gradient, in place of its
+#: ``summary.json``: what turned non-finite, the episode and the update. Such a run's record
+#: is exported too (``config.json``, ``metrics.csv``, this), so that a report rebuilt from
+#: the records still lists the seed as diverged instead of losing it.
+DIVERGED_FILE = "diverged.json"
 
 
 @dataclass
@@ -37,12 +42,16 @@ class Exported:
     copied: list[str] = field(default_factory=list)
     unchanged: list[str] = field(default_factory=list)
     unfinished: list[str] = field(default_factory=list)
+    #: the diverged runs among ``copied`` and ``unchanged`` (their record ends in DIVERGED_FILE)
+    diverged: list[str] = field(default_factory=list)
 
 
 def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = False) -> Exported:
     """Copy the records of the finished runs under ``runs_dir`` (``<label>/seed<k>/``) to ``out``.
 
-    Unfinished, partial or corrupt runs are listed in ``unfinished`` and not copied. A run
+    A run that diverged (``DIVERGED_FILE``) is copied with it in place of ``summary.json``,
+    so that a report on ``out`` still names its seed; other unfinished, partial or corrupt
+    runs are listed in ``unfinished`` and not copied. A run
     already in ``out`` with the same files is left as it is; one with other files (a rerun)
     is refused unless ``overwrite``. Refused before anything is written (``ConfigError``):
     a ``runs_dir`` that holds no runs, ``out`` inside ``runs_dir`` or the reverse, and
@@ -77,19 +86,29 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
     if dst.is_dir() and any(p.is_dir() for p in dst.iterdir()):
         _, existing = load_runs(dst)
         _check_protocol([*existing, *records], dst)
-    finished = [r for r in records if r.usable]
+    kept = [r for r in records if r.usable or r.diverged is not None]
     done = Exported(out=dst)
-    done.unfinished = [f"{r.label}/{r.path.name} ({r.problem})" for r in records if not r.usable]
+    done.unfinished = [
+        f"{r.label}/{r.path.name} ({r.problem})"
+        for r in records
+        if not r.usable and r.diverged is None
+    ]
+    ends = ("summary.json", DIVERGED_FILE)  # what marks a record finished, or diverged
     plan = []
-    for r in finished:
+    for r in kept:
         name = f"{r.label}/{r.path.name}"
         target = dst / r.label / r.path.name
-        data = {f: (r.path / f).read_bytes() for f in RECORD_FILES}
-        old = {f: (target / f).read_bytes() for f in RECORD_FILES if (target / f).exists()}
+        files = RECORD_FILES if r.usable else (*RECORD_FILES[:-1], DIVERGED_FILE)
+        data = {f: (r.path / f).read_bytes() for f in files}
+        old = {
+            f: (target / f).read_bytes() for f in {*RECORD_FILES, *ends} if (target / f).exists()
+        }
+        if r.diverged is not None:
+            done.diverged.append(name)
         if old == data:
             done.unchanged.append(name)
             continue
-        if (target / "summary.json").exists() and not overwrite:
+        if any((target / f).exists() for f in ends) and not overwrite:
             raise ConfigError(
                 f"out: {name} is already recorded in {str(dst)!r} with other files (a rerun?); "
                 "pass overwrite=True (--overwrite) to replace it"
@@ -97,9 +116,9 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
         plan.append((name, target, data))
     for name, target, data in plan:
         target.mkdir(parents=True, exist_ok=True)
-        if (target / "summary.json").exists():  # replacing: unmark it finished first
-            (target / "summary.json").unlink()
-        for f in RECORD_FILES:
-            write_atomic(target / f, data[f])
+        for f in ends:  # replacing: unmark it finished (or diverged) first
+            (target / f).unlink(missing_ok=True)
+        for f, content in data.items():  # the marker last
+            write_atomic(target / f, content)
         done.copied.append(name)
     return done

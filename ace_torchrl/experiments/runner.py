@@ -422,6 +422,7 @@ class Run(Persistence, ChangeActions, Records):
                 f"{self.episodes}; {self._last_good()}"
             ) from err
         except NonFiniteError as err:
+            self._record_divergence(err)  # a report tells it from a run still going
             raise TrainingError(
                 f"{err} at episode {self.episodes} (update {self.updates}); {self._last_good()}"
             ) from err

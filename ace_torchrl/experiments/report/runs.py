@@ -3,6 +3,7 @@ that every run followed the same protocol."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ace_torchrl.experiments.config import ConfigError
+from ace_torchrl.experiments.records import DIVERGED_FILE
 
 __all__ = ["PROTOCOL_FIELDS", "TEAMS", "RunRecord", "load_runs"]
 
@@ -74,6 +76,8 @@ class RunRecord:
     aw: dict[str, np.ndarray] = field(default_factory=dict)
     summary: dict[str, Any] | None = None
     problem: str = ""
+    #: ``diverged.json`` of a run that stopped on a non-finite value (no ``summary.json``)
+    diverged: dict[str, Any] | None = None
 
     @property
     def usable(self) -> bool:
@@ -133,6 +137,13 @@ def _read_run(path: Path, label: str) -> RunRecord:
         rec.summary = json.loads((path / "summary.json").read_text())
     except FileNotFoundError:
         rec.problem = f"partial: no summary.json ({int(episodes[-1])} episodes so far)"
+        with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+            d = json.loads((path / DIVERGED_FILE).read_text())
+            rec.diverged = d
+            rec.problem = (
+                f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')} (update "
+                f"{d.get('updates', '?')}); the runner stopped there (no summary.json)"
+            )
     except json.JSONDecodeError:
         rec.problem = "corrupt: summary.json is not JSON"
     if rec.usable and len(rec.eval["episodes"]) == 0:
