@@ -92,7 +92,7 @@ def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
 
     A method's overrides are separated by ``;``; a value may hold commas
     (``ace-d:num_cells=32,32``), and a tuple's label part joins it with ``x``. Two
-    different runs whose values would give one label (``aw_mode=X`` and ``aw_stop=X``)
+    different runs whose values would give one label (``batch_size=256``, ``num_envs=256``)
     are labelled by ``key_value`` instead; the same run named twice, in any order of its
     overrides, is refused.
 
