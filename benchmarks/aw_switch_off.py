@@ -13,7 +13,9 @@ runner feeds its detectors) and its ``summary.json``'s changes, and prints, per 
 - ``current``: where today's ``OnlineSteadyState`` does.
 
 A record made with a rule gives that rule's replay exactly (``replay_matches``: the rule
-whose replay equals ``logged``). Replayed on a record made with the other rule, the replay
+whose replay equals ``logged``), except for a switch-off in the batch a change fires in:
+the record cannot show it (the batch's row is written after the change switched AW back
+on), so such an episode is left out of the comparison. Replayed on a record made with the other rule, the replay
 is that run's own only up to its first switch-off: from there the run trains otherwise. So a
 record whose two replays disagree on the first switch-off after a change was not the run
 today's code makes from that point (``same_run``: False).
@@ -89,7 +91,12 @@ def check_run(run_dir: Path) -> dict:
     old, current = replay(rows, changes, OldRule), replay(rows, changes, OnlineSteadyState)
     end = int(rows[-1]["episodes"])
     first_old, first_current = (first_per_change(x, changes, end) for x in (old, current))
-    matches = [name for name, off in (("old", old), ("current", current)) if off == logged]
+    # a switch-off in a change's batch is undone by the change before the row is written
+    matches = [
+        name
+        for name, off in (("old", old), ("current", current))
+        if [e for e in off if e not in changes] == logged
+    ]
     return {
         "run": str(run_dir),
         "changes": changes,

@@ -500,19 +500,24 @@ def test_a_cold_compile_is_timed_in_a_fresh_process_with_an_empty_cache(tmp_path
     assert warm < cold  # ... and a second process finds its graph there
 
 
-def test_aw_switch_off_replay_reproduces_the_committed_records_and_finds_them_stale(capsys):
-    """The committed continuous_2 records were made with AW's switch-off rule from before
-    2026-12-24: replaying that rule gives their logged switch-offs exactly, and today's rule
-    switches AW off elsewhere on each of them."""
+def test_aw_switch_off_replay_reproduces_the_committed_records(capsys):
+    """The committed continuous_2 records were made with today's AW switch-off rule (rerun
+    on 2026-12-24): replaying it gives their logged switch-offs exactly, the rule from before
+    2026-12-24 gives others on each of them, and a switch-off in a change's own batch (which
+    the record cannot show) is left out of the comparison."""
     runs = sorted((BENCH.parent / "reports" / "continuous_2" / "runs").glob("a*/seed*"))
     assert {r.parent.name for r in runs} == {"aw", "ace-d"} and len(runs) == 10
     bench = runpy.run_path(str(BENCH / "aw_switch_off.py"), run_name="bench")
     bench["main"](["--json", *map(str, runs)])
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert result["n"] == 10
-    assert all(r["replay_matches"] == ["old"] for r in result["runs"])
+    assert result["n"] == 10 and result["made_with_current_rule"] == 10
+    assert all(r["replay_matches"] == ["current"] for r in result["runs"])
     assert all(r["logged"] for r in result["runs"])  # AW switched off in every one
-    assert result["same_run"] == 0
+    assert result["same_run"] == 0  # the old rule would have switched off elsewhere
+    at_a_change = [r for r in result["runs"] if set(r["current"]) & set(r["changes"])]
+    assert at_a_change and all(  # replayed at the change's batch, not in the record
+        not set(r["logged"]) & set(r["changes"]) for r in at_a_change
+    )
 
 
 def test_bootstrap_coverage_measures_the_percentile_intervals_shortfall(capsys):
