@@ -15,10 +15,10 @@ runner feeds its detectors) and its ``summary.json``'s changes, and prints, per 
 A record made with a rule gives that rule's replay exactly (``replay_matches``: the rule
 whose replay equals ``logged``), except for a switch-off in the batch a change fires in:
 the record cannot show it (the batch's row is written after the change switched AW back
-on), so such an episode is left out of the comparison. Replayed on a record made with the other rule, the replay
-is that run's own only up to its first switch-off: from there the run trains otherwise. So a
-record whose two replays disagree on the first switch-off after a change was not the run
-today's code makes from that point (``same_run``: False).
+on), so such an episode is left out of the comparison. Replayed on a record made with the
+other rule, the replay is that run's own only up to its first switch-off: from there the
+run trains otherwise. So a record whose two replays disagree on the first switch-off after
+a change was not the run today's code makes from that point (``same_run``: False).
 
     python benchmarks/aw_switch_off.py reports/continuous_2/runs/aw/seed* \\
         reports/continuous_2/runs/ace-d/seed*      # last line: one JSON object
