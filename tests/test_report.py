@@ -218,6 +218,34 @@ def test_partial_and_corrupt_runs_are_listed_never_averaged(tree):
     assert report["runs"]["ma-d"] == 4 and report["seeds"]["ma-d"] == [0, 1, 2, 3]
 
 
+@pytest.mark.parametrize(
+    ("name", "content", "problem"),
+    [
+        ("config.json", "[1, 2]", "corrupt: config.json holds a list, not an object"),
+        ("summary.json", '"done"', "corrupt: summary.json holds a str, not an object"),
+        ("summary.json", '{"changes": []}', "corrupt: summary.json gives no episode count"),
+    ],
+)
+def test_a_record_holding_json_of_the_wrong_shape_is_listed_never_averaged(
+    tree, name, content, problem
+):
+    """Valid JSON that is not the record's object (a hand-edited or truncated-then-rewritten
+    file) is named in the exclusions like any corrupt record, not a traceback."""
+    d = write_run(tree, "ma-d", 9, curve(22.0, 3000.0, 9))
+    (d / name).write_text(content)
+    report = build_report(tree)
+    problems = {e["run"]: e["problem"] for e in report["excluded"]}
+    assert problems["ma-d/seed9"].startswith(problem)
+    assert report["seeds"]["ma-d"] == [0, 1, 2, 3]
+
+
+def test_a_diverged_record_of_the_wrong_shape_still_says_it_diverged(tree):
+    d = write_run(tree, "ma-d", 9, curve(22.0, 3000.0, 9), summary=False)
+    (d / "diverged.json").write_text("[]")
+    problems = {e["run"]: e["problem"] for e in build_report(tree)["excluded"]}
+    assert problems["ma-d/seed9"].startswith("diverged: ? at episode ?")
+
+
 def test_a_run_whose_evaluation_turns_non_finite_is_listed_never_averaged(tree):
     """A diverged run has no final level: it is excluded with its reason, as a partial run
     is, not reported as settled on the points before the breakdown nor dropped silently."""

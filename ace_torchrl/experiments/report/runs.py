@@ -108,6 +108,10 @@ def _read_run(path: Path, label: str) -> RunRecord:
     except json.JSONDecodeError as err:
         rec.problem = f"corrupt: config.json is not JSON ({err.msg})"
         return rec
+    if not isinstance(rec.config, dict):
+        rec.problem = f"corrupt: config.json holds a {type(rec.config).__name__}, not an object"
+        rec.config = {}
+        return rec
     try:
         with open(path / "metrics.csv") as f:
             rows = list(csv.DictReader(f))
@@ -139,6 +143,7 @@ def _read_run(path: Path, label: str) -> RunRecord:
         rec.problem = f"partial: no summary.json ({int(episodes[-1])} episodes so far)"
         with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
             d = json.loads((path / DIVERGED_FILE).read_text())
+            d = d if isinstance(d, dict) else {}  # a damaged record still says it diverged
             rec.diverged = d
             rec.problem = (
                 f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')} (update "
@@ -146,6 +151,11 @@ def _read_run(path: Path, label: str) -> RunRecord:
             )
     except json.JSONDecodeError:
         rec.problem = "corrupt: summary.json is not JSON"
+    if rec.summary is not None and not isinstance(rec.summary, dict):
+        rec.problem = f"corrupt: summary.json holds a {type(rec.summary).__name__}, not an object"
+        rec.summary = None
+    elif rec.summary is not None and not isinstance(rec.summary.get("episodes"), int):
+        rec.problem = "corrupt: summary.json gives no episode count ('episodes')"
     if rec.usable and len(rec.eval["episodes"]) == 0:
         rec.problem = "no evaluation curve (eval_every=0): the metrics need one"
     for team in ("hunters", "prey"):
