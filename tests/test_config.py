@@ -128,6 +128,13 @@ def test_overrides_are_typed_and_round_trip():
         TrainConfig.from_dict({"gama": 0.9})
 
 
+@pytest.mark.parametrize("items", [["lr_actor=-1", "lr_actor=0.01"], ["lr-actor=1", "lr_actor=2"]])
+def test_an_override_given_twice_is_refused(items):
+    """The last value used to win silently, so the first (here an invalid -1) went unchecked."""
+    with pytest.raises(ConfigError, match="override 'lr_actor' is given twice"):
+        parse_overrides(items)
+
+
 def test_schema_difference_names_the_fields():
     saved = dict(schema())
     assert schema_difference(saved) == []

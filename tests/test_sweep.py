@@ -48,6 +48,9 @@ class TestParsing:
             ("1,,2", "'' is not a seed or a range"),
             ("-1", "'-1' is not a seed or a range"),
             ("0-2,2", "lists a seed twice"),
+            # refused before the range is expanded (it filled the memory, or overflowed)
+            ("0-4294967295", "'0-4294967295' goes past the largest seed"),
+            ("0-99999999999999999999", "goes past the largest seed"),
         ],
     )
     def test_bad_seeds(self, text, message):
@@ -81,6 +84,19 @@ class TestParsing:
         ):
             parse_methods(text)
 
+    def test_a_label_keeps_its_runs_inside_their_tree(self, tmp_path):
+        """A value becomes part of a folder's name: no value may climb out of the preset's
+        tree (``_execute`` empties a run folder that has no checkpoint) or nest a run."""
+        (label, _, overrides), *_ = parse_methods("ma-d:wandb_group=../../../escaped")
+        assert label == "ma-d-.._.._.._escaped" and overrides == {"wandb_group": "../../../escaped"}
+        assert parse_methods("ma-d:wandb_group=a/b")[0][0] == "ma-d-a_b"
+        text = 'ma-d:env_options={"observe_vel": false}'
+        assert parse_methods(text)[0][0] == "ma-d-observe_vel_False"
+        job = plan("ablation", "ma-d:wandb_group=../../x", "0", tmp_path, **TINY)[0]
+        assert job.run_dir.resolve().parent.parent == (tmp_path / "ablation").resolve()
+        with pytest.raises(ConfigError, match=r"is 1\d\d characters, over 120"):
+            parse_methods("ma-d:wandb_group=" + "g" * 120)
+
     @pytest.mark.parametrize(
         ("text", "message"),
         [
@@ -90,6 +106,7 @@ class TestParsing:
             ("ma-d,ma-d", "names the same run twice"),
             ("ace-d:aw_mode=robust;seed=1,ace-d:seed=1;aw_mode=robust", "same run twice"),
             ("ace-d:aw_mode", "key=value"),
+            ("ma-d:lr_actor=1;lr_actor=2", "'lr_actor' is given twice"),
         ],
     )
     def test_bad_methods(self, text, message):

@@ -213,6 +213,8 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
         key, text = item.split("=", 1)
         key = key.strip().replace("-", "_")
         check_keys({key: None})
+        if key in out:  # a second value would silently win over the first, which is never checked
+            raise ConfigError(f"override {key!r} is given twice ({items!r}): give it once")
         out[key] = _coerce(key, text.strip())
     return out
 

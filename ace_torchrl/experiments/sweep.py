@@ -28,6 +28,7 @@ from typing import Any
 from ace_torchrl.experiments.checkpoint import clean_temporary, lock_run_dir, unlock_run_dir
 from ace_torchrl.experiments.config import (
     BOOKKEEPING_FIELDS,
+    MAX_SEED,
     RESUME_BOOKKEEPING,
     ConfigError,
     TrainConfig,
@@ -70,6 +71,8 @@ def parse_seeds(text: str) -> list[int]:
             raise ConfigError(f"seeds: {part!r} is not a seed or a range (use '0-4' or '0,2,5')")
         lo = int(m.group(1))
         hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi > MAX_SEED:  # before the range is expanded: 0-4294967295 would fill the memory
+            raise ConfigError(f"seeds: {part.strip()!r} goes past the largest seed, {MAX_SEED}")
         if hi < lo:
             raise ConfigError(
                 f"seeds: the range {part.strip()!r} is empty (its end is below its start)"
@@ -81,10 +84,21 @@ def parse_seeds(text: str) -> list[int]:
 
 
 _NAME_LIKE = re.compile(r"[a-z][a-z0-9_-]*(:|$)")
+#: what a label (a run's folder name) keeps of a value; any other character becomes ``_``, so
+#: that no value (``wandb_group=../x``, ``env_options={...}``) puts a run outside its tree
+_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+#: a label's longest form: a folder name has at most 255 bytes on the usual file systems
+MAX_LABEL = 120
 
 
 def _label_part(value: Any) -> str:
-    return "x".join(map(str, value)) if isinstance(value, tuple) else str(value)
+    if isinstance(value, tuple):
+        text = "x".join(map(str, value))
+    elif isinstance(value, dict):
+        text = "_".join(f"{k}_{_label_part(v)}" for k, v in value.items())
+    else:
+        text = str(value)
+    return _UNSAFE.sub("_", text).strip("_") or "_"
 
 
 def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
@@ -134,6 +148,12 @@ def parse_methods(text: str) -> list[tuple[str, str, dict[str, Any]]]:
     shared = sorted({label for label in labels if labels.count(label) > 1})
     if shared:  # a key_value label that another run's value spells out
         raise ConfigError(f"methods: {text!r} gives two runs the label(s) {shared}")
+    for label, _, _ in out:
+        if len(label) > MAX_LABEL:
+            raise ConfigError(
+                f"methods: the label {label[:40]!r}... is {len(label)} characters, over "
+                f"{MAX_LABEL} (it names the runs' folder): sweep with shorter override values"
+            )
     return out
 
 
