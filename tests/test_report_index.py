@@ -104,6 +104,37 @@ def test_cli_writes_the_readme_and_refuses_a_missing_directory(tmp_path, capsys)
     assert "reports_dir:" in capsys.readouterr().err
 
 
+def test_a_readme_the_index_did_not_write_is_left_alone(tmp_path, capsys):
+    """`ace-torchrl report-index .` in a project would have replaced the project's README."""
+    (tmp_path / "README.md").write_text("# my project\n")
+    assert main(["report-index", str(tmp_path)]) == 2
+    assert "is not an index that ace-torchrl report-index wrote" in capsys.readouterr().err
+    assert (tmp_path / "README.md").read_text() == "# my project\n"
+    assert not (tmp_path / "index.json").exists()
+    (tmp_path / "README.md").unlink()  # its own README is rewritten, again and again
+    assert main(["report-index", str(tmp_path)]) == 0
+    assert main(["report-index", str(tmp_path)]) == 0
+
+
+@pytest.mark.parametrize(
+    ("where", "content"),
+    [
+        ("ablation/summary.json", "[1]"),
+        ("ablation/summary.json", '{"preset": "ablation", "claims": [{"x": 1}]}'),
+        ("ablation/summary.json", "{not json"),
+        ("ablation/mpe2/summary.json", "[]"),
+    ],
+)
+def test_a_malformed_report_is_refused_naming_its_file(tmp_path, capsys, where, content):
+    _report(tmp_path, "ablation", [_claim(1, "speed", "contradicted", -0.33)])
+    path = tmp_path / where
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(content)
+    assert main(["report-index", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "rebuild it with ace-torchrl report" in err
+
+
 def test_the_baselines_table_and_its_plain_words_come_from_the_reports(tmp_path):
     stat = {"mean": 1.5, "low": 0.5, "high": 2.5, "n": 5}
     flat = {"mean": 0.1, "low": -0.4, "high": 0.6, "n": 5}

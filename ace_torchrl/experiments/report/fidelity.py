@@ -21,10 +21,30 @@ __all__ = ["fidelity_markdown", "fidelity_rows"]
 TEAMS = ("hunters", "prey")
 
 
+def read_report(path: Path) -> dict[str, Any]:
+    """A report's ``summary.json`` (``ace-torchrl report``), or ``ValueError`` naming the file
+    when it is not JSON, not an object, or its claims are not the report's."""
+    try:
+        report = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(
+            f"{path} is not JSON ({err}): rebuild it with ace-torchrl report"
+        ) from None
+    claims = report.get("claims", []) if isinstance(report, dict) else None
+    if not isinstance(claims, list) or any(
+        not isinstance(c, dict) or not {"change", "key"} <= set(c) for c in claims
+    ):
+        raise ValueError(
+            f"{path} is not a report's summary.json (an object whose claims each give their "
+            "change and key): rebuild it with ace-torchrl report"
+        )
+    return report
+
+
 def _mpe_report(root: Path, preset: str, main: dict[str, Any] | None) -> dict[str, Any] | None:
     path = root / preset / "mpe2" / "summary.json"
     if path.exists():
-        report = json.loads(path.read_text())
+        report = read_report(path)
         if report.get("preset") != preset or report.get("backend") != "mpe":
             raise ValueError(
                 f"{path} is a report of preset {report.get('preset')!r} on backend "

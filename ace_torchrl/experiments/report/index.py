@@ -16,11 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from ace_torchrl.experiments.report.build import CLAIMS
-from ace_torchrl.experiments.report.fidelity import fidelity_markdown, fidelity_rows
+from ace_torchrl.experiments.report.fidelity import fidelity_markdown, fidelity_rows, read_report
 from ace_torchrl.experiments.report.markdown import cell, effect_cell
 from ace_torchrl.experiments.report.paper import PAPER
 
 __all__ = ["SENTENCES", "build_index", "index_markdown", "write_index"]
+
+#: The index's first line: ``write_index`` replaces only a README that starts with it.
+TITLE = "# The paper's claims, setting by setting"
 
 #: The paper's sentence each claim tests (the abstract's figures; section 4's definition).
 SENTENCES = {
@@ -79,7 +82,7 @@ def build_index(reports_dir: str | Path) -> dict[str, Any]:
     figures: dict[str, list[str]] = {}
     for preset, changes in PAPER.items():
         path = root / preset / "summary.json"
-        report = json.loads(path.read_text()) if path.exists() else None
+        report = read_report(path) if path.exists() else None
         if report is not None and report.get("preset") != preset:
             raise ValueError(
                 f"{path} is a report of preset {report.get('preset')!r}, not {preset!r}"
@@ -182,7 +185,7 @@ def _figures_markdown(index: dict[str, Any]) -> list[str]:
 def index_markdown(index: dict[str, Any]) -> str:
     """The table, then the paper's sentence each claim tests."""
     lines = [
-        "# The paper's claims, setting by setting",
+        TITLE,
         "",
         "Written by `ace-torchrl report-index` from each setting's `summary.json` (see each"
         " setting's `summary.md` for its tables and figures). Ours: the paired difference over"
@@ -222,8 +225,13 @@ def write_index(reports_dir: str | Path) -> Path:
     root = Path(reports_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"reports_dir: {root} is not a directory")
+    readme = root / "README.md"
+    if readme.exists() and not readme.read_text().startswith(TITLE):
+        raise ValueError(  # `report-index .` in a project would replace the project's README
+            f"reports_dir: {readme} is not an index that ace-torchrl report-index wrote (it "
+            f"does not start with {TITLE!r}); it is left alone: name the reports' directory"
+        )
     index = build_index(root)
     (root / "index.json").write_text(json.dumps(index, indent=2))
-    readme = root / "README.md"
     readme.write_text(index_markdown(index))
     return readme
