@@ -235,6 +235,33 @@ def test_resume_refuses_a_changed_config_or_schema(tmp_path):
         Run.resume(tmp_path / "nothing")
 
 
+def test_resume_refuses_a_damaged_record_by_name_and_skips_foreign_checkpoint_folders(tmp_path):
+    """Valid JSON of the wrong shape, an unreadable checkpoint: a ConfigError naming the file,
+    not a TypeError or torch's traceback; a ``ckpt-backup`` copy is not one of the run's."""
+    run_dir = tmp_path / "run"
+    Run(config(run_dir)).run()
+    saved = (run_dir / "config.json").read_text()
+    foreign = run_dir / "checkpoints" / "ckpt-backup"
+    foreign.mkdir()
+    (foreign / "COMPLETE").touch()
+    resumed = Run.resume(run_dir)  # a finished run: run() gives its summary (and unlocks)
+    assert resumed.episodes == json.loads(saved)["episodes"]
+    assert resumed.run().summary == json.loads((run_dir / "summary.json").read_text())
+    for content, message in [
+        ("[]", r"is not a whole config \(it holds a list"),
+        ('"x"', r"is not a whole config \(it holds a str"),
+        (json.dumps(dict(json.loads(saved), num_cells=5)), r"num_cells=5 is not allowed"),
+    ]:
+        (run_dir / "config.json").write_text(content)
+        with pytest.raises(ConfigError, match=message):
+            Run.resume(run_dir)
+    (run_dir / "config.json").write_text(saved)
+    newest = sorted((run_dir / "checkpoints").glob("ckpt-0*"))[-1]
+    (newest / "state.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match=rf"checkpoint '.*{newest.name}' is unreadable"):
+        Run.resume(run_dir)
+
+
 def test_resume_finds_a_run_by_another_spelling_or_after_a_move(tmp_path, monkeypatch):
     """The run is where it is now: a relative path, or a copied tree, resumes it."""
     run_dir = tmp_path / "runs" / "run"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -87,7 +88,11 @@ def checkpoints(run_dir: Path) -> list[Path]:
     root = Path(run_dir) / "checkpoints"
     if not root.exists():
         return []
-    found = [p for p in root.glob("ckpt-*") if p.is_dir() and (p / MARKER).exists()]
+    found = [  # ckpt-<episodes> only: a copy someone named ckpt-backup is not one of the run's
+        p
+        for p in root.glob("ckpt-*")
+        if re.fullmatch(r"ckpt-\d+", p.name) and p.is_dir() and (p / MARKER).exists()
+    ]
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 
 

@@ -110,10 +110,15 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"a config is an object of fields, got a {type(data).__name__}")
         data = dict(data)
         check_keys(data)
         if "num_cells" in data:
-            data["num_cells"] = tuple(data["num_cells"])
+            cells = data["num_cells"]
+            if not isinstance(cells, list | tuple):  # validate() then checks each width
+                raise ConfigError(f"num_cells={cells!r} is not allowed: a list of ints")
+            data["num_cells"] = tuple(cells)
         return cls(**data)
 
     def to_json(self) -> str:

@@ -239,6 +239,11 @@ class Persistence:
             saved = json.loads(config_path.read_text())
         except ValueError as err:
             raise ConfigError(f"{str(config_path)!r} is not a whole config ({err})") from None
+        if not isinstance(saved, dict):
+            raise ConfigError(
+                f"{str(config_path)!r} is not a whole config (it holds a {type(saved).__name__}"
+                ", not an object of fields)"
+            )
         diff = schema_difference(saved.pop("schema", {}))
         if diff:
             raise ConfigError(
@@ -274,7 +279,14 @@ class Persistence:
             )
         # on the CPU first: a CUDA run's checkpoint opens on a host without CUDA too (and is
         # refused there, naming the device); the modules' load_state_dict moves it back
-        state = torch.load(ckpt / "state.pt", weights_only=False, map_location="cpu")
+        try:
+            state = torch.load(ckpt / "state.pt", weights_only=False, map_location="cpu")
+            state["counters"]["metrics_rows"]
+        except Exception as err:  # a damaged disk: its COMPLETE marker was written after it
+            raise ConfigError(
+                f"checkpoint {str(ckpt)!r} is unreadable ({type(err).__name__}: {err}); to "
+                "resume from the one before it, delete this checkpoint's directory"
+            ) from None
         counted = state["counters"]["metrics_rows"]
         metrics = run_dir / "metrics.csv"
         held = max(0, len(metrics.read_text().splitlines()) - 1) if metrics.exists() else 0
