@@ -93,6 +93,13 @@ def test_cli_export_records(tree, tmp_path, capsys):
     assert "12 copied, 0 unchanged, 1 unfinished" in text and "unfinished: ma-d/seed9" in text
     assert main(["export-records", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+    blocker = tmp_path / "file"  # a NotADirectoryError traceback, after the records were read
+    blocker.write_text("")
+    assert main(["export-records", str(tree), "--out", str(blocker / "sub")]) == 2
+    assert f"out={str(blocker / 'sub')!r} cannot be a directory" in capsys.readouterr().err
+    (tmp_path / "unrelated" / "folder").mkdir(parents=True)
+    assert main(["export-records", str(tree), "--out", str(tmp_path / "unrelated")]) == 2
+    assert "out: runs directory" in capsys.readouterr().err
 
 
 def test_a_diverged_run_is_recorded_and_the_rebuilt_report_still_names_it(tree, tmp_path):

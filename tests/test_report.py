@@ -292,6 +292,29 @@ def test_cli_report_exit_codes(tree, tmp_path, capsys):
     assert main(["report", str(tmp_path / "missing")]) == 2
 
 
+def test_cli_report_refuses_a_bad_out_or_beside_before_building(
+    tree, tmp_path, capsys, monkeypatch
+):
+    """Both were found only after the main report's bootstraps (a minute at paper scale):
+    a file for --out then stopped with a FileExistsError traceback."""
+    import ace_torchrl.experiments.report as report_module
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the report was built before the refusal")
+
+    monkeypatch.setattr(report_module, "build_report", no_build)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for out in (blocker, blocker / "sub"):
+        assert main(["report", str(tree), "--out", str(out)]) == 2
+        assert f"--out={str(out)!r} cannot be a directory" in capsys.readouterr().err
+    argv = ["report", str(tree), "--out", str(tmp_path / "r"), "--beside", str(tmp_path / "no")]
+    assert main(argv) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["report", str(blocker)]) == 2
+    assert f"runs directory {str(blocker)!r} is not a directory" in capsys.readouterr().err
+
+
 def test_final_cross_play_and_aw_variants(tmp_path):
     root = tmp_path / "ablation"
     ev = {

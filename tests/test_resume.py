@@ -451,11 +451,17 @@ def test_a_torch_save_failure_is_a_checkpoint_error(tmp_path):
     assert list((tmp_path / "run" / "checkpoints").iterdir()) == []
 
 
-def test_unwritable_run_dir_is_refused_before_anything(tmp_path):
+def test_unwritable_run_dir_is_refused_before_anything(tmp_path, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    with pytest.raises(ConfigError, match="is not writable"):
-        Run(config(blocker / "run"))
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("the env was built before the run_dir was refused")
+
+    monkeypatch.setattr(Run, "_make_env", no_env)
+    for run_dir in (blocker, blocker / "run"):
+        with pytest.raises(ConfigError, match=rf"cannot be a directory: '{blocker}' is a file"):
+            Run(config(run_dir))
 
 
 def test_metrics_rows_reach_the_disk_before_each_checkpoint_counts_them(tmp_path, monkeypatch):

@@ -437,7 +437,10 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         # a method's own would silently beat the option
         (["--methods", "ma-d:episodes=120", "--seeds", "0"], "(--episodes)"),
         (["--methods", "ma-d,es:backend=mpe", "--seeds", "0"], "(--backend)"),
-        (["--methods", "ma-d", "--seeds", f"{2**32 - 10_000}"], "an int from 0 to 4294957295"),
+        (
+            ["--methods", "ma-d", "--seeds", f"{2**32 - 10_000}"],
+            "past the largest seed, 4294957295",
+        ),
         # accepted and ignored before
         (["--methods", "ma-d", "--seeds", "0", "--ray-address", "x:1"], "add --executor ray"),
         # planned as runs before, then every worker failed on it (exit 1)
@@ -459,7 +462,7 @@ def test_cli_sweep_refuses_a_runs_dir_that_is_a_file_before_anything_runs(tmp_pa
         code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0",
                      "--runs-dir", str(runs_dir)])  # fmt: skip
         assert code == 2
-        assert f"cannot hold runs: {str(blocker)!r} is a file" in capsys.readouterr().err
+        assert f"cannot be a directory: {str(blocker)!r} is a file" in capsys.readouterr().err
 
 
 def test_wandb_runs_of_a_sweep_share_a_group(tmp_path, monkeypatch):

@@ -19,6 +19,7 @@ from pathlib import Path
 
 __all__ = [
     "CheckpointError",
+    "check_writable_dir",
     "latest_checkpoint",
     "lock_run_dir",
     "unlock_run_dir",
@@ -26,6 +27,27 @@ __all__ = [
 ]
 
 MARKER = "COMPLETE"
+
+
+def check_writable_dir(root: Path, name: str) -> str | None:
+    """Why ``root`` could not be made and written as a directory, or ``None``; it only reads.
+
+    Its nearest existing part must be a directory this process may write: checked before
+    any work, so that a file given for a directory is refused before, not after, the work.
+
+    Examples:
+        >>> import tempfile
+        >>> check_writable_dir(Path(tempfile.mkdtemp()) / "new" / "dir", "out") is None
+        True
+        >>> check_writable_dir(Path("/dev/null/x"), "out")
+        "out='/dev/null/x' cannot be a directory: '/dev/null' is a file"
+    """
+    nearest = next(p for p in (root, *root.parents) if p.exists() or p == p.parent)
+    if not nearest.is_dir():
+        return f"{name}={str(root)!r} cannot be a directory: {str(nearest)!r} is a file"
+    if not os.access(nearest, os.W_OK | os.X_OK):
+        return f"{name}={str(root)!r} is not writable ({str(nearest)!r})"
+    return None
 
 
 class CheckpointError(RuntimeError):

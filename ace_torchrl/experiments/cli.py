@@ -216,14 +216,23 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.checkpoint import check_writable_dir
     from ace_torchrl.experiments.report import build_report, write_report
+    from ace_torchrl.experiments.report.runs import load_runs
 
+    for tree in (args.runs_dir, args.beside):  # refused before any report is built
+        if tree:
+            load_runs(tree)
+    out_dir = Path(args.out or Path(args.runs_dir) / "report")
+    why = check_writable_dir(out_dir, "--out")  # before the reports are built, not after
+    if why:
+        raise ConfigError(why)
     report = build_report(args.runs_dir)
     beside = None
     if args.beside:
         beside = build_report(args.beside)
         beside["label"] = args.beside_label
-    out = write_report(report, args.out or Path(args.runs_dir) / "report", beside=beside)
+    out = write_report(report, out_dir, beside=beside)
     for claim in report["claims"]:
         reason = f" ({claim['reason']})" if claim["reason"] else ""
         print(f"change {claim['change']}: {claim['claim']}: {claim['verdict']}{reason}")

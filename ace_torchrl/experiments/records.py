@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ace_torchrl.experiments.checkpoint import write_atomic
+from ace_torchrl.experiments.checkpoint import check_writable_dir, write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
 __all__ = ["DIVERGED_FILE", "RECORD_FILES", "Exported", "export_records"]
@@ -77,6 +77,9 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
     from ace_torchrl.experiments.report.runs import _check_protocol, load_runs
 
     src, dst = Path(runs_dir), Path(out)
+    why = check_writable_dir(dst, "out")
+    if why:
+        raise ConfigError(why)
     _, records = load_runs(src)  # refuses a missing or empty tree, or mixed protocols
     a, b = src.resolve(), dst.resolve()
     if a == b or a in b.parents or b in a.parents:
@@ -84,7 +87,10 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
             f"out: {str(dst)!r} and runs_dir {str(src)!r} must lie outside each other"
         )
     if dst.is_dir() and any(p.is_dir() for p in dst.iterdir()):
-        _, existing = load_runs(dst)
+        try:
+            _, existing = load_runs(dst)
+        except ConfigError as err:  # it names dst as a runs directory: it is the out one
+            raise ConfigError(f"out: {err} (it holds folders, but no records)") from None
         _check_protocol([*existing, *records], dst)
     kept = [r for r in records if r.usable or r.diverged is not None]
     done = Exported(out=dst)

@@ -25,7 +25,12 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from ace_torchrl.experiments.checkpoint import clean_temporary, lock_run_dir, unlock_run_dir
+from ace_torchrl.experiments.checkpoint import (
+    check_writable_dir,
+    clean_temporary,
+    lock_run_dir,
+    unlock_run_dir,
+)
 from ace_torchrl.experiments.config import (
     BOOKKEEPING_FIELDS,
     MAX_SEED,
@@ -215,11 +220,9 @@ def _train_action(run_dir: Path) -> str:
 def _check_runs_dir(root: Path) -> None:
     """Refuse a ``runs_dir`` no run could be written under (a file, or a directory this
     process may not write), before anything runs; each run failed on it before."""
-    nearest = next(p for p in (root, *root.parents) if p.exists() or p == p.parent)
-    if not nearest.is_dir():
-        raise ConfigError(f"runs_dir={str(root)!r} cannot hold runs: {str(nearest)!r} is a file")
-    if not os.access(nearest, os.W_OK | os.X_OK):
-        raise ConfigError(f"runs_dir={str(root)!r} is not writable ({str(nearest)!r})")
+    why = check_writable_dir(root, "runs_dir")
+    if why:
+        raise ConfigError(why)
 
 
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:

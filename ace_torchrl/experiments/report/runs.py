@@ -222,7 +222,8 @@ def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
     """
     root = Path(runs_dir)
     if not root.is_dir():
-        raise ConfigError(f"runs directory {str(root)!r} does not exist")
+        what = "is not a directory" if root.exists() else "does not exist"
+        raise ConfigError(f"runs directory {str(root)!r} {what}")
     records = [
         _read_run(seed_dir, label_dir.name)
         for label_dir in sorted(p for p in root.iterdir() if p.is_dir())
