@@ -250,6 +250,7 @@ def test_resume_refuses_a_damaged_record_by_name_and_skips_foreign_checkpoint_fo
     for content, message in [
         ("[]", r"is not a whole config \(it holds a list"),
         ('"x"', r"is not a whole config \(it holds a str"),
+        ("{}", r"is not a whole config \(it holds no schema"),
         (json.dumps(dict(json.loads(saved), num_cells=5)), r"num_cells=5 is not allowed"),
     ]:
         (run_dir / "config.json").write_text(content)

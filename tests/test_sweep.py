@@ -344,6 +344,19 @@ def test_a_dead_worker_does_not_lose_the_sweep(tmp_path, monkeypatch):
     assert "BrokenProcessPool" in done.result["error"] and "rerun the sweep" in done.result["error"]
 
 
+def test_a_ray_address_ray_cannot_use_is_refused_naming_it(tmp_path, monkeypatch):
+    """Ray's own ValueError or AuthenticationError came out as a traceback (exit 1)."""
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+
+    def refuse(**kwargs):
+        raise ValueError(f"Invalid address format: {kwargs['address']}")
+
+    monkeypatch.setattr(ray, "init", refuse)
+    jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    with pytest.raises(ConfigError, match=r"ray_address: Ray could not start or connect.*foo"):
+        run_sweep(jobs, executor="ray", workers=1, ray_address="foo")
+
+
 def test_ray_executor_on_tiny_runs(tmp_path):
     pytest.importorskip("ray", reason="the ray extra is not installed")
     jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
@@ -463,6 +476,12 @@ def test_cli_sweep_refuses_a_runs_dir_that_is_a_file_before_anything_runs(tmp_pa
                      "--runs-dir", str(runs_dir)])  # fmt: skip
         assert code == 2
         assert f"cannot be a directory: {str(blocker)!r} is a file" in capsys.readouterr().err
+    (tmp_path / "runs").mkdir()  # the preset's folder a file: planned, then every run failed
+    (tmp_path / "runs" / "ablation").write_text("")
+    code = main(["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0",
+                 "--runs-dir", str(tmp_path / "runs")])  # fmt: skip
+    assert code == 2
+    assert "a run's folder=" in capsys.readouterr().err
 
 
 def test_wandb_runs_of_a_sweep_share_a_group(tmp_path, monkeypatch):

@@ -243,10 +243,11 @@ class Persistence:
             saved = json.loads(config_path.read_text())
         except ValueError as err:
             raise ConfigError(f"{str(config_path)!r} is not a whole config ({err})") from None
-        if not isinstance(saved, dict):
-            raise ConfigError(
-                f"{str(config_path)!r} is not a whole config (it holds a {type(saved).__name__}"
-                ", not an object of fields)"
+        if not isinstance(saved, dict) or not isinstance(saved.get("schema"), dict):
+            what = "no schema" if isinstance(saved, dict) else f"a {type(saved).__name__}"
+            raise ConfigError(  # not one a run wrote: its fields would each be listed as new
+                f"{str(config_path)!r} is not a whole config (it holds {what}, not a run's "
+                "object of fields and their schema)"
             )
         diff = schema_difference(saved.pop("schema", {}))
         if diff:

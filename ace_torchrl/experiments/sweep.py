@@ -201,6 +201,7 @@ def plan(
                 **{"wandb_group": group, **options, **overrides},  # a method's own group wins
             )
             validate(config)
+            _check_runs_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>, say
             _check_same_run(run_dir, config)
             jobs.append(Job(run_dir, config, _train_action(run_dir), label))
     return jobs
@@ -217,10 +218,10 @@ def _train_action(run_dir: Path) -> str:
     return "train"
 
 
-def _check_runs_dir(root: Path) -> None:
+def _check_runs_dir(root: Path, name: str = "runs_dir") -> None:
     """Refuse a ``runs_dir`` no run could be written under (a file, or a directory this
     process may not write), before anything runs; each run failed on it before."""
-    why = check_writable_dir(root, "runs_dir")
+    why = check_writable_dir(root, name)
     if why:
         raise ConfigError(why)
 
@@ -459,7 +460,13 @@ def run_sweep(
             raise ConfigError("executor='ray' needs Ray: pip install 'ace-torchrl[ray]'") from None
         started = not ray.is_initialized()
         if started:
-            ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+            try:
+                ray.init(address=ray_address, include_dashboard=False, log_to_driver=False)
+            except Exception as err:  # a malformed address, no cluster there, refused auth
+                name = "ray_address" if ray_address is not None else "executor='ray'"
+                raise ConfigError(
+                    f"{name}: Ray could not start or connect ({type(err).__name__}: {err})"
+                ) from None
         try:
             # one task per worker process, as the local pool's max_tasks_per_child=1: a run's
             # memory is returned when it ends, its peak_rss_mb is its own, and nothing it set
