@@ -4,9 +4,10 @@ Everything here only *uses* the components (:mod:`ace_torchrl.envs`, :mod:`ace_t
 :mod:`ace_torchrl.objectives`, :mod:`ace_torchrl.modules`, :mod:`ace_torchrl.trainers`).
 """
 
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides, validate
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, validate
 from ace_torchrl.experiments.maddpg import MADDPG
 from ace_torchrl.experiments.methods import METHODS, Method, get_method, register
+from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.runner import Run, RunResult, evaluate, train
 
 __all__ = [

@@ -25,7 +25,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, parse_overrides
+from ace_torchrl.experiments.config import ConfigError, TrainConfig
+from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
 
 __all__ = ["main"]

@@ -38,9 +38,9 @@ from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
     check_here,
-    parse_overrides,
     validate,
 )
+from ace_torchrl.experiments.overrides import parse_overrides
 
 __all__ = [
     "EXECUTORS",
