@@ -484,6 +484,19 @@ def test_cli_sweep_refuses_a_runs_dir_that_is_a_file_before_anything_runs(tmp_pa
     assert "a run's folder=" in capsys.readouterr().err
 
 
+def test_cli_sweep_refuses_what_this_machine_lacks_before_its_plan_line(
+    tmp_path, capsys, monkeypatch
+):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    argv = ["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0",
+            "--runs-dir", str(tmp_path), "device=cuda"]  # fmt: skip
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert "device='cuda' was asked for" in err and "sweep:" not in out
+
+
 def test_wandb_runs_of_a_sweep_share_a_group(tmp_path, monkeypatch):
     import ace_torchrl.experiments.runner as runner_module
 

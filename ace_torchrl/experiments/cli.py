@@ -25,7 +25,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ace_torchrl.experiments.config import ConfigError, TrainConfig
+from ace_torchrl.experiments.config import ConfigError, TrainConfig, check_here
 from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
 
@@ -189,6 +189,10 @@ def _sweep(args: argparse.Namespace) -> int:
         options["episodes"] = args.episodes
     jobs = plan(args.preset, args.methods, args.seeds, args.runs_dir, **options)
     workers, threads = resolve_workers(args.workers)
+    if args.executor == "local":  # this machine's refusals (device=cuda:7) before the plan's line
+        for job in jobs:
+            if job.action != "skip":
+                check_here(job.config)
     todo = sum(j.action != "skip" for j in jobs)
     line = f"sweep: {len(jobs)} runs, {len(jobs) - todo} already finished, {todo} to run"
     if args.executor == "local":
