@@ -115,6 +115,14 @@ class TestParsing:
 
 
 class TestPlan:
+    def test_two_labels_of_one_computation_are_refused(self, tmp_path):
+        """``ace-d:aw_mode=robust`` is ``ace-d`` (robust is the default): planned twice, the
+        same run was trained twice under two labels, and reported as two methods."""
+        for methods in ("ace-d,ace-d:aw_mode=robust", "ma-d,ma-d:wandb_group=other"):
+            with pytest.raises(ConfigError, match=r"are the same run \(the overrides give"):
+                plan("ablation", methods, "0-1", tmp_path, **TINY)
+        assert len(plan("ablation", "ace-d,ace-d:aw_mode=one_plus", "0", tmp_path, **TINY)) == 2
+
     def test_layout_group_and_validation_before_anything(self, tmp_path):
         jobs = plan("ablation", "ma-d,es", "0-1", tmp_path, **TINY)
         assert [(j.label, j.config.seed, j.action) for j in jobs] == [

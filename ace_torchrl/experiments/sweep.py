@@ -187,6 +187,7 @@ def plan(
     _refuse_sweep_fields(options, "an option of every run")
     _check_runs_dir(Path(runs_dir))
     jobs = []
+    computes: dict[str, str] = {}  # what a run computes -> the label that runs it
     group = options.pop("wandb_group", None) or preset
     for label, method, overrides in parse_methods(methods):
         _refuse_sweep_fields(overrides, f"an option of method {label!r}")
@@ -201,10 +202,27 @@ def plan(
                 **{"wandb_group": group, **options, **overrides},  # a method's own group wins
             )
             validate(config)
+            same = _what_it_computes(config)
+            if computes.setdefault(same, label) != label:  # ace-d and ace-d:aw_mode=robust
+                raise ConfigError(
+                    f"methods: {computes[same]!r} and {label!r} are the same run (the "
+                    "overrides give the defaults' values): keep one"
+                )
             _check_runs_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>, say
             _check_same_run(run_dir, config)
             jobs.append(Job(run_dir, config, _train_action(run_dir), label))
     return jobs
+
+
+def _what_it_computes(config: TrainConfig) -> str:
+    """The config without its bookkeeping, AW's ``None`` fields read as ``Run`` reads them."""
+    from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
+
+    out = {k: v for k, v in config.to_dict().items() if k not in BOOKKEEPING_FIELDS}
+    defaults = {"aw_mode": DEFAULT_AW_MODE, "aw_reward": DEFAULT_AW_REWARD, "aw_m": 100}
+    for key, value in {**defaults, "aw_stop": "steady"}.items():  # runner.py's `or`s
+        out[key] = out[key] if out[key] is not None else value
+    return json.dumps(out, sort_keys=True)
 
 
 def _train_action(run_dir: Path) -> str:
