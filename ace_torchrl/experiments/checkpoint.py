@@ -29,25 +29,27 @@ __all__ = [
 MARKER = "COMPLETE"
 
 
-def check_writable_dir(root: Path, name: str) -> str | None:
-    """Why ``root`` could not be made and written as a directory, or ``None``; it only reads.
+def check_writable_dir(root: Path, name: str) -> None:
+    """Refuse (``ConfigError``, naming ``name``) a ``root`` that could not be made and written
+    as a directory; it only reads.
 
     Its nearest existing part must be a directory this process may write: checked before
     any work, so that a file given for a directory is refused before, not after, the work.
 
     Examples:
         >>> import tempfile
-        >>> check_writable_dir(Path(tempfile.mkdtemp()) / "new" / "dir", "out") is None
-        True
+        >>> check_writable_dir(Path(tempfile.mkdtemp()) / "new" / "dir", "out")
         >>> check_writable_dir(Path("/dev/null/x"), "out")
-        "out='/dev/null/x' cannot be a directory: '/dev/null' is a file"
+        Traceback (most recent call last):
+        ace_torchrl.experiments.config.ConfigError: out='/dev/null/x' cannot be a directory: '/dev/null' is a file
     """
+    from ace_torchrl.experiments.config import ConfigError
+
     nearest = next(p for p in (root, *root.parents) if p.exists() or p == p.parent)
     if not nearest.is_dir():
-        return f"{name}={str(root)!r} cannot be a directory: {str(nearest)!r} is a file"
+        raise ConfigError(f"{name}={str(root)!r} cannot be a directory: {str(nearest)!r} is a file")
     if not os.access(nearest, os.W_OK | os.X_OK):
-        return f"{name}={str(root)!r} is not writable ({str(nearest)!r})"
-    return None
+        raise ConfigError(f"{name}={str(root)!r} is not writable ({str(nearest)!r})")
 
 
 class CheckpointError(RuntimeError):

@@ -25,7 +25,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ace_torchrl.experiments.config import ConfigError, TrainConfig, check_here
+from ace_torchrl.experiments.config import ConfigError, TrainConfig
 from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
 
@@ -176,7 +176,13 @@ def _print_summary(summary: dict) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from ace_torchrl.experiments.sweep import parse_methods, plan, resolve_workers, run_sweep
+    from ace_torchrl.experiments.sweep import (
+        check_jobs_here,
+        parse_methods,
+        plan,
+        resolve_workers,
+        run_sweep,
+    )
 
     if args.executor == "local" and args.ray_address is not None:
         raise ConfigError("--ray-address is a Ray option: add --executor ray")
@@ -190,9 +196,7 @@ def _sweep(args: argparse.Namespace) -> int:
     jobs = plan(args.preset, args.methods, args.seeds, args.runs_dir, **options)
     workers, threads = resolve_workers(args.workers)
     if args.executor == "local":  # this machine's refusals (device=cuda:7) before the plan's line
-        for job in jobs:
-            if job.action != "skip":
-                check_here(job.config)
+        check_jobs_here(jobs)
     todo = sum(j.action != "skip" for j in jobs)
     line = f"sweep: {len(jobs)} runs, {len(jobs) - todo} already finished, {todo} to run"
     if args.executor == "local":
@@ -229,9 +233,7 @@ def _report(args: argparse.Namespace) -> int:
         if tree:
             load_runs(tree)
     out_dir = Path(args.out or Path(args.runs_dir) / "report")
-    why = check_writable_dir(out_dir, "--out")  # before the reports are built, not after
-    if why:
-        raise ConfigError(why)
+    check_writable_dir(out_dir, "--out")  # before the reports are built, not after
     report = build_report(args.runs_dir)
     beside = None
     if args.beside:

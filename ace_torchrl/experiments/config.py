@@ -181,6 +181,20 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def aw_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """AW's fields, each ``None`` read as the default it stands for (as ``Run`` reads them).
+
+    Examples:
+        >>> aw_settings(TrainConfig(aw_mode="one_plus"))
+        {'aw_mode': 'one_plus', 'aw_reward': 'return_to_go', 'aw_m': 100, 'aw_stop': 'steady'}
+    """
+    from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
+
+    default = {"aw_mode": DEFAULT_AW_MODE, "aw_reward": DEFAULT_AW_REWARD, "aw_m": 100}
+    default["aw_stop"] = "steady"
+    return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
+
+
 def check_here(cfg: TrainConfig) -> None:
     """What this process needs to train ``cfg``, beyond a valid config (``ConfigError``
     else): the CUDA device it names, torchrl's C++ extension for prioritized replay. ``Run``

@@ -99,9 +99,7 @@ class Persistence:
                 f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
                 f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
             )
-        why = check_writable_dir(run_dir, "run_dir")  # a file in its way, say
-        if why:
-            raise ConfigError(why)
+        check_writable_dir(run_dir, "run_dir")  # a file in its way, say
         return run_dir
 
     def _prepare_run_dir(self) -> Path:

@@ -77,9 +77,7 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
     from ace_torchrl.experiments.report.runs import _check_protocol, load_runs
 
     src, dst = Path(runs_dir), Path(out)
-    why = check_writable_dir(dst, "out")
-    if why:
-        raise ConfigError(why)
+    check_writable_dir(dst, "out")
     _, records = load_runs(src)  # refuses a missing or empty tree, or mixed protocols
     a, b = src.resolve(), dst.resolve()
     if a == b or a in b.parents or b in a.parents:

@@ -42,6 +42,7 @@ from ace_torchrl.experiments.checkpoint import io_reason, unlock_run_dir, write_
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
+    aw_settings,
     check_here,
     validate,
 )
@@ -70,8 +71,6 @@ from ace_torchrl.experiments.run_records import (
 from ace_torchrl.metrics import OnlineSteadyState, PageHinkley
 from ace_torchrl.modules import JOINT
 from ace_torchrl.objectives import (
-    DEFAULT_AW_MODE,
-    DEFAULT_AW_REWARD,
     REWARD_KEYS,
     TeamRewardBenchmarks,
     add_return_keys,
@@ -187,15 +186,13 @@ class Run(Persistence, ChangeActions, Records):
         # nothing is written before this point
         self.run_dir = Path(cfg.run_dir) if _resuming else self._prepare_run_dir()
         cfg = self.config  # resolved (run_dir, episodes)
-        aw_options = None
+        aw_options, settings = None, aw_settings(cfg)
         if self.method.adaptive_weighting:
             aw_options = {
-                "mode": cfg.aw_mode or DEFAULT_AW_MODE,
-                "m": cfg.aw_m or 100,
+                "mode": settings["aw_mode"],
+                "m": settings["aw_m"],
                 "max_duration": cfg.aw_max_episodes,
-                "stop_criterion": self._aw_converged
-                if (cfg.aw_stop or "steady") == "steady"
-                else None,
+                "stop_criterion": self._aw_converged if settings["aw_stop"] == "steady" else None,
                 "seed": cfg.seed,
             }
         self.agent = MADDPG(
@@ -216,10 +213,10 @@ class Run(Persistence, ChangeActions, Records):
         #: the kind of rew_i AW weighs by (None without AW), see ace_torchrl.objectives.benchmark
         self.aw_reward: str | None = None
         if self.agent.aw is not None:
-            self.aw_reward = cfg.aw_reward or DEFAULT_AW_REWARD
+            self.aw_reward = settings["aw_reward"]
             aw = self.agent.aw
             aw.benchmark = TeamRewardBenchmarks(
-                self.layout.sizes, m=cfg.aw_m or 100, reward=self.aw_reward
+                self.layout.sizes, m=settings["aw_m"], reward=self.aw_reward
             )
             aw.set_keys(reward=(JOINT, REWARD_KEYS[self.aw_reward]))
         self.buffer = self._make_buffer()

@@ -35,6 +35,7 @@ from ace_torchrl.experiments.config import (
     RESUME_BOOKKEEPING,
     ConfigError,
     TrainConfig,
+    aw_settings,
     check_here,
     validate,
 )
@@ -44,6 +45,7 @@ __all__ = [
     "EXECUTORS",
     "RUN_MEMORY_MB",
     "Job",
+    "check_jobs_here",
     "parse_methods",
     "parse_seeds",
     "plan",
@@ -81,7 +83,7 @@ def plan(
     ``options`` are :class:`~ace_torchrl.experiments.TrainConfig` fields for every run.
     """
     _refuse_sweep_fields(options, "an option of every run")
-    _check_runs_dir(Path(runs_dir))
+    check_writable_dir(Path(runs_dir), "runs_dir")  # each run failed on it before
     jobs = []
     computes: dict[str, str] = {}  # what a run computes -> the label that runs it
     group = options.pop("wandb_group", None) or preset
@@ -104,7 +106,7 @@ def plan(
                     f"methods: {computes[same]!r} and {label!r} are the same run (the "
                     "overrides give the defaults' values): keep one"
                 )
-            _check_runs_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>, say
+            check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
             jobs.append(Job(run_dir, config, _train_action(run_dir), label))
     return jobs
@@ -112,17 +114,15 @@ def plan(
 
 def _what_it_computes(config: TrainConfig) -> str:
     """The config without its bookkeeping, AW's ``None`` fields read as ``Run`` reads them."""
-    from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
-
     out = {k: v for k, v in config.to_dict().items() if k not in BOOKKEEPING_FIELDS}
-    aw = {
-        "aw_mode": DEFAULT_AW_MODE,
-        "aw_reward": DEFAULT_AW_REWARD,
-        "aw_m": 100,
-        "aw_stop": "steady",
-    }
-    out.update({k: v for k, v in aw.items() if out[k] is None})  # runner.py's `or`s
-    return json.dumps(out, sort_keys=True)
+    return json.dumps({**out, **aw_settings(config)}, sort_keys=True)
+
+
+def check_jobs_here(jobs: Sequence[Job]) -> None:
+    """:func:`~ace_torchrl.experiments.config.check_here` for every job a local sweep runs."""
+    for job in jobs:
+        if job.action != "skip":
+            check_here(job.config)
 
 
 def _train_action(run_dir: Path) -> str:
@@ -134,14 +134,6 @@ def _train_action(run_dir: Path) -> str:
     if (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
         return "resume"
     return "train"
-
-
-def _check_runs_dir(root: Path, name: str = "runs_dir") -> None:
-    """Refuse a ``runs_dir`` no run could be written under (a file, or a directory this
-    process may not write), before anything runs; each run failed on it before."""
-    why = check_writable_dir(root, name)
-    if why:
-        raise ConfigError(why)
 
 
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
@@ -368,8 +360,7 @@ def run_sweep(
     if not todo:
         return list(jobs)
     if executor == "local":
-        for job in todo:  # what this machine needs to run them, before any starts
-            check_here(job.config)
+        check_jobs_here(todo)  # what this machine needs to run them, before any starts
         _run_local(todo, workers, threads)
     else:
         try:
