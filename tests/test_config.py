@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from ace_torchrl.experiments import TrainConfig, parse_overrides
 from ace_torchrl.experiments.cli import main
-from ace_torchrl.experiments.config import ConfigError, schema, schema_difference
+from ace_torchrl.experiments.config import ConfigError, schema, schema_difference, validate
 
 # (extra CLI arguments, the field the one-line error must name, a phrase of the message)
 BAD = [
@@ -79,6 +81,8 @@ BAD = [
     (["env_options=[1"], "env_options", "expected dict"),
     (["seed=3"], "seed", "use the --option form"),
     (["tau"], "tau", "must look like key=value"),
+    # an empty --run-dir used to fall back to runs/<preset>/<method>/seed<seed> unsaid
+    (["--run-dir", ""], "run_dir", "a non-empty path"),
 ]
 
 
@@ -178,3 +182,12 @@ def test_check_here_names_the_device_as_the_env_factory_does(monkeypatch):
     check_here(TrainConfig(device="cuda:1"))
     with pytest.raises(ConfigError, match="device='cuda:2' was asked for but this machine has 2"):
         check_here(TrainConfig(device="cuda:2"))
+
+
+def test_run_dir_takes_a_path_and_config_json_holds_its_string(tmp_path):
+    cfg = TrainConfig(run_dir=tmp_path / "run")
+    validate(cfg)
+    assert json.loads(cfg.to_json())["run_dir"] == str(tmp_path / "run")
+    for bad in ("", b"run", 3):
+        with pytest.raises(ConfigError, match=r"run_dir=.* a non-empty path"):
+            validate(TrainConfig(run_dir=bad))

@@ -14,6 +14,7 @@ import difflib
 import itertools
 import json
 import math
+import os
 import re
 import typing
 from collections.abc import Mapping
@@ -91,6 +92,8 @@ class TrainConfig:
     # num_envs and divide every phase's length, so that every point lands exactly.
     eval_every: int = 500
     eval_episodes: int = 500  # episodes (parallel worlds) per evaluation point
+    # None: runs/<preset>/<method>/seed<seed>. A Path is taken too (annotated str, as the
+    # schema resumed runs compare against was written)
     run_dir: str | None = None
     checkpoint_every: int = 5000  # episodes between checkpoints (0: only at the end)
     keep_checkpoints: bool = True  # False: delete them once the run has finished
@@ -105,6 +108,8 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out["num_cells"] = list(self.num_cells)
+        if isinstance(self.run_dir, os.PathLike):  # config.json holds a string
+            out["run_dir"] = os.fspath(self.run_dir)
         return out
 
     @classmethod
@@ -401,6 +406,13 @@ def validate(cfg: TrainConfig) -> None:
         cfg.device,
         "'cpu', 'cuda' or 'cuda:N'",
     )
+    _require(
+        cfg.run_dir is None
+        or (isinstance(cfg.run_dir, str | os.PathLike) and _fspath_str(cfg.run_dir) != ""),
+        "run_dir",
+        cfg.run_dir,
+        "None (runs/<preset>/<method>/seed<seed>) or a non-empty path",
+    )
     _check_episode_grid(cfg, PRESETS[cfg.preset])
     for name in ("progress", "keep_checkpoints", "share_params", "compile"):
         value = getattr(cfg, name)
@@ -412,6 +424,12 @@ def validate(cfg: TrainConfig) -> None:
         f"{unknown} are not {cfg.backend} options (num_envs, seed, device, max_steps are the run's)"
     )
     _require(not unknown, "env_options", cfg.env_options, f"{why}; it takes {sorted(allowed)}")
+
+
+def _fspath_str(path: str | os.PathLike) -> str | None:
+    """``path`` as a string, or ``None`` for a bytes path."""
+    out = os.fspath(path)
+    return out if isinstance(out, str) else None
 
 
 def _check_episode_grid(cfg: TrainConfig, preset: Any) -> None:
