@@ -173,6 +173,18 @@ class TestPlan:
         actions = [j.action for j in plan("ablation", "ma-d", "0-3", tmp_path, **TINY)]
         assert actions == ["skip", "resume", "train", "train"]
 
+    def test_a_read_only_tree_of_finished_runs_plans_its_skips(self, tmp_path, monkeypatch):
+        """Only a run that writes needs a writable folder: a finished archive was refused at
+        planning. (``os.access`` stands in for ``chmod``, which root's tests ignore.)"""
+        (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+        job.run_dir.mkdir(parents=True)
+        (job.run_dir / "config.json").write_text(job.config.to_json())
+        (job.run_dir / "summary.json").write_text("{}")
+        monkeypatch.setattr(os, "access", lambda path, mode: False)
+        assert [j.action for j in plan("ablation", "ma-d", "0", tmp_path, **TINY)] == ["skip"]
+        with pytest.raises(ConfigError, match=r"a run's folder='.*seed1' is not writable"):
+            plan("ablation", "ma-d", "0-1", tmp_path, **TINY)  # seed 1 would train
+
     def test_a_run_started_with_other_options_is_refused_not_skipped(self, tmp_path):
         """A rerun with another --episodes (or any option that changes what a run computes)
         would skip or resume runs that are not this sweep's; bookkeeping may differ."""

@@ -83,7 +83,8 @@ def plan(
     ``options`` are :class:`~ace_torchrl.experiments.TrainConfig` fields for every run.
     """
     _refuse_sweep_fields(options, "an option of every run")
-    check_writable_dir(Path(runs_dir), "runs_dir")  # each run failed on it before
+    if not Path(runs_dir).is_dir():  # a file in its way: each run failed on it before
+        check_writable_dir(Path(runs_dir), "runs_dir")
     jobs = []
     computes: dict[str, str] = {}  # what a run computes -> the label that runs it
     group = options.pop("wandb_group", None) or preset
@@ -106,9 +107,11 @@ def plan(
                     f"methods: {computes[same]!r} and {label!r} are the same run (the "
                     "overrides give the defaults' values): keep one"
                 )
-            check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
+            action = _train_action(run_dir)
+            if action != "skip":  # a finished run is only read: a read-only archive reruns
+                check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
-            jobs.append(Job(run_dir, config, _train_action(run_dir), label))
+            jobs.append(Job(run_dir, config, action, label))
     return jobs
 
 
