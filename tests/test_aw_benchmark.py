@@ -83,6 +83,22 @@ class TestRewardBenchmark:
             c.load_state_dict(b.state_dict())
         assert c.stats is None  # nothing restored
 
+    def test_a_state_of_another_shape_is_refused_naming_it(self):
+        """A bare KeyError ('hunters', 'reward') before, from inside a loss's load_state_dict."""
+        teams = TeamRewardBenchmarks({"adversary": 2, "agent": 1}, m=1)
+        other = TeamRewardBenchmarks({"hunters": 2, "prey": 1}, m=1)
+        with pytest.raises(
+            ValueError,
+            match=r"saved for teams \['adversary', 'agent'\], these .*\['hunters', 'prey'\]",
+        ):
+            other.load_state_dict(teams.state_dict())
+        with pytest.raises(
+            ValueError,
+            match=r"lacks \[.*'reward'.*\]: it is not a RewardBenchmark's \(a TeamRewardBenchmarks state",
+        ):
+            RewardBenchmark(1).load_state_dict(teams.state_dict())
+        TeamRewardBenchmarks({"agent": 1, "adversary": 2}, m=1).load_state_dict(teams.state_dict())
+
     def test_teams_read_out_per_agent(self):
         teams = TeamRewardBenchmarks({"adversary": 2, "agent": 1}, m=1, reward="step")
         teams.benchmarks["agent"].add_episodes([ep(-1.0, -3.0)])

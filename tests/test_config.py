@@ -22,9 +22,14 @@ BAD = [
     (["buffer_size=0"], "buffer_size", ">= 1"),
     (["batch_size=2048", "buffer_size=1000"], "batch_size", "at most buffer_size=1000"),
     (
-        ["es_min_window=6000", "buffer_size=5000", "learning_starts=500", "batch_size=64"],
+        ["es_min_window=5000", "buffer_size=5000", "learning_starts=500", "batch_size=64"],
         "es_min_window",
-        "None or at most buffer_size=5000",
+        "None or less than buffer_size=5000 (a window holds at most 4999",
+    ),
+    (  # a window never holds a whole buffer: screening would skip every update unsaid
+        ["--method", "es", "batch_size=5000", "buffer_size=5000", "learning_starts=500"],
+        "batch_size",
+        "less than buffer_size=5000 for method 'es'",
     ),
     (["noise_sigma_end=2"], "noise_sigma_end", "at most noise_sigma_init=0.9"),
     (["update_every=0"], "update_every", ">= 1"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -215,6 +217,27 @@ class TestState:
         assert fresh.screening and fresh.window_size == 25
         self._assert_same_future(rb, fresh)
 
+    @pytest.mark.parametrize("how", ["state_dict", "dumps"])
+    def test_a_scattered_window_comes_back_in_its_order(self, tmp_path, how):
+        """The window is an ordered list that draws index into; loading it sorted it, so a
+        reloaded buffer drew other transitions from the same random numbers."""
+        rb = make_rb(capacity=10, batch=4, seed=0, min_window=1)
+        rb.extend(data(10, 0))
+        rb.mark_change()
+        for slot in (7, 8, 9, 0, 1, 5):  # scattered writes (rb[i] = ...): not one run
+            rb[slot] = data(1, 1, start=100 + slot)[0]
+        rb[torch.tensor([3, 2, 3])] = data(3, 1, start=200)  # one call: each slot once, first
+        assert rb.sampler.state_dict()["window"].tolist() == [7, 8, 9, 0, 1, 5, 3, 2]
+        fresh = make_rb(capacity=10, batch=4, seed=0, min_window=1)
+        if how == "state_dict":
+            fresh.load_state_dict(rb.state_dict())
+        else:
+            rb.dumps(tmp_path / "rb")
+            fresh.loads(tmp_path / "rb")
+        assert fresh.sampler.state_dict()["window"].tolist() == [7, 8, 9, 0, 1, 5, 3, 2]
+        for _ in range(3):
+            torch.testing.assert_close(rb.sample(), fresh.sample())
+
     def test_dumps_loads_before_any_change(self, tmp_path):
         rb = make_rb(capacity=50)
         rb.extend(data(10, 0))
@@ -251,6 +274,41 @@ class TestBadInput:
     def test_sampler_arguments(self, kw, name):
         with pytest.raises(ValueError, match=name):
             ChangePointSampler(**kw)
+
+    def test_a_min_window_the_storage_can_never_hold_is_refused(self):
+        """A window holds at most capacity - 1 transitions (screening ends once every slot is
+        rewritten): with min_window >= capacity screening skipped every update, unsaid."""
+        with pytest.raises(ValueError, match=r"min_window=10 is not less than.*capacity 10"):
+            ChangePointSampler(10, min_window=10)
+        with pytest.raises(ValueError, match=r"min_window=10 is not less than.*capacity 10"):
+            make_rb(capacity=10, batch=4, min_window=10)  # the capacity read from the storage
+        make_rb(capacity=10, batch=4, min_window=9).extend(data(3, 0))  # capacity - 1 is fine
+
+    @pytest.mark.parametrize("plain", [False, True])
+    def test_a_batch_the_window_can_never_hold_is_warned_of(self, plain):
+        """The batch size is min_window's default, and such a buffer works as TorchRL's
+        before a change (TorchRL's own tests use them): warned of, once, when screening."""
+        if plain:
+            sampler = ChangePointSampler()
+            rb = TensorDictReplayBuffer(
+                storage=LazyTensorStorage(10), sampler=sampler, batch_size=10
+            )
+        else:
+            rb = make_rb(capacity=10, batch=10)
+        rb.extend(data(10, 0))
+        assert rb.sample().shape == (10,)  # uniform before a change, as RandomSampler
+        rb.sampler.mark_change()
+        rb.extend(data(3, 1))
+        with pytest.warns(
+            UserWarning,
+            match=r"the batch size \(min_window's default\)=10 is not less than the storage's capacity 10",
+        ):
+            assert not rb.can_sample()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert not rb.can_sample()  # once
+        rb.extend(data(7, 1))
+        assert not rb.sampler.screening and rb.sample().shape == (10,)
 
     def test_buffer_wants_a_change_point_sampler(self):
         with pytest.raises(TypeError, match="sampler must be a ChangePointSampler"):

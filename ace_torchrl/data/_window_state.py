@@ -275,3 +275,15 @@ def _first_occurrences(index: torch.Tensor) -> torch.Tensor:
     first = torch.full((uniq.numel(),), index.numel(), dtype=torch.long)
     first.scatter_reduce_(0, inverse, torch.arange(index.numel()), reduce="amin")
     return index[first.sort().values]
+
+
+def _never_fits(name: str, required: int, capacity: int) -> str:
+    """Screening ends once every slot has been rewritten, so a window holds at most
+    ``capacity - 1`` transitions: a requirement of ``capacity`` or more is never met, and
+    screening would only skip updates until it ended."""
+    return (
+        f"ChangePointSampler: {name}={required} is not less than the storage's capacity "
+        f"{capacity}: a post-change window holds at most {capacity - 1} transitions (screening "
+        f"ends once every slot is rewritten), so screening can never serve a batch; use a "
+        f"min_window (and batch size) under {capacity}"
+    )

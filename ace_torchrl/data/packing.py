@@ -45,7 +45,7 @@ class PackTransitions(Transform):
     Keyword Args:
         zeros: ``{key: mask}``, entries of a leaf that are zero by construction (``mask`` is
             ``True`` where an entry is real, over the leaf's trailing shape), e.g. the
-            padding of the joint observations (:meth:`JointLayout.packing`). They are not
+            padding of the joint observations (:meth:`JointLayout.padding_masks`). They are not
             stored; unpacking restores them as zeros. Extending with a non-zero value there
             is refused.
 

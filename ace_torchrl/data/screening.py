@@ -28,6 +28,7 @@ refuses writes from another process rather than miss them.
 from __future__ import annotations
 
 import os
+import warnings
 import weakref
 from typing import Any
 
@@ -44,6 +45,8 @@ from ace_torchrl.data._window_state import (
     _SCREENING,
     _SIZE,
     WindowState,
+    _first_occurrences,
+    _never_fits,
     _new_meta,
 )
 
@@ -118,7 +121,11 @@ class ChangePointSampler(WindowState, Sampler):
             from the post-change window (default ``None``: no extra info, as ``RandomSampler``).
 
     Raises:
-        ValueError: ``capacity`` or ``min_window`` is not an int >= 1.
+        ValueError: ``capacity`` or ``min_window`` is not an int >= 1, or ``min_window`` is not
+            less than the storage's capacity (given, or read from the storage): a window holds
+            at most ``capacity - 1`` transitions, since screening ends once every slot has been
+            rewritten. A batch size that large (``min_window``'s default) is warned of instead,
+            at the first screened draw: before a change such a buffer works as TorchRL's.
 
     Examples:
         >>> import torch
@@ -166,6 +173,7 @@ class ChangePointSampler(WindowState, Sampler):
         self._capacity = _check_positive(capacity, "capacity")
         self._capacity_learned = False  # read from a storage: a new storage may change it
         self._min_window = _check_positive(min_window, "min_window")
+        self._check_fits(self._min_window)
         self._screened_key = screened_key
         self._meta = _new_meta()
         self._window = torch.empty(0, dtype=torch.long)  # distinct slots, first-write order
@@ -306,8 +314,8 @@ class ChangePointSampler(WindowState, Sampler):
         fresh = index[~self._member[index]]
         if fresh.numel() == 0:
             return  # only slots already in the window were rewritten
-        if fresh.numel() > 1:
-            fresh = torch.unique(fresh)  # a slot written twice in one call counts once
+        if fresh.numel() > 1:  # a slot written twice in one call counts once, at its first
+            fresh = _first_occurrences(fresh)  # write: the window's order is what draws map
         if cap is not None and n + fresh.numel() >= cap:
             self._end_screening()
             return
@@ -378,6 +386,7 @@ class ChangePointSampler(WindowState, Sampler):
             shared = getattr(storage, "shared_init", False)
             if shared and not self._shared and os.getpid() == self._owner_pid:
                 self.share_memory_()  # the storage is shared: so must the window be
+        self._check_fits(self._min_window)
         self._seen_storage = id(storage)
         self._storage_ref = weakref.ref(storage)
 
@@ -412,8 +421,19 @@ class ChangePointSampler(WindowState, Sampler):
         if self._min_window is not None:
             return self._min_window
         if self._default_min_window is not None:  # one buffer batch is enough for any draw
-            return min(batch_size, self._default_min_window)
+            batch_size = min(batch_size, self._default_min_window)
+        cap = self._capacity
+        if cap is not None and batch_size >= cap and not self.__dict__.get("_warned_fit"):
+            self._warned_fit = True  # a draw's size, not an option: warned, not refused
+            warnings.warn(
+                _never_fits("the batch size (min_window's default)", batch_size, cap), stacklevel=3
+            )
         return batch_size
+
+    def _check_fits(self, min_window: int | None) -> None:
+        """Refuse a ``min_window`` the storage can never meet (see :func:`_never_fits`)."""
+        if min_window is not None and self._capacity is not None and min_window >= self._capacity:
+            raise ValueError(_never_fits("min_window", min_window, self._capacity))
 
     def can_sample(self, storage: Storage, batch_size: int) -> bool:
         self._see(storage)

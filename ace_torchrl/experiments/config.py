@@ -306,11 +306,12 @@ def validate(cfg: TrainConfig) -> None:
         f"at most buffer_size={cfg.buffer_size} (the buffer never holds more: no update would run)",
     )
     _require(
-        cfg.es_min_window is None or cfg.es_min_window <= cfg.buffer_size,
+        cfg.es_min_window is None or cfg.es_min_window < cfg.buffer_size,
         "es_min_window",
         cfg.es_min_window,
-        f"None or at most buffer_size={cfg.buffer_size} (the window never holds more: every "
-        "update after a change would be skipped until screening ends)",
+        f"None or less than buffer_size={cfg.buffer_size} (a window holds at most "
+        f"{cfg.buffer_size - 1}, as screening ends once every slot is rewritten: every update "
+        "after a change would be skipped until screening ends)",
     )
     _require(
         isinstance(cfg.wandb_project, str)
@@ -374,6 +375,15 @@ def validate(cfg: TrainConfig) -> None:
         "a number in [0, 1] or None",
     )
     method = METHODS[cfg.method]
+    _require(
+        method.sampler != "screened"
+        or cfg.es_min_window is not None
+        or cfg.batch_size < cfg.buffer_size,
+        "batch_size",
+        cfg.batch_size,
+        f"less than buffer_size={cfg.buffer_size} for method {cfg.method!r} (Experience "
+        "Screening's window, which must hold a batch, holds at most buffer_size - 1)",
+    )
     mechanisms = (
         (
             "Adaptive Weighting",

@@ -281,6 +281,13 @@ class RewardBenchmark:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore the window; a state saved for another ``rew_i`` (``reward``) is refused,
         since the AW loss reads its rewards by this benchmark's kind, set at construction."""
+        missing = sorted(set(self.state_dict()) - set(state))
+        if missing:
+            teams = " (a TeamRewardBenchmarks state, by team?)" if "reward" in missing else ""
+            raise ValueError(
+                f"RewardBenchmark.load_state_dict: the state lacks {missing}: it is not a "
+                f"RewardBenchmark's{teams}; saved keys: {sorted(state)}"
+            )
         saved = check_reward(state["reward"])
         if saved != self.reward:
             raise ValueError(
@@ -360,5 +367,12 @@ class TeamRewardBenchmarks:
         return {team: b.state_dict() for team, b in self.benchmarks.items()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore every team's benchmark; a state saved for other teams is refused, naming
+        both, before any team is loaded."""
+        if sorted(state) != sorted(self.benchmarks):
+            raise ValueError(
+                f"TeamRewardBenchmarks.load_state_dict: the state was saved for teams "
+                f"{sorted(state)}, these benchmarks are for {sorted(self.benchmarks)}"
+            )
         for team, b in self.benchmarks.items():
             b.load_state_dict(state[team])
