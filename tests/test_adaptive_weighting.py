@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import group_ddpg_loss
@@ -354,11 +355,20 @@ class TestBadInput:
             ({"benchmark": 5}, TypeError, "benchmark must be a RewardBenchmark"),
             ({"stop_criterion": 3}, TypeError, "stop_criterion must be callable"),
             ({"eps": 0}, ValueError, "eps must be a number > 0"),
+            ({"seed": "a"}, ValueError, "seed must be an int or None, got 'a'"),  # int()'s error
+            ({"seed": 1.5}, ValueError, "seed must be an int or None"),  # int() took it silently
         ],
     )
     def test_options(self, kw, exc, words):
         with pytest.raises(exc, match=words):
             AdaptiveWeightingLoss(single_agent_ddpg(), **kw)
+
+    def test_numpy_integers_are_taken_as_the_sampler_takes_them(self):
+        aw = AdaptiveWeightingLoss(
+            single_agent_ddpg(), m=np.int64(3), max_duration=np.int32(7), seed=np.int64(2)
+        )
+        assert (aw.benchmark.m, aw.max_duration) == (3, 7)
+        assert type(aw.benchmark.m) is int and type(aw.max_duration) is int
 
 
 # ------------------------------------------------- the wrapper as a drop-in, in TorchRL code

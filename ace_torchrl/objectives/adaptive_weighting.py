@@ -15,6 +15,7 @@ and reduces them itself as ``mean(w * loss)`` (eq. 12's ``1/M sum``).
 from __future__ import annotations
 
 import contextlib
+import numbers
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -191,9 +192,13 @@ class AdaptiveWeightingLoss(LossModule):
         if benchmark is None:
             benchmark = RewardBenchmark(m)  # validates m
         if max_duration is not None and (
-            isinstance(max_duration, bool) or not isinstance(max_duration, int) or max_duration < 1
+            isinstance(max_duration, bool)
+            or not isinstance(max_duration, numbers.Integral)
+            or max_duration < 1
         ):
             raise ValueError(f"max_duration must be an int >= 1 or None, got {max_duration!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral)):
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
         if stop_criterion is not None and not callable(stop_criterion):
             raise TypeError("stop_criterion must be callable or None")
         if not (isinstance(eps, (int, float)) and eps > 0):
@@ -203,7 +208,7 @@ class AdaptiveWeightingLoss(LossModule):
         self.mode = mode
         self.benchmark = benchmark
         self.stop_criterion = stop_criterion
-        self.max_duration = max_duration
+        self.max_duration = None if max_duration is None else int(max_duration)
         self.eps = float(eps)
         self._active = False
         self._generator = torch.Generator()

@@ -17,6 +17,7 @@ team is always on the same scale as its ``rew_i``: the statistics
 
 from __future__ import annotations
 
+import numbers
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -197,9 +198,9 @@ class RewardBenchmark:
     """
 
     def __init__(self, m: int = 100, *, reward: AWReward = DEFAULT_AW_REWARD) -> None:
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+        if isinstance(m, bool) or not isinstance(m, numbers.Integral) or m < 1:
             raise ValueError(f"m must be an int >= 1, got {m!r}")
-        self.m = m
+        self.m = m = int(m)  # a numpy integer too, as the sampler takes
         self.reward = check_reward(reward)
         self._recent: deque[torch.Tensor] = deque(maxlen=m)
         self._since_refresh = 0
