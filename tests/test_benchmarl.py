@@ -111,6 +111,16 @@ class TestRegistration:
     def test_bad_task_value_is_named(self):
         with pytest.raises(ValueError, match=r"backend must be one of"):
             AceTagTask.ABLATION.get_task({"backend": "gym"})
+        for field in ("episodes", "max_steps"):  # ChangeSchedule's or the env's error, after
+            with pytest.raises(ValueError, match=rf"ace/ablation: {field} must be an int >= 1"):
+                AceTagTask.ABLATION.get_task({field: 0})
+
+    def test_a_switch_that_is_not_a_bool_is_named(self):
+        """From Python a string slips past the dataclass: "false" is truthy, so it was on."""
+        base = MaddpgAceConfig.get_from_yaml().__dict__
+        for name in ("screening", "adaptive_weighting"):
+            with pytest.raises(ValueError, match=rf"maddpg_ace: {name} must be true or false"):
+                MaddpgAceConfig(**{**base, name: "false"})
 
     def test_task_options_are_read_when_used(self):
         """BenchMARL's tasks read their ``config`` when they build an env, and its docs change
@@ -153,6 +163,35 @@ class TestRefusedBeforeTraining:
         experiment, _ = _tiny(tmp_path)
         with pytest.raises(ValueError, match=r"change 1 of task ablation is at episode 10000"):
             _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])
+
+    def test_a_change_that_would_fire_after_the_last_batch_is_refused(self, tmp_path):
+        """A change fires after the iteration whose batch finishes its episode: at episode 9
+        with 4 episodes a batch that is after batch 3 (episode 12), the last of 300 frames.
+        The check passed (9 * 25 < 300), the change was reported fired and never played."""
+        experiment, _ = _tiny(tmp_path)
+        task = AceTagTask.ABLATION.get_task({"episodes": 27})  # the change at episode 9
+        experiment.config.max_n_frames = 300
+        with pytest.raises(
+            ValueError,
+            match=r"change 1 of task ablation \(episode 9\) fires after iteration 3, the last "
+            r"of the experiment's 3 iteration\(s\) of 100 frames",
+        ):
+            _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])
+
+    def test_a_batch_that_ends_mid_episode_plays_the_change(self, tmp_path):
+        """VMAS's ``done()`` is one element expanded over the worlds; carried into the next
+        batch (30 steps a world a batch, 25 an episode), the collector's reset at the change
+        could not write into it ("more than one element ... refers to a single memory
+        location")."""
+        experiment, _ = _tiny(tmp_path)
+        experiment.config.off_policy_collected_frames_per_batch = NUM_ENVS * 30
+        experiment.config.max_n_frames = 5 * NUM_ENVS * 30
+        callback, record = EnvChangeCallback(), Record()
+        rebuilt = _rebuilt(experiment, callbacks=[callback, record])
+        record.experiment = rebuilt
+        rebuilt.run()
+        assert callback.hook.fired == [(1, 8)]  # batch 2 ends 2 episodes and 10 steps a world
+        assert record.phases == [[0], [0], [1], [1], [1]]
 
     def test_a_window_smaller_than_a_batch_names_the_fields(self, tmp_path):
         experiment, _ = _tiny(tmp_path)

@@ -231,5 +231,7 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
         scenario.post_step()
         env.steps += 1
         rewards = torch.stack([scenario.reward(agent) for agent in env.agents], dim=1)
-        terminated = scenario.done().reshape(-1, 1).to(torch.bool)
+        # VMAS's done() is one element expanded over the worlds (stride 0): a collector's
+        # in-place reset of a batch that ends mid-episode cannot write into it
+        terminated = scenario.done().reshape(-1, 1).to(torch.bool).clone()
         return rewards, terminated

@@ -190,6 +190,11 @@ def _check_options(options: Any) -> None:
         )
     if options.aw_stop not in AW_STOPS:
         raise ValueError(f"maddpg_ace: aw_stop must be one of {AW_STOPS}, got {options.aw_stop!r}")
+    for name in ("screening", "adaptive_weighting"):  # a string "false" is truthy: on
+        if not isinstance(getattr(options, name), bool):
+            raise ValueError(
+                f"maddpg_ace: {name} must be true or false, got {getattr(options, name)!r}"
+            )
     for name in ("aw_m", "min_window", "aw_max_duration"):
         value = getattr(options, name)
         if value is None and name != "aw_m":

@@ -51,17 +51,33 @@ def check_experiment(
     schedule: Any, task_name: str, max_steps: int, config: Any, on_policy: bool, who: str
 ) -> None:
     """Refuse (``ValueError``, naming ``who`` and the change) an experiment whose change
-    falls outside its frames, or which collects with grad (its rollouts carry on from their
-    last step, so a change could not be played from the next batch on)."""
+    falls outside its frames or would fire only after its last batch, or which collects with
+    grad (its rollouts carry on from their last step, so a change could not be played from
+    the next batch on)."""
     frames = config.get_max_n_frames(on_policy)
+    task = task_name.lower()
     for i, episode in enumerate(schedule.change_episodes, 1):
         if episode * max_steps >= frames:
             raise ValueError(
-                f"{who}: change {i} of task {task_name.lower()} is at episode "
+                f"{who}: change {i} of task {task} is at episode "
                 f"{episode} (frame {episode * max_steps} at {max_steps} steps an episode), "
                 f"outside the experiment's max frames {frames} ({frames // max_steps} "
                 "episodes): raise experiment.max_n_frames or set the task's episodes to "
                 "the experiment's"
+            )
+    iterations = config.get_max_n_iters(on_policy)
+    envs = config.n_envs_per_worker(on_policy)
+    steps = -(-config.collected_frames_per_batch(on_policy) // envs)  # per world, a batch
+    fires = firing_iterations(schedule.change_episodes, max_steps, envs, steps, iterations)
+    for i, (episode, k) in enumerate(zip(schedule.change_episodes, fires, strict=True), 1):
+        if k is None or k >= iterations:  # fired after the last batch, or never: unplayed
+            when = "never fires" if k is None else f"fires after iteration {k}, the last"
+            raise ValueError(
+                f"{who}: change {i} of task {task} (episode {episode}) {when} of the "
+                f"experiment's {iterations} iteration(s) of {steps * envs} frames ({envs} "
+                f"worlds x {steps} steps; a change fires once an iteration's batch has "
+                "finished its episodes), so no batch would be played in its phase: raise "
+                "experiment.max_n_frames or lower the frames per batch"
             )
     if config.collect_with_grad:
         raise ValueError(
@@ -69,6 +85,36 @@ def check_experiment(
             "collector, continuing each rollout from its last step, so a change could "
             "not be played from the next batch on: set experiment.collect_with_grad=false"
         )
+
+
+def firing_iterations(
+    change_episodes: Any, max_steps: int, envs: int, steps: int, iterations: int
+) -> list[int | None]:
+    """The iteration (1-based) after whose training each change fires, ``None`` for one that
+    does not fire within ``iterations``: ``envs`` worlds play ``steps`` steps a batch, an
+    episode ends every ``max_steps`` steps, and a firing change resets the collector (the
+    worlds' unfinished episodes are dropped, uncounted), as :class:`EnvChangeCallback` does.
+
+    Examples:
+        >>> firing_iterations([8], 25, 4, 25, 6)  # one episode a world per batch
+        [2]
+        >>> firing_iterations([9], 25, 4, 25, 3)  # episode 12 is the first count past 9
+        [3]
+        >>> firing_iterations([4, 8], 25, 4, 20, 9)  # the reset at 2 drops 15 steps a world
+        [2, 4]
+    """
+    out: list[int | None] = [None] * len(change_episodes)
+    t = episodes = i = 0
+    for k in range(1, iterations + 1):
+        t += steps
+        episodes += envs * (t // max_steps)
+        t %= max_steps
+        fired = False
+        while i < len(change_episodes) and episodes >= change_episodes[i]:
+            out[i], i, fired = k, i + 1, True
+        if fired:
+            t = 0
+    return out
 
 
 class EnvChangeCallback(Callback):

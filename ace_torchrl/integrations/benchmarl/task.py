@@ -103,8 +103,10 @@ class AceTagClass(TaskClass):
             )
         for field in ("episodes", "max_steps"):
             value = getattr(options, field)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-                raise ValueError(f"{full}: {field} must be an int, got {value!r}")
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 1
+            ):
+                raise ValueError(f"{full}: {field} must be an int >= 1 or null, got {value!r}")
         return options
 
     # ------------------------------------------------------------------ the preset
