@@ -11,7 +11,8 @@
   probability of improvement with their stratified-bootstrap intervals (2,000 replications).
 
 Every function returns a plain dict (``mean``/``low``/``high``/``n`` and the like) that goes
-into a report's JSON unchanged; fewer than two values give no interval (``None``).
+into a report's JSON unchanged; for the bootstraps, fewer than two values give no interval
+(``None``). :func:`kaplan_meier`'s interval is lifelines' (one seed: ``[k, k]``).
 """
 
 from __future__ import annotations
