@@ -67,6 +67,7 @@ def no_build(monkeypatch):
         (dict(max_steps=0), "max_steps must be an int >= 1"),
         (dict(num_prey=0), "num_prey must be an int >= 1"),
         (dict(seed=-1), "seed must be an int >= 0"),
+        (dict(seed=2**32), r"seed must be below 2\*\*32 on the vmas backend"),  # numpy's, late
         (dict(phases=[Phase(num_prey=3), Phase(num_prey=2)]), r"phases\[1\]\.num_prey=2 differs"),
         (dict(phases=[Phase()], schedule=ChangeSchedule(10, (5,))), "schedule has 2 phase"),
         (dict(schedule={"num_episodes": 10}), "schedule must be a ChangeSchedule"),

@@ -117,6 +117,8 @@ def make_tag_env(
     check_int(num_obstacles, "num_obstacles", minimum=0)
     if seed is not None:
         check_int(seed, "seed", minimum=0)
+        if backend == "vmas" and seed >= 2**32:  # VMAS seeds numpy's legacy generator with it
+            raise ValueError(f"seed must be below 2**32 on the vmas backend, got {seed!r}")
     if schedule is not None and not isinstance(schedule, ChangeSchedule):
         raise ValueError(
             f"schedule must be a ChangeSchedule or None, got {type(schedule).__name__}"
