@@ -162,6 +162,7 @@ class ChangePointSampler(WindowState, Sampler):
     # with min_window=None, the most a draw waits for (ScreenedReplayBuffer's batch_size): not
     # in the state, so a buffer that loads this sampler's state keeps its own
     _default_min_window: int | None = None
+    _warned_fit = False  # a batch the window can never hold: warned of once (see _required)
 
     def __init__(
         self,
@@ -423,7 +424,7 @@ class ChangePointSampler(WindowState, Sampler):
         if self._default_min_window is not None:  # one buffer batch is enough for any draw
             batch_size = min(batch_size, self._default_min_window)
         cap = self._capacity
-        if cap is not None and batch_size >= cap and not self.__dict__.get("_warned_fit"):
+        if cap is not None and batch_size >= cap and not self._warned_fit:
             self._warned_fit = True  # a draw's size, not an option: warned, not refused
             warnings.warn(
                 _never_fits("the batch size (min_window's default)", batch_size, cap), stacklevel=3

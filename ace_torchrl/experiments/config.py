@@ -195,8 +195,12 @@ def aw_settings(cfg: TrainConfig) -> dict[str, Any]:
     """
     from ace_torchrl.objectives import DEFAULT_AW_MODE, DEFAULT_AW_REWARD
 
-    default = {"aw_mode": DEFAULT_AW_MODE, "aw_reward": DEFAULT_AW_REWARD, "aw_m": 100}
-    default["aw_stop"] = "steady"
+    default = {
+        "aw_mode": DEFAULT_AW_MODE,
+        "aw_reward": DEFAULT_AW_REWARD,
+        "aw_m": 100,
+        "aw_stop": "steady",
+    }
     return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
 
 

@@ -56,7 +56,13 @@ def check_experiment(
     the next batch on)."""
     frames = config.get_max_n_frames(on_policy)
     task = task_name.lower()
-    for i, episode in enumerate(schedule.change_episodes, 1):
+    iterations = config.get_max_n_iters(on_policy)
+    envs = config.n_envs_per_worker(on_policy)
+    steps = -(-config.collected_frames_per_batch(on_policy) // envs)  # per world, a batch
+    fires = firing_iterations(schedule.change_episodes, max_steps, envs, steps, iterations)
+    for i, (episode, k) in enumerate(zip(schedule.change_episodes, fires, strict=True), 1):
+        if k is not None and k < iterations:
+            continue  # played from batch k + 1 on
         if episode * max_steps >= frames:
             raise ValueError(
                 f"{who}: change {i} of task {task} is at episode "
@@ -65,20 +71,14 @@ def check_experiment(
                 "episodes): raise experiment.max_n_frames or set the task's episodes to "
                 "the experiment's"
             )
-    iterations = config.get_max_n_iters(on_policy)
-    envs = config.n_envs_per_worker(on_policy)
-    steps = -(-config.collected_frames_per_batch(on_policy) // envs)  # per world, a batch
-    fires = firing_iterations(schedule.change_episodes, max_steps, envs, steps, iterations)
-    for i, (episode, k) in enumerate(zip(schedule.change_episodes, fires, strict=True), 1):
-        if k is None or k >= iterations:  # fired after the last batch, or never: unplayed
-            when = "never fires" if k is None else f"fires after iteration {k}, the last"
-            raise ValueError(
-                f"{who}: change {i} of task {task} (episode {episode}) {when} of the "
-                f"experiment's {iterations} iteration(s) of {steps * envs} frames ({envs} "
-                f"worlds x {steps} steps; a change fires once an iteration's batch has "
-                "finished its episodes), so no batch would be played in its phase: raise "
-                "experiment.max_n_frames or lower the frames per batch"
-            )
+        when = "never fires" if k is None else f"fires after iteration {k}, the last"
+        raise ValueError(
+            f"{who}: change {i} of task {task} (episode {episode}) {when} of the "
+            f"experiment's {iterations} iteration(s) of {steps * envs} frames ({envs} "
+            f"worlds x {steps} steps; a change fires once an iteration's batch has "
+            "finished its episodes), so no batch would be played in its phase: raise "
+            "experiment.max_n_frames or lower the frames per batch"
+        )
     if config.collect_with_grad:
         raise ValueError(
             f"{who}: experiment.collect_with_grad=true collects without a "
