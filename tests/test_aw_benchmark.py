@@ -68,6 +68,14 @@ class TestRewardBenchmark:
         assert c.m == 3 and c.stats == b.stats and c.value == b.value
         assert [v.tolist() for v in c.state_dict()["recent"]] == [[1.0, 2.0], [3.0], [4.0]]
 
+    def test_a_state_missing_any_key_is_refused_naming_it(self):
+        # load_state_dict checks a fixed list of keys: every key state_dict writes
+        state = RewardBenchmark(m=2).state_dict()
+        for key in state:
+            partial = {k: v for k, v in state.items() if k != key}
+            with pytest.raises(ValueError, match=rf"the state lacks \['{key}'\]"):
+                RewardBenchmark(m=2).load_state_dict(partial)
+
     def test_a_state_for_another_reward_is_refused(self):
         # the AW loss reads the reward its benchmark was built for: a window of return-to-go
         # values restored under a loss that reads per-step rewards would weigh one against

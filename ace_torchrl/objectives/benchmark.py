@@ -168,6 +168,18 @@ def episode_values(
     return [v.reshape(-1) for v in flat[order].split(counts)]
 
 
+# the keys of RewardBenchmark.state_dict, which load_state_dict checks
+_STATE_KEYS = (
+    "m",
+    "reward",
+    "recent",
+    "since_refresh",
+    "stats",
+    "episodes_since_change",
+    "num_changes",
+)
+
+
 class RewardBenchmark:
     """The AW benchmark of one team: statistics of its last ``m`` episodes' ``rew_i`` values.
 
@@ -282,7 +294,7 @@ class RewardBenchmark:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore the window; a state saved for another ``rew_i`` (``reward``) is refused,
         since the AW loss reads its rewards by this benchmark's kind, set at construction."""
-        missing = sorted(set(self.state_dict()) - set(state))
+        missing = sorted(set(_STATE_KEYS) - set(state))  # (no state_dict(): it clones)
         if missing:
             teams = " (a TeamRewardBenchmarks state, by team?)" if "reward" in missing else ""
             raise ValueError(
