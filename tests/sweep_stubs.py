@@ -17,15 +17,36 @@ def die(action, config, threads):
     os._exit(137)
 
 
+def seed0_dies_others_ok(action, config, threads):
+    """Seed 0's worker dies once seed 1 has started; the other runs end normally."""
+    if config["seed"] == 0:
+        marker = Path(config["run_dir"]).parent / "seed1" / "started"
+        deadline = time.monotonic() + 60
+        while not marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os._exit(137)
+    Path(config["run_dir"]).mkdir(parents=True, exist_ok=True)
+    (Path(config["run_dir"]) / "started").write_text("")
+    time.sleep(0.5)  # still running when seed 0 dies
+    return {"ok": True, "summary": {}}
+
+
 def seed0_ok_others_wait_for_sigint(action, config, threads):
-    """Seed 0 ends at once; any other run waits for SIGINT, as a run stops on it."""
+    """Seed 0 ends at once; any other run waits for SIGINT or SIGTERM, as a run stops on
+    either."""
     if config["seed"] == 0:
         return {"ok": True, "summary": {}}
     stopped = []
-    signal.signal(signal.SIGINT, lambda *_: stopped.append(True))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _: stopped.append(signal.Signals(signum).name))
     Path(config["run_dir"]).mkdir(parents=True, exist_ok=True)
     (Path(config["run_dir"]) / "waiting").write_text("")
     deadline = time.monotonic() + 60
     while not stopped and time.monotonic() < deadline:
         time.sleep(0.02)
-    return {"ok": False, "error": "Interrupted: stopped by SIGINT" if stopped else "no SIGINT"}
+    return {"ok": False, "error": f"Interrupted: stopped by {stopped[0]}" if stopped else "none"}
+
+
+def interrupted_before_the_run(action, config, threads):
+    """A worker hit by Ctrl-C before its run set its own handlers."""
+    raise KeyboardInterrupt

@@ -296,47 +296,59 @@ def test_a_sweep_without_episodes_skips_its_own_finished_runs(tmp_path):
         plan("ablation", "ma-d", "0", tmp_path, **TINY)
 
 
-def test_ctrl_c_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monkeypatch):
-    """KeyboardInterrupt in the sweep: the queued runs never start (every job had been
-    handed to the pool before, and spawned workers that never saw the signal ran them all),
-    the running one is sent SIGINT, and every job has a result."""
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monkeypatch, signum):
+    """SIGINT (Ctrl-C) or SIGTERM to the sweep: the queued runs never start, the running one
+    is sent the same signal, and every job has a result. (SIGTERM used to kill the sweep
+    alone: its workers went on as orphans holding their runs' locks.)"""
     monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_ok_others_wait_for_sigint)
     real_wait = sweep_module.wait
     calls = []
 
-    def interrupting_wait(futures, return_when):
+    def signalling_wait(conns):
         calls.append(True)
-        if len(calls) == 2:  # seed 0 is done, seed 1 runs: Ctrl-C once it waits
+        if len(calls) == 2:  # seed 0 is done, seed 1 runs: the signal once it waits
             marker = tmp_path / "ablation" / "ma-d" / "seed1" / "waiting"
             deadline = time.monotonic() + 60
             while not marker.exists() and time.monotonic() < deadline:
                 time.sleep(0.02)
-            raise KeyboardInterrupt
-        return real_wait(futures, return_when=return_when)
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt  # what Python's own SIGINT handler raises
+            os.kill(os.getpid(), signum)
+        return real_wait(conns)
 
-    monkeypatch.setattr(sweep_module, "wait", interrupting_wait)
+    monkeypatch.setattr(sweep_module, "wait", signalling_wait)
     jobs = plan("ablation", "ma-d", "0-3", tmp_path, **TINY)
-    with pytest.raises(KeyboardInterrupt):
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(sweep_module.SweepInterrupted) as stopped:
         run_sweep(jobs, executor="local", workers=1)
+    assert stopped.value.signum == signum
+    assert signal.getsignal(signal.SIGTERM) is before  # the sweep's own handler is gone
     results = [j.result for j in jobs]
     assert results[0]["ok"] and results[1] == {
         "ok": False,
-        "error": "Interrupted: stopped by SIGINT",
+        "error": f"Interrupted: stopped by {signal.Signals(signum).name}",
     }
     for r in results[2:]:
         assert r == {"ok": False, "error": "not started: the sweep was interrupted"}
     assert not (tmp_path / "ablation" / "ma-d" / "seed2").exists()
 
 
-def test_cli_sweep_says_what_an_interrupt_left_and_exits_130(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize(
+    ("error", "status"),
+    [(KeyboardInterrupt(), 130), (sweep_module.SweepInterrupted(signal.SIGTERM), 143)],
+)
+def test_cli_sweep_says_what_an_interrupt_left_and_exits_128_plus_the_signal(
+    tmp_path, capsys, monkeypatch, error, status
+):
     def interrupted(jobs, **_):
         jobs[0].result = {"ok": True, "summary": {}}
         jobs[1].result = {"ok": False, "error": "not started: the sweep was interrupted"}
-        raise KeyboardInterrupt
+        raise error
 
     monkeypatch.setattr(sweep_module, "run_sweep", interrupted)
     argv = ["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0-1"]
-    assert main([*argv, "--runs-dir", str(tmp_path)]) == 130
+    assert main([*argv, "--runs-dir", str(tmp_path)]) == status
     out = capsys.readouterr().out
     assert "ma-d/seed0: ok" in out and "ma-d/seed1: FAILED: not started" in out
     assert "sweep interrupted: rerun the same command to finish it" in out
@@ -355,13 +367,27 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
 
 
 def test_a_dead_worker_does_not_lose_the_sweep(tmp_path, monkeypatch):
-    """A worker killed mid-run (out of memory) breaks the process pool: every job still gets
-    a result, the dead one's says what happened, and the sweep returns instead of raising."""
+    """A worker killed mid-run (out of memory): its job's result says what happened, and the
+    sweep returns instead of raising."""
     monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.die)
     jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
     (done,) = run_sweep(jobs, executor="local", workers=1)
-    assert not done.result["ok"]
-    assert "BrokenProcessPool" in done.result["error"] and "rerun the sweep" in done.result["error"]
+    assert done.result == {
+        "ok": False,
+        "error": "its worker process died (exit code 137; e.g. killed for memory): rerun the "
+        "sweep to resume it from its last checkpoint",
+    }
+
+
+def test_a_dead_worker_fails_its_own_run_only(tmp_path, monkeypatch):
+    """Seed 0's worker dies while seed 1 runs beside it: seeds 1 and 2 still end. (In one
+    process pool, one dead worker broke the pool: the running run was terminated and the
+    queued one never started, all three failed.)"""
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_dies_others_ok)
+    jobs = plan("ablation", "ma-d", "0-2", tmp_path, **TINY)
+    done = run_sweep(jobs, executor="local", workers=2)
+    assert not done[0].result["ok"] and "exit code 137" in done[0].result["error"]
+    assert [j.result for j in done[1:]] == [{"ok": True, "summary": {}}] * 2
 
 
 def test_a_ray_address_ray_cannot_use_is_refused_naming_it(tmp_path, monkeypatch):

@@ -4,14 +4,14 @@ interrupted before its run starts is reported, not lost."""
 from __future__ import annotations
 
 import json
-from concurrent.futures import Future
-from pathlib import Path
+import signal
+from multiprocessing import Pipe
 
+import sweep_stubs
 from conftest import TINY_RUN
 from test_sweep import _interrupt_at
 
-from ace_torchrl.experiments import TrainConfig
-from ace_torchrl.experiments.sweep import Job, _collect, _execute, plan
+from ace_torchrl.experiments.sweep import _execute, _worker, plan
 
 TINY = {**TINY_RUN, "checkpoint_every": 20}
 
@@ -43,10 +43,26 @@ def test_a_run_another_sweep_checkpointed_since_planning_is_resumed(tmp_path):
     assert (job.run_dir / "MARKER").exists()  # resumed in place, not deleted and retrained
 
 
-def test_a_worker_interrupted_before_its_run_is_reported_not_raised():
-    future: Future = Future()
-    future.set_exception(KeyboardInterrupt())
+def test_a_resume_another_sweep_finished_since_planning_is_skipped(tmp_path):
+    """Planned as "resume", then finished by another sweep that kept no checkpoint: the
+    resume was refused ("a finished run that kept no checkpoint") and the sweep failed."""
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    _interrupt_at(job, 20)
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+    assert job.action == "resume"
+    other = _execute(job.action, {**job.config.to_dict(), "keep_checkpoints": False}, 1)
+    assert other["ok"] and not (job.run_dir / "checkpoints").exists()
+    result = _execute(job.action, job.config.to_dict(), 1)
+    assert result["ok"] and result["skipped"], result.get("error")
+    assert result["summary"]["episodes"] == 60
 
-    job = Job(Path("runs/x"), TrainConfig(), "train")
-    _collect(future, job)
-    assert not job.result["ok"] and "interrupted before it started" in job.result["error"]
+
+def test_a_worker_interrupted_before_its_run_is_reported_not_raised():
+    recv, send = Pipe(duplex=False)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        _worker(send, sweep_stubs.interrupted_before_the_run, "train", {}, 1)
+    finally:
+        signal.signal(signal.SIGTERM, before)  # _worker sets its process's own
+    result = recv.recv()
+    assert not result["ok"] and "interrupted before it started" in result["error"]

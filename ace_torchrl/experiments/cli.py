@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -202,11 +203,11 @@ def _sweep(args: argparse.Namespace) -> int:
     if args.executor == "local":
         line += f"; {workers} worker(s), {threads} torch thread(s) each"
     print(line)
-    interrupted = False
+    interrupted = 0  # the signal that stopped the sweep
     try:
         run_sweep(jobs, executor=args.executor, workers=workers, ray_address=args.ray_address)
-    except KeyboardInterrupt:  # the runs say how far they got; a rerun goes on from there
-        interrupted = True
+    except KeyboardInterrupt as err:  # the runs say how far they got; a rerun goes on from
+        interrupted = getattr(err, "signum", signal.SIGINT)  # there (SIGTERM: SweepInterrupted)
     failed = [j for j in jobs if not j.result.get("ok")]
     for j in jobs:
         state = (
@@ -220,7 +221,7 @@ def _sweep(args: argparse.Namespace) -> int:
     print(f"runs directory: {Path(args.runs_dir) / args.preset}")
     if interrupted:
         print("sweep interrupted: rerun the same command to finish it")
-        return 130
+        return 128 + interrupted
     return 1 if failed else 0
 
 

@@ -15,12 +15,12 @@ import json
 import os
 import shutil
 import signal
+import threading
 import traceback
 from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ __all__ = [
     "EXECUTORS",
     "RUN_MEMORY_MB",
     "Job",
+    "SweepInterrupted",
     "check_jobs_here",
     "parse_methods",
     "parse_seeds",
@@ -195,8 +196,8 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
     torch.set_num_threads(threads)
     run_dir = Path(config["run_dir"])
     try:
-        if action == "train" and run_dir.exists():  # died before its first checkpoint
-            lock = lock_run_dir(run_dir)  # unless another process is running it
+        if run_dir.exists():  # a resume, or a train of a run that died before its first
+            lock = lock_run_dir(run_dir)  # checkpoint; unless another process is running it
             try:  # looked at again under the lock: another sweep over this tree may have
                 clean_temporary(run_dir)  # finished it, or checkpointed it, since (and a
                 action = _train_action(run_dir)  # checkpoint set aside by a kill is back)
@@ -277,7 +278,7 @@ def resolve_workers(
 
 
 def _lost(err: BaseException) -> dict[str, Any]:
-    """The result of a job whose worker process died: the sweep goes on and says so."""
+    """The result of a Ray task whose worker died: the sweep goes on and says so."""
     return {
         "ok": False,
         "error": f"{type(err).__name__}: {err} (its worker process died, e.g. killed for "
@@ -286,54 +287,100 @@ def _lost(err: BaseException) -> dict[str, Any]:
     }
 
 
-def _collect(future: Future, job: Job) -> None:
+def _died(exitcode: int | None) -> dict[str, Any]:
+    """The result of a local job whose process ended without sending one (``exitcode``:
+    the process's, negative for the signal that killed it)."""
+    if exitcode is not None and exitcode < 0:
+        how = f"killed by {signal.Signals(-exitcode).name}"
+    else:
+        how = f"exit code {exitcode}"
+    return {
+        "ok": False,
+        "error": f"its worker process died ({how}; e.g. killed for memory): rerun the sweep "
+        "to resume it from its last checkpoint",
+    }
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """A local sweep stopped by SIGINT or SIGTERM (``signum``); every job has its result."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame: Any) -> None:
+    raise SweepInterrupted(signum)
+
+
+def _worker(conn: Connection, execute: Any, action: str, config: dict, threads: int) -> None:
+    """A job's process: ``execute``'s result, or an interrupt that came before the run set
+    its own signal handlers, sent back over ``conn``."""
+    signal.signal(signal.SIGTERM, _raise_interrupted)  # until the run sets its own
     try:
-        job.result = future.result()
-    except Exception as err:  # the worker died (killed for memory, a crash)
-        job.result = _lost(err)
-    except KeyboardInterrupt as err:  # hit by Ctrl-C before the run set its own handlers
-        job.result = {"ok": False, "error": f"interrupted before it started ({err!r})"}
+        result = execute(action, config, threads)
+    except KeyboardInterrupt as err:
+        result = {"ok": False, "error": f"interrupted before it started ({err!r})"}
+    conn.send(result)
+    conn.close()
 
 
 def _run_local(todo: list[Job], workers: int, threads: int) -> None:
-    """Run ``todo`` in a pool of ``workers`` processes, one new process per run
-    (``max_tasks_per_child=1``: a run's memory is returned when it ends, and each run's
-    peak RSS, summary.json's ``peak_rss_mb``, is its own).
+    """Run ``todo``, at most ``workers`` at once, each in a process of its own (spawned for
+    it: a run's memory is returned when it ends, and each run's peak RSS, summary.json's
+    ``peak_rss_mb``, is its own).
 
-    A run is handed to the pool only when a worker is free, so on Ctrl-C (a
-    ``KeyboardInterrupt`` here) no queued run starts: each is marked not started. The
-    running ones are sent SIGINT (the terminal sends it to them too): each stops after a
-    checkpoint, and its result says so. Then the interrupt is raised again.
+    A process that dies (killed for memory, say) fails its own job only; the others go on.
+    On SIGINT (Ctrl-C) or SIGTERM to the sweep, no queued run starts (each is marked not
+    started) and the running ones are sent the same signal: each stops after a checkpoint,
+    and its result says so. Then :class:`SweepInterrupted` (a ``KeyboardInterrupt``) is
+    raised, with the signal.
     """
+    ctx = get_context("spawn")
     queue = list(todo)
-    running: dict[Future, Job] = {}
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
-    ) as pool:
+    running: dict[Connection, tuple[Job, Any]] = {}  # result pipe -> job, process
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    try:
         try:
             while queue or running:
                 while queue and len(running) < workers:
                     job = queue.pop(0)
-                    try:
-                        future = pool.submit(_execute, job.action, job.config.to_dict(), threads)
-                    except BrokenProcessPool as err:  # a worker died: the pool takes no more
-                        for lost in (job, *queue):
-                            lost.result = _lost(err)
-                        queue.clear()
-                        break
-                    running[future] = job
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in done:
-                    _collect(future, running.pop(future))
-        except KeyboardInterrupt:
+                    recv, send = ctx.Pipe(duplex=False)
+                    args = (send, _execute, job.action, job.config.to_dict(), threads)
+                    process = ctx.Process(target=_worker, args=args, daemon=False)
+                    process.start()
+                    send.close()  # the child's end: EOF here once the child is gone
+                    running[recv] = (job, process)
+                for conn in wait(list(running)):
+                    _finish(conn, *running.pop(conn))
+        except KeyboardInterrupt as err:
+            signum = getattr(err, "signum", signal.SIGINT)
             for job in queue:
                 job.result = {"ok": False, "error": "not started: the sweep was interrupted"}
-            for process in list(getattr(pool, "_processes", {}).values()):
+            for _, process in running.values():
                 with contextlib.suppress(OSError, ValueError):  # already gone
-                    os.kill(process.pid, signal.SIGINT)
-            for future, job in running.items():  # each stops after its checkpoint
-                _collect(future, job)
-            raise
+                    os.kill(process.pid, signum)
+            for conn, (job, process) in list(running.items()):  # each stops after its
+                _finish(conn, job, process)  # checkpoint
+            raise SweepInterrupted(signum) from None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _finish(conn: Connection, job: Job, process: Any) -> None:
+    """``job``'s result from its pipe (or how its process died), once the process ended."""
+    try:
+        job.result = conn.recv()
+    except (EOFError, OSError):  # the process died before it sent one
+        job.result = None
+    finally:
+        conn.close()
+    process.join()
+    if job.result is None:
+        job.result = _died(process.exitcode)
 
 
 def run_sweep(
@@ -380,7 +427,7 @@ def run_sweep(
                     f"{name}: Ray could not start or connect ({type(err).__name__}: {err})"
                 ) from None
         try:
-            # one task per worker process, as the local pool's max_tasks_per_child=1: a run's
+            # one task per worker process, as a local sweep runs each in its own: a run's
             # memory is returned when it ends, its peak_rss_mb is its own, and nothing it set
             # in the process (WANDB_MODE, torch's threads) reaches the next run
             remote = ray.remote(num_cpus=threads, max_calls=1)(_execute)
