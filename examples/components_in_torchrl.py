@@ -23,7 +23,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from ace_torchrl.compat import Collector  # torchrl's, with one keyword on every release
 from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.envs import get_preset
-from ace_torchrl.objectives import AdaptiveWeightingLoss, add_return_keys
+from ace_torchrl.objectives import AdaptiveWeightingLoss, RewardBenchmark, add_return_keys
 from ace_torchrl.trainers import EnvChangeHook
 
 GAMMA = 0.95  # the TD target's discount, and AW's return-to-go's: one gamma, as the runner's
@@ -92,8 +92,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     groups = list(env.full_action_spec.keys())
     ddpg = {g: group_loss(env, g) for g in groups}
     updaters = [SoftUpdate(loss, tau=0.01) for loss in ddpg.values()]
+    # rew_i is the return-to-go, as in the runner: the loss reads ("next", g, "return_to_go")
     losses = {
-        g: AdaptiveWeightingLoss(loss, mode="robust", m=args.num_envs) for g, loss in ddpg.items()
+        g: AdaptiveWeightingLoss(
+            loss, mode="robust", benchmark=RewardBenchmark(args.num_envs, reward="return_to_go")
+        )
+        for g, loss in ddpg.items()
     }
     optimizers = {g: torch.optim.Adam(loss.parameters(), lr=1e-3) for g, loss in losses.items()}
     # sigma anneals from 0.5 to 0.1 over the run's frames: `step(frames)` after each batch
@@ -131,7 +135,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     last: dict[str, float] = {}
     for batch in collector:
         hook.count(batch)
-        add_return_keys(batch, groups, gamma=GAMMA)  # AW's default rew_i is the return-to-go
+        add_return_keys(batch, groups, gamma=GAMMA)  # the return-to-go AW reads
         buffer.extend(batch.reshape(-1))
         for g, loss in losses.items():
             loss.benchmark.update(batch, g)

@@ -14,7 +14,7 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import DDPGLoss, DQNLoss, SoftUpdate
 
 from ace_torchrl.envs import make_tag_env
-from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
+from ace_torchrl.objectives import AdaptiveWeightingLoss, RewardBenchmark, TeamRewardBenchmarks
 
 
 # ------------------------------------------------------------------------------- loss
@@ -234,6 +234,25 @@ class TestAdaptiveWeightingLoss:
         td = TensorDict({"next": {"reward": reward.reshape(shape)}}, [4])
         got = aw._sample_rewards(td, torch.Size([4, n_agents]))
         torch.testing.assert_close(got, reward[:, None].expand(4, n_agents))
+
+    def test_the_reward_read_is_of_the_benchmarks_kind(self):
+        """Weighed against a benchmark of the same kind: AW used to build a return-to-go
+        benchmark and read the loss's step reward (a typical step got weight ~1.6, not 1)."""
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=1)
+        assert aw.benchmark.reward == "step" and aw.tensor_keys.reward == "reward"
+        group = group_ddpg_loss(make_tag_env("vmas", num_envs=2, seed=0), "agent")
+        for kind, leaf in (("step", "reward"), ("return_to_go", "return_to_go")):
+            bench = RewardBenchmark(1, reward=kind)
+            aw = AdaptiveWeightingLoss(group, benchmark=bench)
+            assert aw.tensor_keys.reward == ("agent", leaf)
+        teams = TeamRewardBenchmarks({"agent": 1}, m=1, reward="episode_return")
+        aw = AdaptiveWeightingLoss(single_agent_ddpg(), benchmark=teams)
+        assert aw.tensor_keys.reward == "episode_return"
+        td = TensorDict({"next": {"reward": torch.ones(4, 1)}}, [4])
+        with pytest.raises(
+            KeyError, match=r"no rew_i at \('next', 'episode_return'\).*add_return_keys"
+        ):
+            aw._sample_rewards(td, torch.Size([4]))
 
     def test_a_per_agent_reward_stays_per_agent(self):
         aw = AdaptiveWeightingLoss(single_agent_ddpg(), m=1)

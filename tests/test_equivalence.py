@@ -109,7 +109,7 @@ class Reference:
 
 
 def _benchmark(agent: MADDPG) -> TeamRewardBenchmarks:
-    return TeamRewardBenchmarks(agent.layout.sizes, m=2)
+    return TeamRewardBenchmarks(agent.layout.sizes, m=2, reward="step")  # the step reward
 
 
 def _activate_aw(loss: AdaptiveWeightingLoss) -> None:

@@ -144,7 +144,9 @@ class MADDPG:
         self.loss = self.ddpg
         if adaptive_weighting is not None:
             options = dict(adaptive_weighting)
-            benchmark = TeamRewardBenchmarks(self.layout.sizes, m=options.pop("m", 100))
+            benchmark = TeamRewardBenchmarks(  # of the loss's step reward; Run sets its own
+                self.layout.sizes, m=options.pop("m", 100), reward="step"
+            )
             self.aw = AdaptiveWeightingLoss(self.ddpg, benchmark=benchmark, **options)
             self.loss = self.aw
         self.policy = JointPolicy(self.actor)

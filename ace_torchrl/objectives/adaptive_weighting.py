@@ -27,7 +27,7 @@ from torch import nn
 from torchrl.objectives import DDPGLoss, LossModule
 
 from ace_torchrl.compat import expand_like
-from ace_torchrl.objectives.benchmark import RewardBenchmark, TeamRewardBenchmarks
+from ace_torchrl.objectives.benchmark import REWARD_KEYS, RewardBenchmark, TeamRewardBenchmarks
 from ace_torchrl.objectives.weights import (
     AW_MODES,
     AW_REWARDS,
@@ -60,6 +60,22 @@ _DELEGATED = (
     "target_value_network_params",
 )
 _STAT_KEYS = ("q05", "q50", "q95", "low_frac", "high_frac")
+
+
+def _rew_key(reward_key: NestedKey, kind: str) -> NestedKey:
+    """The ``rew_i`` key of a ``kind`` of reward (:data:`REWARD_KEYS`) beside a loss's
+    ``reward_key``: the key itself for ``"step"``, its last name replaced otherwise.
+
+    Examples:
+        >>> _rew_key(("agent", "reward"), "return_to_go")
+        ('agent', 'return_to_go')
+        >>> _rew_key("reward", "step")
+        'reward'
+    """
+    if kind == "step":
+        return reward_key
+    leaf = REWARD_KEYS[kind]
+    return (*reward_key[:-1], leaf) if isinstance(reward_key, tuple) else leaf
 
 
 class AdaptiveWeightingLoss(LossModule):
@@ -99,7 +115,8 @@ class AdaptiveWeightingLoss(LossModule):
             below the benchmark; ``"one_plus"`` is inverted for negative rewards.
         benchmark: a :class:`~ace_torchrl.objectives.RewardBenchmark`, or
             :class:`~ace_torchrl.objectives.TeamRewardBenchmarks` for a loss over several
-            teams; default ``RewardBenchmark(m)``.
+            teams; default ``RewardBenchmark(m, reward="step")``, of the wrapped loss's
+            per-step reward. Its ``reward`` sets which ``rew_i`` the loss reads (below).
         m: episodes per benchmark when ``benchmark`` is not given (100).
         stop_criterion: called with no argument at each active forward; True ends AW.
         max_duration: end AW this many episodes after the change (``None``: no limit).
@@ -108,10 +125,13 @@ class AdaptiveWeightingLoss(LossModule):
             gives the weights 0, 1 and 2 by the sign of ``rew_i - median``.
         seed: seeds the generator of the ``"paper_signed"`` and ``"one_plus"`` redraws.
 
-    The ``rew_i`` key is the wrapped loss's reward key as it is when the wrapper is built
-    (set the loss's keys first: a later ``loss.set_keys(reward=...)`` does not reach it), unless
-    set here: ``aw.set_keys(reward=...)`` (e.g. ``"return_to_go"``, written by
-    :func:`~ace_torchrl.objectives.add_return_keys`; the benchmark must read the same kind).
+    The ``rew_i`` key is the benchmark's kind of reward beside the wrapped loss's reward key,
+    as both are when the wrapper is built: the loss's ``(group, "reward")`` itself for a
+    ``"step"`` benchmark, ``(group, "return_to_go")`` or ``(group, "episode_return")``
+    (written by :func:`~ace_torchrl.objectives.add_return_keys`) for the others, so that each
+    sample is weighed against a benchmark of the same kind. Set the loss's keys first (a
+    later ``loss.set_keys(reward=...)`` does not reach it), or set it here,
+    ``aw.set_keys(reward=...)``.
 
     Examples:
         >>> import torch
@@ -189,8 +209,8 @@ class AdaptiveWeightingLoss(LossModule):
                 "benchmark must be a RewardBenchmark or TeamRewardBenchmarks, got "
                 f"{type(benchmark).__name__}"
             )
-        if benchmark is None:
-            benchmark = RewardBenchmark(m)  # validates m
+        if benchmark is None:  # of what it reads by default, the loss's per-step reward
+            benchmark = RewardBenchmark(m, reward="step")  # (validates m)
         if max_duration is not None and (
             isinstance(max_duration, bool)
             or not isinstance(max_duration, numbers.Integral)
@@ -216,7 +236,7 @@ class AdaptiveWeightingLoss(LossModule):
         self._teams = dict(benchmark.sizes) if isinstance(benchmark, TeamRewardBenchmarks) else {}
         # one record of which targets have an updater: SoftUpdate(aw) marks the wrapped loss's
         self._has_update_associated = loss._has_update_associated
-        self.set_keys(reward=loss.tensor_keys.reward)
+        self.set_keys(reward=_rew_key(loss.tensor_keys.reward, benchmark.reward))
 
     # ------------------------------------------------------------- the wrapped loss
     def __getattr__(self, name: str) -> Any:
@@ -405,7 +425,14 @@ class AdaptiveWeightingLoss(LossModule):
     def _sample_rewards(self, tensordict: TensorDictBase, shape: torch.Size) -> torch.Tensor:
         """The sampled transitions' rewards, aligned with the per-sample actor losses."""
         key = unravel_key(("next", self.tensor_keys.reward))
-        reward = tensordict.get(key).detach()
+        reward = tensordict.get(key, None)
+        if reward is None:
+            raise KeyError(
+                f"AdaptiveWeightingLoss: the sample has no rew_i at {key} (the benchmark's "
+                f"reward={self.benchmark.reward!r}): write it into each collector batch with "
+                "add_return_keys before storing it, or use a benchmark of reward='step'"
+            )
+        reward = reward.detach()
         if reward.shape != shape:
             try:  # [B, 1] for [B]; a shared [B] or [B, 1] for per-agent [B, N]
                 reward = expand_like(reward, shape)
