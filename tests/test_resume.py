@@ -482,7 +482,8 @@ def test_metrics_rows_reach_the_disk_before_each_checkpoint_counts_them(tmp_path
     monkeypatch.setattr(recording.os, "fsync", fsync)
     run_dir = tmp_path / "run"
     Run(config(run_dir)).run()  # 60 episodes, checkpoints at 20, 40 and the end
-    assert synced.count("metrics.csv") == 3  # one per checkpoint (the last one kept)
+    # one per checkpoint (the last one kept), and one before summary.json is written
+    assert synced.count("metrics.csv") == 4
     assert [c.name for c in (run_dir / "checkpoints").iterdir()] == ["ckpt-000000060"]
     # a record shorter than its checkpoint's count is refused, not resumed after a gap
     (run_dir / "summary.json").unlink()

@@ -3,6 +3,7 @@ run, opened on the CPU first; a damaged run directory is refused by name."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -119,3 +120,91 @@ def test_a_kill_inside_a_rewrite_keeps_the_checkpoint_it_replaced(tmp_path, monk
     final = ck.latest_checkpoint(tmp_path)
     assert final is not None and (final / "state.txt").read_text() == "first"
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [final.name]
+
+
+def test_a_kill_inside_a_checkpoints_deletion_leaves_no_half_of_it_complete(tmp_path, monkeypatch):
+    """``rmtree`` deleted a checkpoint's files before its COMPLETE marker: a kill midway left
+    a checkpoint that still counted as complete, and its resume crashed on the lost buffer.
+    A finished run that kept no checkpoint then crashed where it should say there is none."""
+    from ace_torchrl.experiments import checkpoint as ck
+
+    run_dir = tmp_path / "run"
+    real_rmtree = shutil.rmtree
+
+    def killed_before_the_markers(path, ignore_errors=False):
+        if not (run_dir / "summary.json").exists():  # the run's own, until its end
+            return real_rmtree(path, ignore_errors=ignore_errors)
+        for f in sorted(Path(path).rglob("*"), reverse=True):  # every file but the markers
+            if f.is_file() and f.name != ck.MARKER:
+                f.unlink()
+        raise KeyboardInterrupt  # then the kill: nothing after it runs
+
+    monkeypatch.setattr(ck.shutil, "rmtree", killed_before_the_markers)
+    with pytest.raises(KeyboardInterrupt):
+        Run(config(run_dir, keep_checkpoints=False)).run()
+    monkeypatch.setattr(ck.shutil, "rmtree", real_rmtree)
+    assert (run_dir / "summary.json").exists()
+    assert ck.latest_checkpoint(run_dir) is None  # the half-deleted one is not complete
+    with pytest.raises(ConfigError, match=r"is a finished run .* nothing to resume"):
+        Run.resume(run_dir)  # (its clean_temporary removed what the kill left)
+    assert not list((run_dir / "checkpoints").iterdir())
+
+
+def test_a_damaged_buffer_in_a_checkpoint_is_refused_by_name(tmp_path):
+    run_dir = tmp_path / "run"
+    ckpt = _stopped_at_20(run_dir)
+    metadata = next((ckpt / "buffer").rglob("*.json"))
+    metadata.write_text("{")  # cut short
+    with pytest.raises(ConfigError, match=r"ckpt-000000020' has an unreadable replay buffer"):
+        Run.resume(run_dir)
+    with pytest.raises(ConfigError, match="unreadable replay buffer"):  # the lock was
+        Run.resume(run_dir)  # released: a second try is refused the same way
+
+
+@pytest.mark.parametrize("left", ["summary.json", "checkpoints", "logged_through.json"])
+def test_a_new_run_refuses_a_directory_an_earlier_run_left_records_in(tmp_path, left):
+    """Only metrics.csv was checked: a stale checkpoint outranked the new run's (each new one
+    was deleted as older), a stale summary.json marked the new run finished for a sweep, a
+    stale logged_through.json made its logger skip steps."""
+    run_dir = tmp_path / "run"
+    Run(config(run_dir)).run()
+    for name in ("metrics.csv", "summary.json", "checkpoints", "logged_through.json"):
+        if name != left:
+            path = run_dir / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    with pytest.raises(ConfigError, match=rf"already holds a run \({left}\)"):
+        Run(config(run_dir, seed=1))
+
+
+def test_records_are_on_the_disk_before_the_checkpoints_that_could_rewrite_them_go(
+    tmp_path, monkeypatch
+):
+    """write_atomic synced neither its file nor the directory, and a finished run deleted its
+    checkpoints before its last rows and its summary.json were on the disk: a power loss
+    could leave an empty summary.json, a short metrics.csv and nothing to rewrite them."""
+    import os
+
+    from ace_torchrl.experiments import checkpoint as ck
+
+    events = []
+    real_fsync, real_remove = os.fsync, ck.remove_checkpoints
+
+    def fsync(fd):
+        events.append(("fsync", Path(os.readlink(f"/proc/self/fd/{fd}")).name))
+        real_fsync(fd)
+
+    def remove(run_dir):
+        events.append(("remove", "checkpoints"))
+        real_remove(run_dir)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr("ace_torchrl.experiments.runner.remove_checkpoints", remove)
+    run_dir = tmp_path / "run"
+    Run(config(run_dir, keep_checkpoints=False)).run()
+    end = events[events.index(("remove", "checkpoints")) - 3 :]
+    assert end == [
+        ("fsync", "metrics.csv"),  # the last rows
+        ("fsync", "summary.json.tmp"),  # the summary, then its directory entry
+        ("fsync", "run"),
+        ("remove", "checkpoints"),
+    ]

@@ -51,6 +51,9 @@ class TestParsing:
             # refused before the range is expanded (it filled the memory, or overflowed)
             ("0-4294967295", "'0-4294967295' goes past the largest seed"),
             ("0-99999999999999999999", "goes past the largest seed"),
+            # a huge range under the largest seed: a MemoryError traceback, or 1e8 configs
+            ("0-4294957295", r"'0-4294957295' names more than 10000 seeds"),
+            ("0-9998,20000-20001", "names more than 10000 seeds"),
         ],
     )
     def test_bad_seeds(self, text, message):
@@ -118,7 +121,12 @@ class TestPlan:
     def test_two_labels_of_one_computation_are_refused(self, tmp_path):
         """``ace-d:aw_mode=robust`` is ``ace-d`` (robust is the default): planned twice, the
         same run was trained twice under two labels, and reported as two methods."""
-        for methods in ("ace-d,ace-d:aw_mode=robust", "ma-d,ma-d:wandb_group=other"):
+        for methods in (
+            "ace-d,ace-d:aw_mode=robust",
+            "ma-d,ma-d:wandb_group=other",
+            "es,es:es_min_window=64",  # the batch size: the replay's None fields were not read
+            "per,per:per_alpha=0.6;per_beta=0.4",
+        ):
             with pytest.raises(ConfigError, match=r"are the same run \(the overrides give"):
                 plan("ablation", methods, "0-1", tmp_path, **TINY)
         assert len(plan("ablation", "ace-d,ace-d:aw_mode=one_plus", "0", tmp_path, **TINY)) == 2
@@ -184,6 +192,22 @@ class TestPlan:
         assert [j.action for j in plan("ablation", "ma-d", "0", tmp_path, **TINY)] == ["skip"]
         with pytest.raises(ConfigError, match=r"a run's folder='.*seed1' is not writable"):
             plan("ablation", "ma-d", "0-1", tmp_path, **TINY)  # seed 1 would train
+
+    def test_a_run_in_the_tree_under_another_label_is_its_own(self, tmp_path):
+        """A label follows the overrides' order and the sweep's other methods: a rerun that
+        added a method (the labels then name their keys) trained its finished runs again in
+        a second folder. The tree's own folder of the same run is now used."""
+        (job,) = plan("ablation", "ma-d:lr_actor=1e-3", "0", tmp_path, **TINY)
+        assert job.label == "ma-d-0.001"
+        _interrupt_at(job, 20)
+        jobs = plan("ablation", "ma-d:lr_actor=1e-3,ma-d:lr_critic=1e-3", "0-1", tmp_path, **TINY)
+        assert [(j.label, j.config.seed, j.action) for j in jobs] == [
+            ("ma-d-0.001", 0, "resume"),  # the run already there
+            ("ma-d-lr_actor_0.001", 1, "train"),  # none yet: the sweep's own label
+            ("ma-d-lr_critic_0.001", 0, "train"),
+            ("ma-d-lr_critic_0.001", 1, "train"),
+        ]
+        assert jobs[0].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed0")
 
     def test_a_run_started_with_other_options_is_refused_not_skipped(self, tmp_path):
         """A rerun with another --episodes (or any option that changes what a run computes)

@@ -141,18 +141,44 @@ def clean_temporary(run_dir: Path) -> None:
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write ``path`` whole or not at all: a temporary file beside it, then a rename. On a
-    failure (a full disk, say) the temporary file is removed and the error raised."""
+    """Write ``path`` whole or not at all, and durably: a temporary file beside it,
+    ``fsync``'ed, renamed over ``path``, then the directory ``fsync``'ed (so a power loss
+    leaves the old file or the new one, never an empty one). On a failure (a full disk,
+    say) the temporary file is removed and the error raised."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        if isinstance(data, bytes):
-            tmp.write_bytes(data)
-        else:
-            tmp.write_text(data)
+        with open(tmp, "wb") as f:
+            f.write(data if isinstance(data, bytes) else data.encode())
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def remove_checkpoint(path: Path) -> None:
+    """Delete a checkpoint directory so that no kill leaves half of it looking complete: it
+    is renamed to a temporary name first (which :func:`clean_temporary` removes), then
+    deleted. (``rmtree`` alone may delete its files before its ``COMPLETE`` marker.)"""
+    doomed = path.with_name(f".tmp-del-{path.name}-{os.getpid()}")
+    try:
+        os.rename(path, doomed)
+    except FileNotFoundError:
+        return
+    shutil.rmtree(doomed, ignore_errors=True)
+
+
+def remove_checkpoints(run_dir: Path) -> None:
+    """Delete every checkpoint of a run, each as :func:`remove_checkpoint` does, then the
+    ``checkpoints`` directory."""
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return
+    for path in sorted(root.glob("ckpt-*")):
+        remove_checkpoint(path)
+    shutil.rmtree(root, ignore_errors=True)
 
 
 def io_reason(err: OSError) -> str:
@@ -198,5 +224,5 @@ def write_checkpoint(
             f"could not write checkpoint {final} ({reason}); the previous checkpoint is intact"
         ) from err
     for old in checkpoints(run_dir)[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
+        remove_checkpoint(old)
     return final

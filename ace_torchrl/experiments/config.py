@@ -204,6 +204,18 @@ def aw_settings(cfg: TrainConfig) -> dict[str, Any]:
     return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
 
 
+def buffer_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """The replay fields, each ``None`` read as the default it stands for (as ``Run`` reads
+    them): ``es_min_window`` the batch size, ``per_alpha`` 0.6, ``per_beta`` 0.4.
+
+    Examples:
+        >>> buffer_settings(TrainConfig(batch_size=256, per_beta=0.5))
+        {'es_min_window': 256, 'per_alpha': 0.6, 'per_beta': 0.5}
+    """
+    default = {"es_min_window": cfg.batch_size, "per_alpha": 0.6, "per_beta": 0.4}
+    return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
+
+
 def check_here(cfg: TrainConfig) -> None:
     """What this process needs to train ``cfg``, beyond a valid config (``ConfigError``
     else): the CUDA device it names, torchrl's C++ extension for prioritized replay. ``Run``

@@ -45,6 +45,7 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
+from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
@@ -80,6 +81,10 @@ class Interrupted(RuntimeError):
         )
 
 
+#: What a run writes into its directory; a new run refuses a directory holding any of them.
+RUN_RECORDS = ("metrics.csv", "summary.json", "checkpoints", LOGGED_THROUGH_FILE)
+
+
 class Persistence:
     """What :class:`~ace_torchrl.experiments.runner.Run` needs to survive: state, checkpoints,
     resume, signal handling. Mixed into ``Run``; it reads the run's attributes."""
@@ -94,10 +99,14 @@ class Persistence:
             if cfg.run_dir
             else Path("runs") / cfg.preset / cfg.method / f"seed{cfg.seed}"
         )
-        if (run_dir / "metrics.csv").exists():
+        # any of a run's records: an earlier run may have left some (a stale checkpoint
+        # would outrank the new ones, a stale summary.json mark the new run finished)
+        held = [name for name in RUN_RECORDS if (run_dir / name).exists()]
+        if held:
             raise ConfigError(
-                f"run_dir={str(run_dir)!r} already holds a run (metrics.csv): resume it with "
-                f"`ace-torchrl resume {run_dir}`, or choose another run_dir (or delete this one)"
+                f"run_dir={str(run_dir)!r} already holds a run ({', '.join(held)}): resume it "
+                f"with `ace-torchrl resume {run_dir}`, or choose another run_dir (or delete "
+                "this one)"
             )
         check_writable_dir(run_dir, "run_dir")  # a file in its way, say
         return run_dir
@@ -332,7 +341,13 @@ class Persistence:
         for team, detector in self._change_detectors.items():
             detector.load_state_dict(state["change_detectors"][team])
         self.detections = list(state["detections"])
-        self.buffer.loads(ckpt / "buffer")
+        try:
+            self.buffer.loads(ckpt / "buffer")
+        except Exception as err:  # files lost or damaged after the COMPLETE marker went down
+            raise ConfigError(
+                f"checkpoint {str(ckpt)!r} has an unreadable replay buffer ({type(err).__name__}: "
+                f"{err}); to resume from the one before it, delete this checkpoint's directory"
+            ) from None
         c = state["counters"]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
         self._credit, self._noise_frames, self._next_eval = (

@@ -17,7 +17,6 @@ AW-wrapped and what happens at a change; the loop itself never branches on the m
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -38,11 +37,17 @@ from ace_torchrl.data import (
 from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import REWARDS, Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
-from ace_torchrl.experiments.checkpoint import io_reason, unlock_run_dir, write_atomic
+from ace_torchrl.experiments.checkpoint import (
+    io_reason,
+    remove_checkpoints,
+    unlock_run_dir,
+    write_atomic,
+)
 from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
     aw_settings,
+    buffer_settings,
     check_here,
     validate,
 )
@@ -302,13 +307,14 @@ class Run(Persistence, ChangeActions, Records):
         # no batch_size here: the runner always asks for its size (chunks of minibatches)
         common = {"storage": storage, "generator": generator}
         common["transform"] = PackTransitions()  # one gather per minibatch
+        settings = buffer_settings(cfg)
         if self.method.sampler == "screened":
             # min_window defaults to the *update* batch, not to the chunked request's size
-            buffer = ScreenedReplayBuffer(min_window=cfg.es_min_window or cfg.batch_size, **common)
+            buffer = ScreenedReplayBuffer(min_window=settings["es_min_window"], **common)
         elif self.method.sampler == "per":
             buffer = TensorDictPrioritizedReplayBuffer(
-                alpha=0.6 if cfg.per_alpha is None else cfg.per_alpha,
-                beta=0.4 if cfg.per_beta is None else cfg.per_beta,
+                alpha=settings["per_alpha"],
+                beta=settings["per_beta"],
                 priority_key="td_error",
                 **common,
             )
@@ -407,12 +413,14 @@ class Run(Persistence, ChangeActions, Records):
             end_state = self.state_dict() if cfg.keep_checkpoints else None
             summary = self._summary(self._elapsed)
             # summary.json first, then the end checkpoint: a kill between them resumes from the
-            # previous checkpoint and rewrites the same summary
+            # previous checkpoint and rewrites the same summary (rows and summary on the disk
+            # before a checkpoint that could rewrite them is deleted)
+            self.metrics.sync()
             write_atomic(summary_path, json.dumps(summary, indent=2))
             if cfg.keep_checkpoints:
                 self.checkpoint(state=end_state)
             else:  # a finished run needs none (e.g. a sweep's, or the demo's)
-                shutil.rmtree(self.run_dir / "checkpoints", ignore_errors=True)
+                remove_checkpoints(self.run_dir)
         except OSError as err:  # metrics.csv or summary.json: a full disk, say
             raise TrainingError(
                 f"could not write the run's records ({io_reason(err)}) at episode "

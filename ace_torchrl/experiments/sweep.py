@@ -36,6 +36,7 @@ from ace_torchrl.experiments.config import (
     ConfigError,
     TrainConfig,
     aw_settings,
+    buffer_settings,
     check_here,
     validate,
 )
@@ -108,18 +109,47 @@ def plan(
                     f"methods: {computes[same]!r} and {label!r} are the same run (the "
                     "overrides give the defaults' values): keep one"
                 )
+            where = label
+            if not run_dir.exists():  # the same run under another label (overrides in
+                where = _label_in_tree(run_dir.parent.parent, seed, same) or label  # another
+                run_dir = run_dir.parent.parent / where / f"seed{seed}"  # order, say)
+                config = config.replace(run_dir=str(run_dir))
             action = _train_action(run_dir)
             if action != "skip":  # a finished run is only read: a read-only archive reruns
                 check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
-            jobs.append(Job(run_dir, config, action, label))
+            jobs.append(Job(run_dir, config, action, where))
     return jobs
 
 
+def _label_in_tree(root: Path, seed: int, same: str) -> str | None:
+    """The label under which ``root`` (``RUNS_DIR/<preset>``) already holds the run that
+    computes ``same`` (:func:`_what_it_computes`) for ``seed``, if any: a label depends on
+    the order of its overrides and on the sweep's other methods, the run does not."""
+    if not root.is_dir():
+        return None
+    for label_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        try:
+            saved = json.loads((label_dir / f"seed{seed}" / "config.json").read_text())
+            saved.pop("schema", None)
+            saved.pop("resolved_schedule", None)
+            if _what_it_computes(TrainConfig.from_dict(saved)) == same:
+                return label_dir.name
+        except (OSError, ValueError, TypeError, AttributeError):  # none, or not a whole one
+            continue
+    return None
+
+
 def _what_it_computes(config: TrainConfig) -> str:
-    """The config without its bookkeeping, AW's ``None`` fields read as ``Run`` reads them."""
+    """The config without its bookkeeping, its ``None`` fields read as ``Run`` reads them
+    (AW's, the replay's, ``episodes`` the preset's count)."""
     out = {k: v for k, v in config.to_dict().items() if k not in BOOKKEEPING_FIELDS}
-    return json.dumps({**out, **aw_settings(config)}, sort_keys=True)
+    if out.get("episodes") is None:
+        from ace_torchrl.envs import get_preset
+
+        out["episodes"] = get_preset(config.preset).schedule.num_episodes
+    resolved = {**out, **aw_settings(config), **buffer_settings(config)}
+    return json.dumps(resolved, sort_keys=True)
 
 
 def check_jobs_here(jobs: Sequence[Job]) -> None:

@@ -9,7 +9,10 @@ from typing import Any
 from ace_torchrl.experiments.config import MAX_SEED, ConfigError
 from ace_torchrl.experiments.overrides import parse_overrides
 
-__all__ = ["MAX_LABEL", "parse_methods", "parse_seeds"]
+__all__ = ["MAX_LABEL", "MAX_SEEDS", "parse_methods", "parse_seeds"]
+
+#: the most seeds one sweep names (each is a run per method)
+MAX_SEEDS = 10_000
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -33,6 +36,10 @@ def parse_seeds(text: str) -> list[int]:
         if hi < lo:
             raise ConfigError(
                 f"seeds: the range {part.strip()!r} is empty (its end is below its start)"
+            )
+        if len(seeds) + hi - lo + 1 > MAX_SEEDS:  # before it is expanded (and each seed's
+            raise ConfigError(  # config built and validated)
+                f"seeds: {text.strip()!r} names more than {MAX_SEEDS} seeds"
             )
         seeds.extend(range(lo, hi + 1))
     if len(set(seeds)) != len(seeds):
