@@ -147,6 +147,14 @@ def test_a_new_method_is_one_entry(tmp_path):
         Method("bad", "x", on_change=("mark_change",))
 
 
+def test_a_buffer_that_cannot_fit_in_memory_is_refused_before_anything_is_written(tmp_path):
+    """The storage is allocated at the first transition: buffer_size=1e8 failed there, with
+    a traceback, after the run directory (config.json, metrics.csv) had been written."""
+    with pytest.raises(ConfigError, match=r"buffer_size=1000000000000 cannot fit in this"):
+        Run(tiny(tmp_path, buffer_size=10**12))
+    assert not (tmp_path / "run").exists()
+
+
 def test_refuses_to_overwrite_a_run(tmp_path, monkeypatch):
     Run(tiny(tmp_path)).run()
 

@@ -188,7 +188,7 @@ class Run(Persistence, ChangeActions, Records):
             self._fresh_run_dir()  # a directory that holds a run is refused before any build
         torch.manual_seed(cfg.seed)
         self.env = self._make_env(num_envs=cfg.num_envs, seed=cfg.seed)  # may refuse env_options
-        # nothing is written before this point
+        self._check_buffer_fits()  # nothing is written before this point
         self.run_dir = Path(cfg.run_dir) if _resuming else self._prepare_run_dir()
         cfg = self.config  # resolved (run_dir, episodes)
         aw_options, settings = None, aw_settings(cfg)
