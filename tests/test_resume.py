@@ -319,11 +319,17 @@ def test_nan_in_a_loss_or_gradient_stops_before_touching_the_parameters(tmp_path
     run = Run(config(tmp_path / "run"))
     with torch.no_grad():
         run.agent.critic.rest.weights[0][0, 0, 0] = float("inf")
+    before = [p.detach().clone() for p in run.agent.loss.parameters()]
     with pytest.raises(
         TrainingError,
         match=r"(loss_value|loss_actor|gradient of the \w+) became (nan|inf) at episode \d+",
     ):
         run.run()
+    after = list(run.agent.loss.parameters())
+    assert len(after) == len(before)
+    for old, new in zip(before, after, strict=True):  # raised before any parameter moved
+        assert torch.equal(old, new)
+    assert not run.agent.optimizer.state  # Adam never stepped
 
 
 def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(tmp_path):
