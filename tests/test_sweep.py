@@ -358,6 +358,31 @@ def test_a_signal_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monk
     assert not (tmp_path / "ablation" / "ma-d" / "seed2").exists()
 
 
+def test_an_error_of_the_sweeps_own_stops_its_runs_too(tmp_path, monkeypatch):
+    """An error in the sweep process itself (not a run's): the running run gets SIGTERM and
+    stops after a checkpoint, instead of going on as an orphan holding its lock."""
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_ok_others_wait_for_sigint)
+    real_wait = sweep_module.wait
+    calls = []
+
+    def failing_wait(conns):
+        calls.append(True)
+        if len(calls) == 2:
+            marker = tmp_path / "ablation" / "ma-d" / "seed1" / "waiting"
+            deadline = time.monotonic() + 60
+            while not marker.exists() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            raise RuntimeError("the sweep's own")
+        return real_wait(conns)
+
+    monkeypatch.setattr(sweep_module, "wait", failing_wait)
+    jobs = plan("ablation", "ma-d", "0-2", tmp_path, **TINY)
+    with pytest.raises(RuntimeError, match="the sweep's own"):
+        run_sweep(jobs, executor="local", workers=1)
+    assert jobs[1].result == {"ok": False, "error": "Interrupted: stopped by SIGTERM"}
+    assert not jobs[2].result  # never started
+
+
 @pytest.mark.parametrize(
     ("error", "status"),
     [(KeyboardInterrupt(), 130), (sweep_module.SweepInterrupted(signal.SIGTERM), 143)],

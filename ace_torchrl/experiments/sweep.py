@@ -392,12 +392,20 @@ def _run_local(todo: list[Job], workers: int, threads: int) -> None:
             for _, process in running.values():
                 with contextlib.suppress(OSError, ValueError):  # already gone
                     os.kill(process.pid, signum)
-            for conn, (job, process) in list(running.items()):  # each stops after its
-                _finish(conn, job, process)  # checkpoint
+            for conn in list(running):  # each stops after its checkpoint
+                _finish(conn, *running.pop(conn))
             raise SweepInterrupted(signum) from None
     finally:
+        for conn in list(running):  # the sweep's own error (a failed spawn, say): the runs
+            with contextlib.suppress(OSError, ValueError):  # stop after a checkpoint too,
+                os.kill(running[conn][1].pid, signal.SIGTERM)  # not left going as orphans
+            _finish(conn, *running.pop(conn))
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+#: how long a run's process may take to exit once its result is in
+_EXIT_GRACE_S = 60.0
 
 
 def _finish(conn: Connection, job: Job, process: Any) -> None:
@@ -408,7 +416,10 @@ def _finish(conn: Connection, job: Job, process: Any) -> None:
         job.result = None
     finally:
         conn.close()
-    process.join()
+    process.join(timeout=_EXIT_GRACE_S)
+    if process.is_alive():  # its result is in, but its exit hangs (an atexit hook, say)
+        process.kill()
+        process.join()
     if job.result is None:
         job.result = _died(process.exitcode)
 
