@@ -41,7 +41,9 @@ def _timed(fn, steps: int) -> float:
     return time.perf_counter() - start
 
 
-def vmas_raw(num_envs: int, phases, stock: bool):
+def vmas_raw(num_envs: int, phases, stock: bool, **options):
+    """A runner of raw VMAS steps: the stock ``simple_tag``, or our scenario with
+    ``options`` (its reward shaping, say) as ``make_env`` takes them."""
     import vmas
 
     if stock:
@@ -61,6 +63,7 @@ def vmas_raw(num_envs: int, phases, stock: bool):
             clamp_actions=True,
             phases=phases,
             mpe_faithful=True,
+            **options,
         )
     gen = torch.Generator().manual_seed(0)
     actions = [torch.rand(num_envs, 2, generator=gen) * 2 - 1 for _ in env.agents]

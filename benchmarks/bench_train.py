@@ -15,8 +15,10 @@ critics over all agents as ours). Reported:
 * ``ours_update_ms`` / ``reference_update_ms`` and ``update_speedup``: one update of every
   agent (sample, losses, backward, optimisers, soft update), medians over rounds that
   alternate between the two in one process (machine noise hits both alike);
-* ``flop_floor_update_ms``: the update's matrix-product FLOPs at the float32 matrix-product
-  rate measured on the update's own shapes (``matmul_gflops``: the median of every
+* ``flop_floor_update_ms``: the update's matrix-product FLOPs (the 4A + 6C model) at the
+  float32 rate of three large batched forward products of the update's layer sizes
+  (``floors.floor_operands``; the update's own 26 products, replayed, run at about 0.8x that
+  rate, ``matmuls_over_floor``) (``matmul_gflops``: the median of every
   measurement in the same alternating rounds, at each round's start and after each
   contender, as this VM's rate drifts by tens of percent within minutes;
   ``benchmarks/floors.py``);
@@ -343,7 +345,9 @@ def main(argv: list[str] | None = None) -> dict:
     paper = compiled_paper = None
     if not args.no_paper:
         paper_batch = config.batch_size
-        rates = FloorRates(config.num_envs, paper_batch, eval_worlds=config.eval_episodes)
+        rates = FloorRates(
+            config.num_envs, paper_batch, eval_worlds=config.eval_episodes, reward=config.reward
+        )
         paper, paper_gflops, raw_rate, eval_rate = bracketed_run(
             rates, lambda: paper_scale_run(extra, args.threads, args.paper_run_dir)
         )

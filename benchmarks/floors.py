@@ -1,8 +1,11 @@
 """The FLOP-and-raw-speed floor that ``bench_train.py`` measures runs against.
 
-``update_flops`` models one MADDPG update's matrix-product FLOPs (4A + 6C). The floor's
-two rates are the float32 matrix-product rate on the update's own shapes (``matmul_gflops``)
-and raw VMAS stepping our scenario (:class:`FloorRates`). This VM's rates drift by tens of
+``update_flops`` models one MADDPG update's matrix-product FLOPs (4A + 6C: 1.40x the
+products the update runs, which skip input gradients nothing reads and share the critics'
+first layer). The floor's two rates are the float32 rate of three large batched forward
+products of the update's layer sizes (``floor_operands``, ``matmul_gflops``; the update's own
+products, replayed, reach about 0.8x it) and raw VMAS stepping our scenario with the run's
+reward (:class:`FloorRates`). This VM's rates drift by tens of
 percent within minutes, so ``bench_train.py`` measures them when the run they price runs:
 in the update's alternating rounds, and right before and after each paper-scale run
 (:func:`bracketed_run`).
@@ -67,8 +70,10 @@ def floor_update_ms(batch: int, gflops: float) -> float:
 
 
 class FloorRates:
-    """The floor's rates, measured on demand: the matrix-product rate on the update's shapes
-    at ``batch`` (``matmul_gflops``) and raw VMAS stepping our scenario with random actions,
+    """The floor's rates, measured on demand: the matrix-product rate of
+    :func:`floor_operands` at ``batch`` (``matmul_gflops``) and raw VMAS stepping our
+    scenario with ``reward``'s shaping (:data:`~ace_torchrl.envs.presets.REWARDS`) and random
+    actions,
     ``num_envs`` worlds and, where a run evaluates in another number of worlds,
     ``eval_worlds`` (best of ``repeats`` runs of ``steps`` steps)."""
 
@@ -79,17 +84,20 @@ class FloorRates:
         steps: int = 200,
         repeats: int = 3,
         eval_worlds: int | None = None,
+        reward: str = "shaped",
     ) -> None:
         sys.path.insert(0, str(HERE))
         from bench_envs import vmas_raw
 
         from ace_torchrl.envs import get_preset
+        from ace_torchrl.envs.presets import REWARDS
 
         self.steps, self.repeats = steps, repeats
         self.operands = floor_operands(batch)
         phases = get_preset("ablation").phases
         self._worlds = [num_envs] if eval_worlds in (None, num_envs) else [num_envs, eval_worlds]
-        self._vmas = [vmas_raw(n, phases, stock=False) for n in self._worlds]
+        shaping = REWARDS[reward]  # the run's own reward: the shaping costs steps
+        self._vmas = [vmas_raw(n, phases, stock=False, **shaping) for n in self._worlds]
         for vmas in self._vmas:
             vmas(25)  # warm-up
 

@@ -17,7 +17,8 @@ HERE = Path(__file__).resolve().parent
 
 # The whole loops run in fresh processes so that their memory and caches are their own.
 OURS_LOOP = """
-import json, resource, sys, time, torch
+import json, sys, time, torch
+from ace_torchrl.experiments.run_records import peak_rss_mb
 torch.set_num_threads({threads})
 from ace_torchrl.experiments import TrainConfig, Run
 run = Run(TrainConfig(preset="ablation", method="ma-d", episodes={episodes}, num_envs={num_envs},
@@ -32,7 +33,7 @@ head = rows[0]
 rates = [float(r[head.index("env_steps_per_s")]) for r in rows[1:]]
 print(json.dumps({{"env_steps": run.env_steps, "wall_s": wall, "updates": run.updates,
                   "collect_steps_per_s": sorted(rates)[len(rates) // 2],
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+                  "peak_rss_mb": peak_rss_mb()}}))
 """
 
 REFERENCE_LOOP = """
@@ -86,11 +87,12 @@ def cold_compile_s(num_envs: int, batch: int, threads: int, cache: str | None = 
 # The paper-scale run: the CLI's own entry point in a fresh process, which reports its peak
 # RSS last (after the run and its final evaluation).
 _PAPER = """
-import json, resource, sys
+import json, sys
 from ace_torchrl.experiments.cli import main
+from ace_torchrl.experiments.run_records import peak_rss_mb
 code = main({argv!r})
 print(json.dumps({{"code": code,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+                  "peak_rss_mb": peak_rss_mb()}}))
 """
 
 

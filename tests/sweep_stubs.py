@@ -50,3 +50,23 @@ def seed0_ok_others_wait_for_sigint(action, config, threads):
 def interrupted_before_the_run(action, config, threads):
     """A worker hit by Ctrl-C before its run set its own handlers."""
     raise KeyboardInterrupt
+
+
+def stop_slowly_on_a_signal(action, config, threads):
+    """A run that takes a second to stop on SIGINT or SIGTERM, as one writing its checkpoint."""
+    stopped = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stopped.append(True))
+    Path(config["run_dir"]).mkdir(parents=True, exist_ok=True)
+    (Path(config["run_dir"]) / "waiting").write_text("")
+    deadline = time.monotonic() + 60
+    while not stopped and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(1.0)
+    return {"ok": False, "error": "Interrupted: stopped" if stopped else "none"}
+
+
+def killed_by_a_real_time_signal(action, config, threads):
+    signal.signal(signal.SIGRTMIN + 5, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGRTMIN + 5)
+    time.sleep(10)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -363,3 +364,24 @@ def test_the_reward_setting_reaches_the_env(tmp_path):
     assert shaped.config.reward == "shaped"
     assert not sparse.env.scenario.shape_adversary_rew and shaped.env.scenario.shape_adversary_rew
     assert shaped.env.scenario.shape_agent_rew
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc")
+def test_a_runs_peak_memory_is_its_own_not_its_parents():
+    """ru_maxrss carries the peak of the process a run was started from across exec (Linux):
+    a paper-scale run started by the benchmark (1.3 GB) read at least 1.3 GB."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    big = np.ones(200_000_000)  # 1.6 GB touched, then freed: this process's peak
+    del big
+    code = (
+        "import resource; from ace_torchrl.experiments.run_records import peak_rss_mb; "
+        "print(peak_rss_mb(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    own, inherited = map(float, out.stdout.split())
+    assert inherited > 1500  # the parent's peak, carried over
+    assert 10 < own < inherited - 500  # the child's own

@@ -14,7 +14,7 @@ import sweep_stubs
 import torch
 from conftest import TINY_RUN
 
-from ace_torchrl.experiments import ConfigError, Run
+from ace_torchrl.experiments import ConfigError, Run, sweep_local
 from ace_torchrl.experiments import sweep as sweep_module
 from ace_torchrl.experiments.cli import main
 from ace_torchrl.experiments.sweep import (
@@ -209,6 +209,29 @@ class TestPlan:
         ]
         assert jobs[0].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed0")
 
+    def test_a_run_of_the_defaults_is_the_run_of_their_values(self, tmp_path):
+        """ace-d's folder (aw_mode None) is ace-d:aw_mode=robust's run: it was picked, then
+        refused as 'started with other options (aw_mode: None -> 'robust')'."""
+        (job,) = plan("ablation", "ace-d", "0", tmp_path, **TINY)
+        _interrupt_at(job, 20)
+        jobs = plan(
+            "ablation", "ace-d:aw_mode=one_plus,ace-d:aw_mode=robust", "0", tmp_path, **TINY
+        )
+        assert [(j.label, j.action) for j in jobs] == [
+            ("ace-d-one_plus", "train"),
+            ("ace-d", "resume"),
+        ]
+
+    def test_a_run_of_another_schema_is_not_taken_for_this_one(self, tmp_path):
+        (job,) = plan("ablation", "ma-d:lr_actor=1e-3", "0", tmp_path, **TINY)
+        _interrupt_at(job, 20)
+        path = job.run_dir / "config.json"
+        saved = json.loads(path.read_text())
+        saved["schema"]["num_cells"] = "list"  # as another version wrote it
+        path.write_text(json.dumps(saved))
+        jobs = plan("ablation", "ma-d:lr_actor=1e-3,ma-d:lr_critic=1e-3", "0", tmp_path, **TINY)
+        assert (jobs[0].label, jobs[0].action) == ("ma-d-lr_actor_0.001", "train")
+
     def test_a_run_started_with_other_options_is_refused_not_skipped(self, tmp_path):
         """A rerun with another --episodes (or any option that changes what a run computes)
         would skip or resume runs that are not this sweep's; bookkeeping may differ."""
@@ -326,7 +349,7 @@ def test_a_signal_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monk
     is sent the same signal, and every job has a result. (SIGTERM used to kill the sweep
     alone: its workers went on as orphans holding their runs' locks.)"""
     monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_ok_others_wait_for_sigint)
-    real_wait = sweep_module.wait
+    real_wait = sweep_local.wait
     calls = []
 
     def signalling_wait(conns):
@@ -341,7 +364,7 @@ def test_a_signal_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monk
             os.kill(os.getpid(), signum)
         return real_wait(conns)
 
-    monkeypatch.setattr(sweep_module, "wait", signalling_wait)
+    monkeypatch.setattr(sweep_local, "wait", signalling_wait)
     jobs = plan("ablation", "ma-d", "0-3", tmp_path, **TINY)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(sweep_module.SweepInterrupted) as stopped:
@@ -362,7 +385,7 @@ def test_an_error_of_the_sweeps_own_stops_its_runs_too(tmp_path, monkeypatch):
     """An error in the sweep process itself (not a run's): the running run gets SIGTERM and
     stops after a checkpoint, instead of going on as an orphan holding its lock."""
     monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.seed0_ok_others_wait_for_sigint)
-    real_wait = sweep_module.wait
+    real_wait = sweep_local.wait
     calls = []
 
     def failing_wait(conns):
@@ -375,7 +398,7 @@ def test_an_error_of_the_sweeps_own_stops_its_runs_too(tmp_path, monkeypatch):
             raise RuntimeError("the sweep's own")
         return real_wait(conns)
 
-    monkeypatch.setattr(sweep_module, "wait", failing_wait)
+    monkeypatch.setattr(sweep_local, "wait", failing_wait)
     jobs = plan("ablation", "ma-d", "0-2", tmp_path, **TINY)
     with pytest.raises(RuntimeError, match="the sweep's own"):
         run_sweep(jobs, executor="local", workers=1)
@@ -437,6 +460,63 @@ def test_a_dead_worker_fails_its_own_run_only(tmp_path, monkeypatch):
     done = run_sweep(jobs, executor="local", workers=2)
     assert not done[0].result["ok"] and "exit code 137" in done[0].result["error"]
     assert [j.result for j in done[1:]] == [{"ok": True, "summary": {}}] * 2
+
+
+def test_a_second_signal_while_the_runs_stop_leaves_none_behind(tmp_path, monkeypatch):
+    """A second SIGTERM while the sweep collected its stopping runs lost the run it was
+    collecting: never reaped, its result empty."""
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.stop_slowly_on_a_signal)
+    real_wait = sweep_local.wait
+    calls = []
+
+    def signalling_wait(conns):
+        calls.append(True)
+        if len(calls) == 1:
+            for seed in (0, 1):
+                marker = tmp_path / "ablation" / "ma-d" / f"seed{seed}" / "waiting"
+                deadline = time.monotonic() + 60
+                while not marker.exists() and time.monotonic() < deadline:
+                    time.sleep(0.02)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_wait(conns)
+
+    real_finish = sweep_local._Slot.finish
+    second = []
+
+    def finish_with_a_second_signal(slot, interrupted=None):
+        if interrupted is not None and not second:
+            second.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)  # while the first run is being collected
+        return real_finish(slot, interrupted)
+
+    monkeypatch.setattr(sweep_local, "wait", signalling_wait)
+    monkeypatch.setattr(sweep_local._Slot, "finish", finish_with_a_second_signal)
+    jobs = plan("ablation", "ma-d", "0-1", tmp_path, **TINY)
+    with pytest.raises(sweep_module.SweepInterrupted):
+        run_sweep(jobs, executor="local", workers=2)
+    assert [j.result for j in jobs] == [{"ok": False, "error": "Interrupted: stopped"}] * 2
+
+
+def test_a_worker_killed_by_a_real_time_signal_fails_its_own_run(tmp_path, monkeypatch):
+    """signal.Signals(40) raises ValueError: the sweep itself crashed on it."""
+    monkeypatch.setattr(sweep_module, "_execute", sweep_stubs.killed_by_a_real_time_signal)
+    (job,) = run_sweep(plan("ablation", "ma-d", "0", tmp_path, **TINY), workers=1)
+    assert f"killed by signal {signal.SIGRTMIN + 5}" in job.result["error"]
+
+
+def test_sweep_interrupted_pickles_and_names_its_signal():
+    import pickle
+
+    err = pickle.loads(pickle.dumps(sweep_module.SweepInterrupted(signal.SIGTERM)))
+    assert err.signum == signal.SIGTERM and str(err) == "SIGTERM"
+    assert isinstance(err, KeyboardInterrupt)
+
+
+def test_a_worker_hit_while_starting_is_reported_so():
+    assert sweep_local._died(-signal.SIGTERM, signal.SIGTERM) == {
+        "ok": False,
+        "error": "interrupted before it started (its process: killed by SIGTERM)",
+    }
 
 
 def test_a_ray_address_ray_cannot_use_is_refused_naming_it(tmp_path, monkeypatch):

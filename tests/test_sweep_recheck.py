@@ -11,7 +11,8 @@ import sweep_stubs
 from conftest import TINY_RUN
 from test_sweep import _interrupt_at
 
-from ace_torchrl.experiments.sweep import _execute, _worker, plan
+from ace_torchrl.experiments.sweep import _execute, plan
+from ace_torchrl.experiments.sweep_local import _worker
 
 TINY = {**TINY_RUN, "checkpoint_every": 20}
 

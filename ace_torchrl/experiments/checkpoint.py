@@ -10,6 +10,7 @@ directory, which the next write or resume removes.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
@@ -152,10 +153,11 @@ def write_atomic(path: Path, data: str | bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    with contextlib.suppress(OSError):  # in place already; a directory that cannot be
+        _fsync_dir(path.parent)  # opened for fsync (Windows) is left as the OS keeps it
 
 
 def remove_checkpoint(path: Path) -> None:

@@ -128,20 +128,24 @@ class Persistence:
 
     def _check_buffer_fits(self) -> None:
         """Refuse a ``buffer_size`` whose transitions cannot fit in this machine's memory
-        (RAM and swap), before anything is written: the storage is allocated at the first
+        (RAM and swap; a CUDA device's own on a CUDA run), before anything is written: the storage is allocated at the first
         transition, and failed there with a traceback after the run directory was made.
         Each transition is priced at its observations and actions alone (float32), about
         half of what the buffer stores, so no buffer that fits is refused."""
+        where = "this machine's memory"
         memory = _memory_bytes()
+        if torch.device(self.config.device).type == "cuda":  # the storage sits on the device
+            where = f"{self.config.device}'s memory"
+            memory = torch.cuda.get_device_properties(torch.device(self.config.device)).total_memory
         per_env = self.env.batch_size.numel()
         specs = (self.env.full_observation_spec, self.env.full_action_spec)
         floats = sum(leaf.numel() for spec in specs for leaf in spec.zero().values(True, True))
         need = self.config.buffer_size * (floats // per_env) * 4
         if memory is not None and need > memory:
             raise ConfigError(
-                f"buffer_size={self.config.buffer_size} cannot fit in this machine's memory: "
-                f"its transitions need more than {need / 2**30:.1f} GiB, and RAM and swap "
-                f"hold {memory / 2**30:.1f} GiB"
+                f"buffer_size={self.config.buffer_size} cannot fit in {where}: its "
+                f"transitions need more than {need / 2**30:.1f} GiB, and it holds "
+                f"{memory / 2**30:.1f} GiB"
             )
 
     def _prepare_run_dir(self) -> Path:

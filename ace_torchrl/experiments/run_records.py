@@ -56,6 +56,23 @@ METRIC_COLUMNS: tuple[str, ...] = (
 )
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, in MiB: ``VmHWM``, the peak of its own address
+    space since it started. (``getrusage``'s ``ru_maxrss`` also carries the peak of the
+    process it was started from across ``exec`` on Linux, so a run started by a 1.5 GB
+    parent read 1.5 GB.) ``ru_maxrss`` where there is no ``/proc`` (KiB on Linux, bytes on
+    macOS)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(rss / (2**20 if sys.platform == "darwin" else 1024), 1)
+
+
 class Records:
     """The rows, the evaluation and the summary of :class:`~ace_torchrl.experiments.runner.Run`."""
 
@@ -137,8 +154,8 @@ class Records:
             "updates": self.updates,
             "wall_s": round(wall, 3),
             # the process's peak resident memory so far (a sweep runs each run in its own
-            # process, so there it is the run's; ru_maxrss is in KiB on Linux)
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            # process, so there it is the run's)
+            "peak_rss_mb": peak_rss_mb(),
             "platform": platform_info(),
             "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
             "detections": list(self.detections),

@@ -10,17 +10,12 @@ checkpoint started again. With ``logger=wandb`` every run of a sweep shares one 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
-import signal
-import threading
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from multiprocessing import get_context
-from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +33,10 @@ from ace_torchrl.experiments.config import (
     aw_settings,
     buffer_settings,
     check_here,
+    schema_difference,
     validate,
 )
+from ace_torchrl.experiments.sweep_local import SweepInterrupted, run_local
 from ace_torchrl.experiments.sweep_spec import parse_methods, parse_seeds
 
 __all__ = [
@@ -131,13 +128,25 @@ def _label_in_tree(root: Path, seed: int, same: str) -> str | None:
     for label_dir in sorted(p for p in root.iterdir() if p.is_dir()):
         try:
             saved = json.loads((label_dir / f"seed{seed}" / "config.json").read_text())
-            saved.pop("schema", None)
-            saved.pop("resolved_schedule", None)
-            if _what_it_computes(TrainConfig.from_dict(saved)) == same:
-                return label_dir.name
-        except (OSError, ValueError, TypeError, AttributeError):  # none, or not a whole one
+        except (OSError, ValueError):  # none, or not a whole one
             continue
+        schema = saved.get("schema") if isinstance(saved, dict) else None
+        if not isinstance(schema, dict) or schema_difference(schema):
+            continue  # another version's run: its own label's rerun says what to do
+        resolved = _saved_computes(saved)
+        if resolved is not None and json.dumps(resolved, sort_keys=True) == same:
+            return label_dir.name
     return None
+
+
+def _saved_computes(saved: dict[str, Any]) -> dict[str, Any] | None:
+    """:func:`_what_it_computes` of a run's saved ``config.json`` (``None``: not a config
+    this version reads)."""
+    fields = {k: v for k, v in saved.items() if k not in ("schema", "resolved_schedule")}
+    try:
+        return json.loads(_what_it_computes(TrainConfig.from_dict(fields)))
+    except (ValueError, TypeError, AttributeError, KeyError):
+        return None
 
 
 def _what_it_computes(config: TrainConfig) -> str:
@@ -190,6 +199,11 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
         for k, v in saved.items()
         if k in planned and k not in BOOKKEEPING_FIELDS and planned[k] != v
     )
+    if changed:  # a None field read as Run reads it: ace-d's aw_mode is ace-d:aw_mode=robust's
+        resolved = _saved_computes(saved)
+        if resolved is not None:
+            planned_resolved = json.loads(_what_it_computes(config))
+            changed = [k for k in changed if resolved.get(k) != planned_resolved.get(k)]
     if changed:
         detail = ", ".join(f"{k}: {saved[k]!r} -> {planned[k]!r}" for k in changed)
         raise ConfigError(
@@ -317,113 +331,6 @@ def _lost(err: BaseException) -> dict[str, Any]:
     }
 
 
-def _died(exitcode: int | None) -> dict[str, Any]:
-    """The result of a local job whose process ended without sending one (``exitcode``:
-    the process's, negative for the signal that killed it)."""
-    if exitcode is not None and exitcode < 0:
-        how = f"killed by {signal.Signals(-exitcode).name}"
-    else:
-        how = f"exit code {exitcode}"
-    return {
-        "ok": False,
-        "error": f"its worker process died ({how}; e.g. killed for memory): rerun the sweep "
-        "to resume it from its last checkpoint",
-    }
-
-
-class SweepInterrupted(KeyboardInterrupt):
-    """A local sweep stopped by SIGINT or SIGTERM (``signum``); every job has its result."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _raise_interrupted(signum: int, frame: Any) -> None:
-    raise SweepInterrupted(signum)
-
-
-def _worker(conn: Connection, execute: Any, action: str, config: dict, threads: int) -> None:
-    """A job's process: ``execute``'s result, or an interrupt that came before the run set
-    its own signal handlers, sent back over ``conn``."""
-    signal.signal(signal.SIGTERM, _raise_interrupted)  # until the run sets its own
-    try:
-        result = execute(action, config, threads)
-    except KeyboardInterrupt as err:
-        result = {"ok": False, "error": f"interrupted before it started ({err!r})"}
-    conn.send(result)
-    conn.close()
-
-
-def _run_local(todo: list[Job], workers: int, threads: int) -> None:
-    """Run ``todo``, at most ``workers`` at once, each in a process of its own (spawned for
-    it: a run's memory is returned when it ends, and each run's peak RSS, summary.json's
-    ``peak_rss_mb``, is its own).
-
-    A process that dies (killed for memory, say) fails its own job only; the others go on.
-    On SIGINT (Ctrl-C) or SIGTERM to the sweep, no queued run starts (each is marked not
-    started) and the running ones are sent the same signal: each stops after a checkpoint,
-    and its result says so. Then :class:`SweepInterrupted` (a ``KeyboardInterrupt``) is
-    raised, with the signal.
-    """
-    ctx = get_context("spawn")
-    queue = list(todo)
-    running: dict[Connection, tuple[Job, Any]] = {}  # result pipe -> job, process
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _raise_interrupted)
-    try:
-        try:
-            while queue or running:
-                while queue and len(running) < workers:
-                    job = queue.pop(0)
-                    recv, send = ctx.Pipe(duplex=False)
-                    args = (send, _execute, job.action, job.config.to_dict(), threads)
-                    process = ctx.Process(target=_worker, args=args, daemon=False)
-                    process.start()
-                    send.close()  # the child's end: EOF here once the child is gone
-                    running[recv] = (job, process)
-                for conn in wait(list(running)):
-                    _finish(conn, *running.pop(conn))
-        except KeyboardInterrupt as err:
-            signum = getattr(err, "signum", signal.SIGINT)
-            for job in queue:
-                job.result = {"ok": False, "error": "not started: the sweep was interrupted"}
-            for _, process in running.values():
-                with contextlib.suppress(OSError, ValueError):  # already gone
-                    os.kill(process.pid, signum)
-            for conn in list(running):  # each stops after its checkpoint
-                _finish(conn, *running.pop(conn))
-            raise SweepInterrupted(signum) from None
-    finally:
-        for conn in list(running):  # the sweep's own error (a failed spawn, say): the runs
-            with contextlib.suppress(OSError, ValueError):  # stop after a checkpoint too,
-                os.kill(running[conn][1].pid, signal.SIGTERM)  # not left going as orphans
-            _finish(conn, *running.pop(conn))
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-
-
-#: how long a run's process may take to exit once its result is in
-_EXIT_GRACE_S = 60.0
-
-
-def _finish(conn: Connection, job: Job, process: Any) -> None:
-    """``job``'s result from its pipe (or how its process died), once the process ended."""
-    try:
-        job.result = conn.recv()
-    except (EOFError, OSError):  # the process died before it sent one
-        job.result = None
-    finally:
-        conn.close()
-    process.join(timeout=_EXIT_GRACE_S)
-    if process.is_alive():  # its result is in, but its exit hangs (an atexit hook, say)
-        process.kill()
-        process.join()
-    if job.result is None:
-        job.result = _died(process.exitcode)
-
-
 def run_sweep(
     jobs: Sequence[Job],
     *,
@@ -452,7 +359,7 @@ def run_sweep(
         return list(jobs)
     if executor == "local":
         check_jobs_here(todo)  # what this machine needs to run them, before any starts
-        _run_local(todo, workers, threads)
+        run_local(todo, workers, threads, _execute)
     else:
         try:
             import ray

@@ -429,8 +429,9 @@ class AdaptiveWeightingLoss(LossModule):
         if reward is None:
             raise KeyError(
                 f"AdaptiveWeightingLoss: the sample has no rew_i at {key} (the benchmark's "
-                f"reward={self.benchmark.reward!r}): write it into each collector batch with "
-                "add_return_keys before storing it, or use a benchmark of reward='step'"
+                f"reward={self.benchmark.reward!r}): write it into each collector batch before "
+                "storing it (add_return_keys writes a group's), point aw.set_keys(reward=...) "
+                "at where it is, or use a benchmark of reward='step'"
             )
         reward = reward.detach()
         if reward.shape != shape:
