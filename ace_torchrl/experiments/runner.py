@@ -412,9 +412,8 @@ class Run(Persistence, ChangeActions, Records):
             # opponents: a resume of it (summary.json deleted) evaluates the same draws again
             end_state = self.state_dict() if cfg.keep_checkpoints else None
             summary = self._summary(self._elapsed)
-            # summary.json first, then the end checkpoint: a kill between them resumes from the
-            # previous checkpoint and rewrites the same summary (rows and summary on the disk
-            # before a checkpoint that could rewrite them is deleted)
+            # rows, then summary.json, then the end checkpoint, each on the disk first: a kill
+            # between them resumes from the previous checkpoint and rewrites the same summary
             self.metrics.sync()
             write_atomic(summary_path, json.dumps(summary, indent=2))
             if cfg.keep_checkpoints:
