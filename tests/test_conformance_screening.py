@@ -381,10 +381,13 @@ class TestPrefetch:
             assert (batch["tag"] == 1).all() and (batch["id"] >= 500).all()
 
     def test_prefetch_not_screening_is_randomsampler(self):
+        """The same draws as RandomSampler's with the same prefetch (shapes alone were
+        checked: a sampler drawing from half the buffer passed)."""
         rb, ref = build("buffer", prefetch=2, seed=2), reference(seed=2, prefetch=2)
         for _ in range(4):
-            check_batch(rb.sample(), screening=False)
-            assert rb.sample().shape == ref.sample().shape
+            batch = rb.sample()
+            check_batch(batch, screening=False)
+            torch.testing.assert_close(batch["index"], ref.sample()["index"])
 
     @pytest.mark.skip(
         reason="a bare sampler cannot reach its buffer's prefetch queue; a change with "

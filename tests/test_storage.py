@@ -122,8 +122,9 @@ def test_state_dicts_load_across_both_storages():
 
 def test_in_a_plain_torchrl_buffer():
     rb = TensorDictReplayBuffer(storage=RowGatherStorage(100), batch_size=8)
-    rb.extend(rows(40))
+    written = rows(40)
+    rb.extend(written)
     sample = rb.sample()
-    assert sample.batch_size == (8,) and torch.equal(
-        sample["obs"], rb.storage.get(sample["index"])["obs"]
-    )
+    # against the rows written, not the storage's own get (which a wrong gather would match)
+    assert sample.batch_size == (8,) and torch.equal(sample["obs"], written["obs"][sample["index"]])
+    assert torch.equal(sample["next", "done"], written["next", "done"][sample["index"]])
