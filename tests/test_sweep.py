@@ -7,7 +7,6 @@ import json
 import os
 import re
 import signal
-import time
 
 import pytest
 import sweep_stubs
@@ -355,10 +354,7 @@ def test_a_signal_starts_no_queued_run_and_stops_the_running_ones(tmp_path, monk
     def signalling_wait(conns):
         calls.append(True)
         if len(calls) == 2:  # seed 0 is done, seed 1 runs: the signal once it waits
-            marker = tmp_path / "ablation" / "ma-d" / "seed1" / "waiting"
-            deadline = time.monotonic() + 60
-            while not marker.exists() and time.monotonic() < deadline:
-                time.sleep(0.02)
+            sweep_stubs.wait_until((tmp_path / "ablation" / "ma-d" / "seed1" / "waiting").exists)
             if signum == signal.SIGINT:
                 raise KeyboardInterrupt  # what Python's own SIGINT handler raises
             os.kill(os.getpid(), signum)
@@ -391,10 +387,7 @@ def test_an_error_of_the_sweeps_own_stops_its_runs_too(tmp_path, monkeypatch):
     def failing_wait(conns):
         calls.append(True)
         if len(calls) == 2:
-            marker = tmp_path / "ablation" / "ma-d" / "seed1" / "waiting"
-            deadline = time.monotonic() + 60
-            while not marker.exists() and time.monotonic() < deadline:
-                time.sleep(0.02)
+            sweep_stubs.wait_until((tmp_path / "ablation" / "ma-d" / "seed1" / "waiting").exists)
             raise RuntimeError("the sweep's own")
         return real_wait(conns)
 
@@ -473,10 +466,9 @@ def test_a_second_signal_while_the_runs_stop_leaves_none_behind(tmp_path, monkey
         calls.append(True)
         if len(calls) == 1:
             for seed in (0, 1):
-                marker = tmp_path / "ablation" / "ma-d" / f"seed{seed}" / "waiting"
-                deadline = time.monotonic() + 60
-                while not marker.exists() and time.monotonic() < deadline:
-                    time.sleep(0.02)
+                sweep_stubs.wait_until(
+                    (tmp_path / "ablation" / "ma-d" / f"seed{seed}" / "waiting").exists
+                )
             os.kill(os.getpid(), signal.SIGTERM)
         return real_wait(conns)
 

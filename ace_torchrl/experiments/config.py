@@ -186,6 +186,11 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _or_default(cfg: TrainConfig, default: dict[str, Any]) -> dict[str, Any]:
+    """``default``'s fields of ``cfg``, each ``None`` read as its default there."""
+    return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
+
+
 def aw_settings(cfg: TrainConfig) -> dict[str, Any]:
     """AW's fields, each ``None`` read as the default it stands for (as ``Run`` reads them).
 
@@ -201,7 +206,7 @@ def aw_settings(cfg: TrainConfig) -> dict[str, Any]:
         "aw_m": 100,
         "aw_stop": "steady",
     }
-    return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
+    return _or_default(cfg, default)
 
 
 def buffer_settings(cfg: TrainConfig) -> dict[str, Any]:
@@ -213,7 +218,7 @@ def buffer_settings(cfg: TrainConfig) -> dict[str, Any]:
         {'es_min_window': 256, 'per_alpha': 0.6, 'per_beta': 0.5}
     """
     default = {"es_min_window": cfg.batch_size, "per_alpha": 0.6, "per_beta": 0.4}
-    return {k: d if getattr(cfg, k) is None else getattr(cfg, k) for k, d in default.items()}
+    return _or_default(cfg, default)
 
 
 def check_here(cfg: TrainConfig) -> None:

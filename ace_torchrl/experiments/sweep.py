@@ -133,18 +133,17 @@ def _label_in_tree(root: Path, seed: int, same: str) -> str | None:
         schema = saved.get("schema") if isinstance(saved, dict) else None
         if not isinstance(schema, dict) or schema_difference(schema):
             continue  # another version's run: its own label's rerun says what to do
-        resolved = _saved_computes(saved)
-        if resolved is not None and json.dumps(resolved, sort_keys=True) == same:
+        if _saved_computes(saved) == same:
             return label_dir.name
     return None
 
 
-def _saved_computes(saved: dict[str, Any]) -> dict[str, Any] | None:
+def _saved_computes(saved: dict[str, Any]) -> str | None:
     """:func:`_what_it_computes` of a run's saved ``config.json`` (``None``: not a config
     this version reads)."""
     fields = {k: v for k, v in saved.items() if k not in ("schema", "resolved_schedule")}
     try:
-        return json.loads(_what_it_computes(TrainConfig.from_dict(fields)))
+        return _what_it_computes(TrainConfig.from_dict(fields))
     except (ValueError, TypeError, AttributeError, KeyError):
         return None
 
@@ -202,7 +201,7 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
     if changed:  # a None field read as Run reads it: ace-d's aw_mode is ace-d:aw_mode=robust's
         resolved = _saved_computes(saved)
         if resolved is not None:
-            planned_resolved = json.loads(_what_it_computes(config))
+            resolved, planned_resolved = json.loads(resolved), json.loads(_what_it_computes(config))
             changed = [k for k in changed if resolved.get(k) != planned_resolved.get(k)]
     if changed:
         detail = ", ".join(f"{k}: {saved[k]!r} -> {planned[k]!r}" for k in changed)
