@@ -161,3 +161,89 @@ def test_an_env_error_is_not_blamed_on_env_options(tmp_path, capsys, monkeypatch
     code = main(["train", "--run-dir", str(tmp_path / "r2"), "--device", "cuda", *TINY, options])
     err = capsys.readouterr().err
     assert code == 2 and "device='cuda' was asked for" in err and "env_options" not in err
+
+
+def _train_argv(run_dir):
+    return ["train", "--preset", "ablation", "--method", "es", "--run-dir", str(run_dir), *TINY]
+
+
+def test_ctrl_c_while_a_run_is_built_is_one_line_and_the_same_command_runs(
+    tmp_path, capsys, monkeypatch
+):
+    """Ctrl-C before a run's own handler is installed (its env being built): no traceback,
+    exit 130, and the same command then trains the run from the start."""
+    from ace_torchrl.experiments.runner import Run
+
+    built = Run._make_env
+
+    def interrupted(self, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Run, "_make_env", interrupted)
+    run_dir = tmp_path / "run"
+    assert main(_train_argv(run_dir)) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == (
+        "ace-torchrl: interrupted: train stopped before training began; run the same command again"
+    )
+    monkeypatch.setattr(Run, "_make_env", built)
+    assert main(_train_argv(run_dir)) == 0
+    assert (run_dir / "summary.json").exists()
+
+
+def test_ctrl_c_after_a_run_finished_says_so(tmp_path, capsys, monkeypatch):
+    from ace_torchrl.experiments.runner import Run
+
+    finish = Run.run
+
+    def then_ctrl_c(self):  # e.g. while wandb uploads in logger.finish()
+        finish(self)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Run, "run", then_ctrl_c)
+    run_dir = tmp_path / "run"
+    assert main(_train_argv(run_dir)) == 130
+    err = capsys.readouterr().err
+    assert f"interrupted after the run finished; its records are in {run_dir}" in err
+    assert (run_dir / "summary.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("command", "target", "words"),
+    [
+        (
+            ["report", "RUNS"],
+            "ace_torchrl.experiments.report.runs.load_runs",
+            "report was complete",
+        ),
+        (
+            [
+                "sweep",
+                "--preset",
+                "ablation",
+                "--methods",
+                "es",
+                "--seeds",
+                "0",
+                "--runs-dir",
+                "RUNS",
+            ],
+            "ace_torchrl.experiments.sweep.plan",
+            "before any run started",
+        ),
+    ],
+)
+def test_ctrl_c_in_a_report_or_a_sweeps_plan_is_one_line(
+    tmp_path, capsys, monkeypatch, command, target, words
+):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(target, interrupted)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    argv = [str(runs) if a == "RUNS" else a for a in command]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("ace-torchrl: interrupted: ") and words in err
+    assert "Traceback" not in err and err.count("\n") == 1

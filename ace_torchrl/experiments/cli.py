@@ -281,8 +281,29 @@ def _export_records(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = _parser()
-    args = _parse(parser, argv)
+    args = _parse(_parser(), argv)
+    try:
+        return _main(args)
+    except KeyboardInterrupt:  # outside a run's own handler: building it, a plan, a report
+        print(
+            f"ace-torchrl: interrupted: {args.command} stopped {_STOPPED_BEFORE[args.command]}; "
+            "run the same command again",
+            file=sys.stderr,
+        )
+        return 128 + signal.SIGINT
+
+
+_STOPPED_BEFORE = {  # where Ctrl-C outside a run's training loop leaves each command
+    "train": "before training began",
+    "resume": "before training went on",
+    "sweep": "before any run started",
+    "report": "before the report was complete",
+    "report-index": "before the index was written",
+    "export-records": "before every record was copied",
+}
+
+
+def _main(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
     quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported
@@ -305,6 +326,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Interrupted as err:
         print(f"ace-torchrl: interrupted: {err}", file=sys.stderr)
         return 128 + err.signum
+    except KeyboardInterrupt:  # before the run's handler was installed, or after it finished
+        if not (run.run_dir / "summary.json").exists():
+            raise
+        print(
+            f"ace-torchrl: interrupted after the run finished; its records are in {run.run_dir}",
+            file=sys.stderr,
+        )
+        return 128 + signal.SIGINT
     except TrainingError as err:
         print(f"ace-torchrl: stopped: {err}", file=sys.stderr)
         return 1
