@@ -159,6 +159,10 @@ def test_a_damaged_buffer_in_a_checkpoint_is_refused_by_name(tmp_path):
         Run.resume(run_dir)
     with pytest.raises(ConfigError, match="unreadable replay buffer"):  # the lock was
         Run.resume(run_dir)  # released: a second try is refused the same way
+    before = (run_dir / "config.json").read_bytes()
+    with pytest.raises(ConfigError, match="unreadable replay buffer"):  # a refused resume
+        Run.resume(run_dir, bookkeeping={"wandb_project": "elsewhere"})  # leaves config.json
+    assert (run_dir / "config.json").read_bytes() == before  # as it was
 
 
 @pytest.mark.parametrize("left", ["summary.json", "checkpoints", "logged_through.json"])

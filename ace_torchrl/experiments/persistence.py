@@ -356,15 +356,17 @@ class Persistence:
                 f"{k}: {state['config'].get(k)!r} -> {getattr(config, k)!r}" for k in changed
             )
             raise ConfigError(f"config.json no longer matches the run's checkpoint ({detail})")
-        if any(getattr(config, k) != v for k, v in bookkeeping.items()):
+        rewrite = any(getattr(config, k) != v for k, v in bookkeeping.items())
+        if rewrite:
             config = config.replace(**bookkeeping)
             validate(config)
-            saved = json.loads((run_dir / "config.json").read_text())
-            saved.update({k: getattr(config, k) for k in bookkeeping})
-            # config.json says what the run now does
-            write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
         run = cls(config, _resuming=True)
         run._restore(ckpt, state)
+        if rewrite:  # config.json says what the run now does, once it is resumed (a refused
+            # resume leaves it as it was)
+            saved = json.loads((run_dir / "config.json").read_text())
+            saved.update({k: getattr(config, k) for k in bookkeeping})
+            write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
         (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
         return run
 
