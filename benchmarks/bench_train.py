@@ -23,7 +23,9 @@ critics over all agents as ours). Reported:
   contender, as this VM's rate drifts by tens of percent within minutes;
   ``benchmarks/floors.py``);
 * ``paper_scale_projected_s``: 750,000 env steps at our measured rates (collection per
-  step, one update per 100 steps, the loop's other overhead per step);
+  step, the loop's other overhead per step, and ``paper_scale_projected_updates`` updates:
+  one per 100 steps once the buffer holds 25,600 transitions, 7,250 at the defaults;
+  ``scheduled_updates``). It prices no evaluation;
 * ``peak_rss_mb``: peak resident memory of our loop with a 1e6-transition buffer (the loop
   writes no checkpoint; the paper-scale run below keeps the defaults and does);
 * ``update_over_floor``: ``ours_update_ms / flop_floor_update_ms``;
@@ -122,6 +124,30 @@ from fresh_runs import (  # noqa: E402 (after the path insert)
 )
 
 PAPER_STEPS = 750_000
+
+
+def scheduled_updates(
+    env_steps: int,
+    frames_per_batch: int,
+    *,
+    learning_starts: int,
+    batch_size: int,
+    buffer_size: int,
+    update_every: int = 100,
+) -> int:
+    """The updates our runner makes in ``env_steps`` played in whole batches of
+    ``frames_per_batch``: one per ``update_every`` env steps, credited batch by batch, once
+    the buffer holds ``max(learning_starts, batch_size)`` transitions (``Run._train_step``).
+    750,000 steps in the preset's batches of 500 x 25 make 7,250, not 7,500."""
+    credit, held, done = 0.0, 0, 0
+    for _ in range(env_steps // frames_per_batch):
+        held = min(buffer_size, held + frames_per_batch)
+        credit += frames_per_batch / update_every
+        due = int(credit)
+        credit -= due
+        if held >= max(learning_starts, batch_size):
+            done += due
+    return done
 
 
 def update_times_ms(num_envs: int, batch: int, rounds: int, compiled: bool = True) -> dict:
@@ -340,7 +366,14 @@ def main(argv: list[str] | None = None) -> dict:
     other_per_step = (
         max(0.0, ours["wall_s"] - collect_s - ours["updates"] * ours_ms / 1e3) / ours["env_steps"]
     )
-    projected = PAPER_STEPS / ours["collect_steps_per_s"] + PAPER_STEPS / 100 * ours_ms / 1e3
+    projected_updates = scheduled_updates(
+        PAPER_STEPS,
+        args.num_envs * 25,
+        learning_starts=min(25_600, args.buffer),  # the loop's (fresh_runs.OURS_LOOP)
+        batch_size=args.batch,
+        buffer_size=args.buffer,
+    )
+    projected = PAPER_STEPS / ours["collect_steps_per_s"] + projected_updates * ours_ms / 1e3
     projected += PAPER_STEPS * other_per_step
     paper = compiled_paper = None
     if not args.no_paper:
@@ -374,6 +407,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ours_updates": ours["updates"],
         "reference_updates": ref["updates"],
         "paper_scale_projected_s": round(projected, 1),
+        "paper_scale_projected_updates": projected_updates,
         "peak_rss_mb": round(loops_rss, 1),
         "loop_rounds": args.loop_rounds,
         "buffer": args.buffer,

@@ -130,6 +130,18 @@ def test_train_benchmark_reports_a_real_run_and_its_floor(capsys):
     ):
         assert result[key] > 0, key
     assert result["loop_rounds"] == 2  # the whole loops ran in two pairs
+    # the projection's update count follows the runner's own rule: the rule gives the counts
+    # the real runs made (the paper-scale one's, at 10 worlds from 300 transitions on, and the
+    # loop's), and 7,250 (not 7,500) for a paper-scale run at the defaults
+    bench = runpy.run_path(str(BENCH / "bench_train.py"), run_name="bench")
+    count = bench["scheduled_updates"]
+    run = {"learning_starts": 300, "batch_size": 64, "buffer_size": 5000}
+    assert result["paper_scale_updates"] == count(60 * 25, 10 * 25, **run) > 0
+    loop = {"learning_starts": 5000, "batch_size": 64, "buffer_size": 5000}
+    assert result["ours_updates"] == count(result["loop_env_steps"], 20 * 25, **loop)
+    assert result["paper_scale_projected_updates"] == count(750_000, 20 * 25, **loop) > 0
+    paper = {"learning_starts": 25_600, "batch_size": 1024, "buffer_size": 1_000_000}
+    assert count(750_000, 500 * 25, **paper) == 7_250
     assert result["paper_scale_episodes"] == 60
     assert result["paper_scale_env_steps"] == 60 * 25
     assert result["paper_scale_updates"] > 0
