@@ -178,6 +178,22 @@ class TestRefusedBeforeTraining:
         ):
             _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])
 
+    def test_two_changes_that_would_fire_after_one_batch_are_refused(self, tmp_path):
+        """continuous_1's changes at episodes 2 and 7 of 12, 8 episodes a batch: both fired
+        after batch 1 and phase 1 was never played, without a word."""
+        experiment, _ = _tiny(tmp_path)
+        task = AceTagTask.CONTINUOUS_1.get_task({"episodes": 12})
+        experiment.config.off_policy_collected_frames_per_batch = NUM_ENVS * 50
+        experiment.config.max_n_frames = 12 * 25
+        with pytest.raises(
+            ValueError,
+            match=r"changes 1 and 2 of task continuous_1 \(episodes 2 and 7\) both fire after "
+            r"iteration 1, so no batch would be played in change 1's phase \(200 frames",
+        ):
+            _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])
+        experiment.config.off_policy_collected_frames_per_batch = NUM_ENVS * 25  # 4 a batch
+        _rebuilt(experiment, task=task, callbacks=[EnvChangeCallback()])  # fire after 1 and 2
+
     def test_a_batch_that_ends_mid_episode_plays_the_change(self, tmp_path):
         """VMAS's ``done()`` is one element expanded over the worlds; carried into the next
         batch (30 steps a world a batch, 25 an episode), the collector's reset at the change

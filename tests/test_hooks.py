@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import pytest
 import torch
 from torchrl.collectors import Collector
@@ -191,3 +193,38 @@ def test_a_per_agent_done_key_counts_each_env_once():
     assert hook.episodes == 2  # not 4, the agents' count
     hook.count(TensorDict({"next": {"agents": {"done": done.any(1)}}}, [4]))
     assert hook.episodes == 4  # a per-env key nested in a group is summed as it is
+
+
+@pytest.mark.parametrize("batched", ["serial", "parallel"])
+def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
+    """TorchRL's batched envs answer ``phases`` with one list per worker (``SerialEnv``: its
+    length was the worker count, so a 3-phase schedule was refused on 2 workers) or a
+    dispatcher with no ``len`` (``ParallelEnv``: a TypeError). Firing reaches every worker,
+    and a loaded state puts workers in the phase it reached."""
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    from ace_torchrl.envs import get_preset
+
+    preset = get_preset("continuous_1").with_episodes(30)  # 3 phases, changes at 5 and 18
+    make = SerialEnv if batched == "serial" else ParallelEnv
+    env = make(2, partial(preset.make_env, "vmas", num_envs=2, seed=0))
+    try:
+        EnvChangeHook(preset.schedule, env)  # not started: its workers cannot answer yet
+        env.reset()  # started: its workers answer
+        hook = EnvChangeHook(preset.schedule, env)
+        assert hook.step(preset.schedule.change_episodes[0]) == [1]
+        assert list(env.phase) == [1, 1]
+        saved = hook.state_dict()
+        hook.step(30)
+        assert list(env.phase) == [2, 2]
+        hook.load_state_dict(saved)
+        assert list(env.phase) == [1, 1]
+        static = make(2, partial(make_tag_env, "vmas", num_envs=1))  # 1 phase
+        static.reset()
+        try:
+            with pytest.raises(ValueError, match="3 phases but env has 1"):
+                EnvChangeHook(preset.schedule, static)
+        finally:
+            static.close()
+    finally:
+        env.close()

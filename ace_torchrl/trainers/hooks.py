@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from tensordict import TensorDictBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.trainers import TrainerHookBase
 
 from ace_torchrl.envs.phases import ChangeSchedule
@@ -20,6 +22,30 @@ from ace_torchrl.envs.phases import ChangeSchedule
 __all__ = ["EnvChangeHook"]
 
 ChangeCallback = Callable[[int, int], None]  # (new phase index, episodes so far)
+_MIXED = object()  # the workers of a batched env disagree
+
+
+def _batched(env: Any) -> BatchedEnvBase | None:
+    """The TorchRL batched env (``SerialEnv``, ``ParallelEnv``) ``env`` is or wraps."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env if isinstance(env, BatchedEnvBase) else None
+
+
+def _read(env: Any, name: str) -> Any:
+    """``env.<name>``, or ``None`` where it has none. Of a batched env, which answers with
+    one value per worker: the value they share, ``_MIXED`` where they differ, ``None`` while
+    it is not started (its workers do not answer until then)."""
+    base = _batched(env)
+    if base is None:
+        return getattr(env, name, None)
+    if base.is_closed:
+        return None
+    try:
+        values = list(getattr(base, name))  # a list, or ParallelEnv's dispatcher of one
+    except AttributeError:
+        return None
+    return values[0] if values and all(v == values[0] for v in values) else _MIXED
 
 
 class EnvChangeHook(TrainerHookBase):
@@ -34,7 +60,8 @@ class EnvChangeHook(TrainerHookBase):
     Args:
         schedule: the change schedule.
         env: anything with ``set_phase(int)`` (``make_tag_env``'s envs; a ``TransformedEnv``
-            forwards it).
+            forwards it, and a ``SerialEnv`` or ``ParallelEnv`` of them sets it in every
+            worker). Where it says its ``phases``, the schedule must not walk past them.
 
     Keyword Args:
         on_change: callables ``f(phase, episodes)`` run after the switch, in order.
@@ -71,9 +98,12 @@ class EnvChangeHook(TrainerHookBase):
     ) -> None:
         if not isinstance(schedule, ChangeSchedule):
             raise TypeError(f"schedule must be a ChangeSchedule, got {type(schedule).__name__}")
-        if not hasattr(env, "set_phase"):
+        batched = _batched(env)
+        if (batched is None or not batched.is_closed) and not hasattr(env, "set_phase"):
             raise TypeError(f"env must have set_phase(int); {type(env).__name__} has not")
-        phases = getattr(env, "phases", None)
+        phases = _read(env, "phases")
+        if phases is _MIXED:
+            raise ValueError("env's workers play different phases lists: give them one")
         if phases is not None and len(phases) < schedule.num_phases:
             raise ValueError(
                 f"the schedule walks through {schedule.num_phases} phases but env has {len(phases)}"
@@ -178,9 +208,12 @@ class EnvChangeHook(TrainerHookBase):
         # the env must play the phase the run had reached: phase 0 too, for a state from
         # before the first change loaded into a hook whose env has changed since (a rollback)
         target = self.fired[-1][0] if self.fired else 0
-        current = getattr(self.env, "phase", None)
-        # an env that does not say its phase is set only when a change had fired
-        stale = current != target if isinstance(current, int) else bool(self.fired)
+        current = _read(self.env, "phase")
+        # an env that does not say its phase is set only when a change had fired (workers
+        # in different phases are set)
+        stale = (
+            current != target if isinstance(current, int) else current is _MIXED or bool(self.fired)
+        )
         if stale:
             self.env.set_phase(target)
             if self.collector is not None:  # its worlds were reset in the old phase

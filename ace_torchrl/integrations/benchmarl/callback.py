@@ -51,7 +51,8 @@ def check_experiment(
     schedule: Any, task_name: str, max_steps: int, config: Any, on_policy: bool, who: str
 ) -> None:
     """Refuse (``ValueError``, naming ``who`` and the change) an experiment whose change
-    falls outside its frames or would fire only after its last batch, or which collects with
+    falls outside its frames or would fire only after its last batch, whose two changes would
+    fire after one batch (the first one's phase never played), or which collects with
     grad (its rollouts carry on from their last step, so a change could not be played from
     the next batch on)."""
     frames = config.get_max_n_frames(on_policy)
@@ -79,6 +80,16 @@ def check_experiment(
             "finished its episodes), so no batch would be played in its phase: raise "
             "experiment.max_n_frames or lower the frames per batch"
         )
+    for i in range(1, len(fires)):  # two changes after one batch: the first's phase unplayed
+        if fires[i] == fires[i - 1]:
+            first, second = schedule.change_episodes[i - 1], schedule.change_episodes[i]
+            raise ValueError(
+                f"{who}: changes {i} and {i + 1} of task {task} (episodes {first} and "
+                f"{second}) both fire after iteration {fires[i]}, so no batch would be "
+                f"played in change {i}'s phase ({steps * envs} frames a batch: {envs} worlds "
+                f"x {steps} steps): lower the frames per batch or set the task's episodes "
+                "higher"
+            )
     if config.collect_with_grad:
         raise ValueError(
             f"{who}: experiment.collect_with_grad=true collects without a "
