@@ -356,6 +356,44 @@ class TestAdaptiveWeightingLoss:
 
 
 class TestBadInput:
+    def test_out_keys_are_what_forward_writes_and_select_like_ddpgs(self):
+        """The wrapped loss's metadata and the per-team statistics were missing: selecting
+        the two losses kept DDPG's metadata, and selecting ``pred_value`` raised."""
+        ddpg, aw = robust_aw()
+        td = single_agent_batch()
+        out = aw(td.clone())
+        assert set(ddpg.out_keys) <= set(aw.out_keys)
+        assert set(aw.out_keys) <= set(out.keys())
+
+        def selected(loss):
+            assert loss.select_out_keys("loss_actor", "pred_value") is loss
+            try:
+                return set(loss(td.clone()).keys())
+            except RuntimeError:  # an older tensordict (0.11) fails DDPGLoss's own selection here
+                return RuntimeError
+
+        plain, wrapped = selected(single_agent_ddpg()), selected(aw)
+        assert wrapped == plain  # as the wrapped loss does, whatever it does
+        if plain is not RuntimeError:
+            assert {"loss_actor", "pred_value"} <= wrapped
+            assert not {"loss_value", "target_value", "weight_mean", "aw_active"} & wrapped
+        teams = TeamRewardBenchmarks({"a": 1, "b": 1}, m=2, reward="step")
+        per_team = AdaptiveWeightingLoss(single_agent_ddpg(), benchmark=teams)
+        assert {"weight_q05_a", "weight_high_frac_b"} <= set(per_team.out_keys)
+
+    def test_loss_actor_and_loss_value_are_the_forwards(self):
+        """TorchRL code calls ``loss.loss_actor(td)`` / ``loss.loss_value(td)`` on a
+        DDPGLoss: on the wrapper they were an AttributeError."""
+        ddpg, aw = robust_aw()
+        td = single_agent_batch()
+        out = aw(td.clone())
+        actor, _ = aw.loss_actor(td.clone())
+        value, _ = aw.loss_value(td.clone())
+        assert actor == out["loss_actor"] and value == out["loss_value"]
+        assert actor != ddpg.loss_actor(td.clone())[0]  # weighted: not the plain one
+        aw.deactivate()
+        assert aw.loss_actor(td.clone())[0] == ddpg.loss_actor(td.clone())[0]
+
     def test_wrapped_module_must_be_ddpg(self):
         with pytest.raises(
             TypeError, match=r"loss must be a torchrl\.objectives\.DDPGLoss, got Linear"

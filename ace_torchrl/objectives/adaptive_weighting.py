@@ -27,6 +27,7 @@ from torch import nn
 from torchrl.objectives import DDPGLoss, LossModule
 
 from ace_torchrl.compat import expand_like
+from ace_torchrl.objectives._reduction import per_sample_actor_loss, reduce_as
 from ace_torchrl.objectives.benchmark import REWARD_KEYS, RewardBenchmark, TeamRewardBenchmarks
 from ace_torchrl.objectives.weights import (
     AW_MODES,
@@ -237,6 +238,12 @@ class AdaptiveWeightingLoss(LossModule):
         # one record of which targets have an updater: SoftUpdate(aw) marks the wrapped loss's
         self._has_update_associated = loss._has_update_associated
         self.set_keys(reward=_rew_key(loss.tensor_keys.reward, benchmark.reward))
+        # the wrapped loss's own keys (pred_value...) too, and the per-team statistics: what
+        # forward writes, so that select_out_keys can keep or drop any of them
+        wrapped = getattr(loss, "out_keys_source", loss.out_keys)
+        keys = list(dict.fromkeys([*wrapped, *type(self)._out_keys, *self.stat_keys]))
+        self._out_keys = keys  # the source list (older tensordicts set it only once)
+        self.out_keys = keys
 
     # ------------------------------------------------------------- the wrapped loss
     def __getattr__(self, name: str) -> Any:
@@ -386,21 +393,34 @@ class AdaptiveWeightingLoss(LossModule):
         with contextlib.nullcontext() if share is None else share():
             return self._forward(tensordict)
 
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """The wrapped loss's value loss and metadata (AW does not weigh it)."""
+        return self.loss.loss_value(tensordict)
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """The actor loss, weighted while AW is active, and its metadata: ``DDPGLoss``'s
+        ``loss_actor`` with AW (:meth:`forward` also returns the weights' statistics)."""
+        self._check_stop()
+        return self._actor(tensordict)[:2]
+
+    def _actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict, Any, Any]:
+        """The actor loss, its metadata, and the weights and redraws (``None`` unweighted)."""
+        if not (self._active and self.benchmark.stats is not None):
+            return (*self.loss.loss_actor(tensordict), None, None)
+        per_sample, meta = per_sample_actor_loss(self.loss, tensordict)
+        reward = self._sample_rewards(tensordict, per_sample.shape)
+        w, redrawn = self._weights(reward)
+        w = w.to(per_sample.dtype)
+        return reduce_as(self.loss, w * per_sample, tensordict), meta, w, redrawn
+
     def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         self._check_stop()
-        loss_value, metadata = self.loss.loss_value(tensordict)
-        weighted = self._active and self.benchmark.stats is not None
-        w = None
-        if not weighted:
-            loss_actor, meta_actor = self.loss.loss_actor(tensordict)
+        loss_value, metadata = self.loss_value(tensordict)
+        loss_actor, meta_actor, w, redrawn = self._actor(tensordict)
+        if w is None:
             w_mean = w_abs = torch.ones(())
             redrawn_frac = torch.zeros(())
         else:
-            per_sample, meta_actor = self._per_sample_actor_loss(tensordict)
-            reward = self._sample_rewards(tensordict, per_sample.shape)
-            w, redrawn = self._weights(reward)
-            w = w.to(per_sample.dtype)
-            loss_actor = self._reduce_weighted(w * per_sample, tensordict)
             w_mean, w_abs = w.mean().detach(), w.abs().mean().detach()
             redrawn_frac = redrawn.float().mean()
         metadata.update(meta_actor)
@@ -444,41 +464,6 @@ class AdaptiveWeightingLoss(LossModule):
                     "set_keys(reward=...) to the group's reward"
                 ) from None
         return reward
-
-    def _reduce_weighted(self, weighted: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
-        """``weighted`` (the unreduced actor loss, times AW's weights) reduced as the wrapped
-        loss reduces its own: with unit weights, exactly its actor loss.
-
-        The unreduced loss already holds the loss mask (masked samples are 0) and the priority
-        weights; a ``"mean"`` divides by what the wrapped loss divides by, the masked samples'
-        priority weights summed (their count without priorities, all samples without a mask).
-        """
-        reduction = self.loss.reduction
-        if reduction == "none":
-            return weighted
-        if reduction == "sum":
-            return weighted.sum()
-        priority = self.loss._maybe_get_priority_weight(tensordict)
-        masks = self.loss._loss_mask_keys() if hasattr(self.loss, "_loss_mask_keys") else ()
-        if priority is None and all(tensordict.get(k, None) is None for k in masks):
-            return weighted.mean()  # the common case, as before: the plain mean
-        if hasattr(self.loss, "_reduce_loss"):  # torchrl >= 0.14: masks and priority weights
-            count = self.loss._reduce_loss(
-                torch.ones_like(weighted), tensordict=tensordict, reduction="sum", weights=priority
-            )
-        else:  # older releases: priority weights only (no masks)
-            count = expand_like(priority, weighted.shape).sum()
-        total = weighted.sum()
-        return total / count.clamp_min(torch.finfo(total.dtype).tiny)
-
-    def _per_sample_actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """The wrapped loss's actor loss, unreduced (its own code, reduction ``"none"``)."""
-        reduction = self.loss.reduction
-        self.loss.reduction = "none"
-        try:
-            return self.loss.loss_actor(tensordict)
-        finally:
-            self.loss.reduction = reduction
 
     # ------------------------------------------------------------------------ state
     def get_extra_state(self) -> dict[str, Any]:
