@@ -228,3 +228,41 @@ def test_rliable_intervals_do_not_depend_on_numpys_global_generator():
             np.random.RandomState(seed).get_state()[1][:4].tolist()
         )
     assert results[0] == results[1]
+
+
+def test_steady_state_refuses_points_out_of_order_and_an_end_before_the_change():
+    """k and the windows come from the points' order: shuffled, the same curve gave k=3500
+    for 2500; duplicated points moved the level."""
+    ep = np.arange(500, 30_001, 500)
+    curve = np.where(ep <= 10_000, 20.0, 30.0 - 10.0 * np.exp(-(ep - 10_000) / 2000))
+    order = np.random.default_rng(0).permutation(len(ep))
+    with pytest.raises(ValueError, match="episodes must be strictly increasing"):
+        steady_state(ep[order], curve[order], change=10_000)
+    twice = np.repeat(np.arange(len(ep)), 2)
+    with pytest.raises(ValueError, match="episodes must be strictly increasing"):
+        steady_state(ep[twice], curve[twice], change=10_000)
+    with pytest.raises(ValueError, match=r"end \(10000\) must not come before change \(20000\)"):
+        steady_state(ep, curve, change=20_000, end=10_000)
+    assert steady_state(ep, curve, change=10_000).k == 2500  # in order, as before
+
+
+def test_a_figures_band_is_the_means_t_interval_on_its_seeds():
+    """Labelled 95% over seeds: 1.96 standard errors is 30% short of it on 5 seeds."""
+    from scipy import stats
+
+    from ace_torchrl.experiments.report import figures
+
+    class Axes:
+        def plot(self, *args, **kwargs):
+            pass
+
+        def fill_between(self, x, low, high, **kwargs):
+            self.band = (np.asarray(low), np.asarray(high))
+
+    ys = np.random.default_rng(1).normal(size=(5, 7))
+    ax = Axes()
+    figures._band(ax, np.arange(7), ys, "C0", "ma-d")
+    low, high = ax.band
+    ci = stats.t.interval(0.95, 4, loc=ys.mean(0), scale=stats.sem(ys, axis=0))
+    np.testing.assert_allclose(low, ci[0])
+    np.testing.assert_allclose(high, ci[1])

@@ -612,3 +612,56 @@ def test_a_verdict_without_an_interval_says_why():
     assert v["verdict"] == "cannot be judged" and "baseline's mean is 0" in v["reason"]
     one = _verdict(paired_difference({0: 1.0}, {0: 2.0}), 0.25)
     assert one["reason"] == "1 paired seed(s): no interval"
+
+
+def test_cli_report_refuses_a_beside_tree_of_another_preset(tree, tmp_path, capsys, monkeypatch):
+    import ace_torchrl.experiments.report as report_module
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the report was built before the refusal")
+
+    other = tmp_path / "bunker"
+    write_run(other, "ma-d", 0, curve(22.0, 3000.0, 0), config={"preset": "agents_bunker"})
+    monkeypatch.setattr(report_module, "build_report", no_build)
+    assert main(["report", str(tree), "--out", str(tmp_path / "r"), "--beside", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert f"--beside {str(other)!r} holds runs of preset 'agents_bunker', not 'ablation'" in err
+
+
+def _shape_of(tmp_path, before_change):
+    """The report's curve shape of runs whose hunters follow ``before_change`` up to the
+    change (20 points) and stay flat after it."""
+    pre = np.asarray(before_change, dtype=float)
+    hunters = np.concatenate([pre, np.full(len(EP) - len(pre), pre[-1])])
+    root = tmp_path / "ablation"
+    for seed in range(2):
+        write_run(root, "ma-d", seed, hunters)
+    return build_report(root)["shape"]["hunters"]
+
+
+def test_a_marked_decline_is_the_drop_from_the_peak_to_the_change(tmp_path):
+    """Not whether one step drops by a tenth of the range (it called a noisy rise to the
+    change a decline, and a steady fall none)."""
+    noisy_rise = np.linspace(0.5, 10.0, 20)
+    noisy_rise[10] -= 1.5  # one dip of 16% of the range, then up to the peak at the change
+    rise = _shape_of(tmp_path / "rise", noisy_rise)
+    assert rise["peak_episode"] == CHANGE and rise["decline_before_change"] == 0.0
+    assert not rise["marked_decline_before_change"]
+    fall = _shape_of(tmp_path / "fall", np.linspace(48.0, 10.0, 20))  # steps of -2
+    assert fall["decline_before_change"] == pytest.approx(1.0)
+    assert fall["marked_decline_before_change"]
+    text = markdown(build_report(tmp_path / "fall" / "ablation"), [])
+    assert "a marked decline before the change (peak to change: 100% of its range before" in text
+
+
+def test_evaluation_rows_out_of_order_are_a_corrupt_run(tree):
+    """k and the windows are read from the rows' order: a hand-merged metrics.csv gave
+    another k for the same points."""
+    path = tree / "ma-d" / "seed0" / "metrics.csv"
+    head, *rows = path.read_text().splitlines()
+    rows[3], rows[30] = rows[30], rows[3]
+    path.write_text("\n".join([head, *rows]) + "\n")
+    problems = {e["run"]: e["problem"] for e in build_report(tree)["excluded"]}
+    assert problems["ma-d/seed0"] == (
+        "corrupt: metrics.csv's train rows are not in increasing episodes"
+    )

@@ -269,3 +269,41 @@ def test_the_readme_quotes_the_committed_claim_table():
     committed = _claim_table((root / "reports" / "README.md").read_text())
     assert _claim_table((root / "README.md").read_text()) == committed
     assert _claim_table(index_markdown(build_index(root / "reports"))) == committed
+
+
+def test_a_beside_tree_of_another_setting_is_refused(tmp_path):
+    """The ablation's mpe2 runs sit beside its VMAS ones in its summary.json (``--beside``):
+    one of another preset was labelled as the ablation's in the fidelity table."""
+    levels = {"ma-d": {0: 4.0}, "ace-d": {0: 3.0}}
+    _backend_report(tmp_path, "agents_bunker", "mpe", levels)
+    beside = json.loads((tmp_path / "agents_bunker" / "summary.json").read_text())
+    _backend_report(tmp_path, "ablation", "vmas", levels)
+    path = tmp_path / "ablation" / "summary.json"
+    report = json.loads(path.read_text())
+    path.write_text(json.dumps({**report, "beside": beside}))
+    with pytest.raises(
+        ValueError, match="beside tree is of preset 'agents_bunker', not 'ablation'"
+    ):
+        build_index(tmp_path)
+    path.write_text(json.dumps({**report, "beside": {**beside, "preset": "ablation"}}))
+    assert [r["backend"] for r in build_index(tmp_path)["fidelity"]] == ["vmas", "mpe2"]
+
+
+def test_two_backends_without_a_difference_are_not_said_to_agree():
+    from ace_torchrl.experiments.report.fidelity import fidelity_markdown
+
+    def row(backend, diff):
+        team = {"ma-d": None, "ace-d": None, "diff": diff, "per_seed": {}}
+        return {
+            "preset": "ablation",
+            "change": 1,
+            "backend": backend,
+            "hunters": team,
+            "prey": team,
+        }
+
+    text = "\n".join(fidelity_markdown([row("vmas", None), row("mpe2", None)]))
+    assert "hunters vmas: n/a, mpe2: n/a;" in text and "same direction" not in text
+    below = {"mean": -1.0, "low": -2.0, "high": 0.0}
+    text = "\n".join(fidelity_markdown([row("vmas", below), row("mpe2", below)]))
+    assert "hunters vmas: ACE-D below, mpe2: ACE-D below (the same direction)" in text

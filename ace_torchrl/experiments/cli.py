@@ -230,9 +230,12 @@ def _report(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.report import build_report, write_report
     from ace_torchrl.experiments.report.runs import load_runs
 
-    for tree in (args.runs_dir, args.beside):  # refused before any report is built
-        if tree:
-            load_runs(tree)
+    presets = [load_runs(t)[0] for t in (args.runs_dir, args.beside) if t]  # refused before
+    if len(set(presets)) > 1:  # any report is built; a tree beside is of the same setting
+        raise ConfigError(
+            f"--beside {args.beside!r} holds runs of preset {presets[1]!r}, not "
+            f"{presets[0]!r} (those in {args.runs_dir!r})"
+        )
     out_dir = Path(args.out or Path(args.runs_dir) / "report")
     check_writable_dir(out_dir, "--out")  # before the reports are built, not after
     report = build_report(args.runs_dir)

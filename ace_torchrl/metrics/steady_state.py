@@ -193,9 +193,13 @@ def steady_state(
         raise ValueError(
             f"episodes and values must have the same length, got {ep.shape} and {y.shape}"
         )
+    if np.any(np.diff(ep) <= 0):  # k and the windows are read from the points' order
+        raise ValueError("episodes must be strictly increasing (sorted, each point once)")
     if end is None:  # the curve's end (an empty curve: an empty segment)
         end = max(int(ep.max()), change) if len(ep) else change
     end = int(end)
+    if end < change:
+        raise ValueError(f"end ({end}) must not come before change ({change})")
     keep = (ep > change) & (ep <= end)
     ep, y = ep[keep], y[keep]
     length = end - change

@@ -42,7 +42,11 @@ def effect(stat: dict[str, Any] | None) -> str:
         'too few seeds, n=2'
         >>> effect(None)
         'not run'
+        >>> effect({"mean": None, "low": None, "high": None, "n": 0})  # both ran, no seed shared
+        'no paired seeds'
     """
+    if stat and stat.get("n") == 0:
+        return "no paired seeds"
     if not stat or stat.get("mean") is None:
         return "not run"
     low, high = stat.get("low"), stat.get("high")

@@ -235,13 +235,18 @@ def _shape(records: list[RunRecord]) -> dict[str, Any]:
         y = np.nanmean(np.stack([r.eval[team][:n] for r in records]), 0)
         pre = x <= (first_change or x[-1])
         i = int(np.nanargmax(np.where(pre, y, -np.inf)))
-        at_change = float(y[pre][-1])
+        peak, at_change = float(y[i]), float(y[pre][-1])
+        span = float(np.nanmax(y[pre]) - np.nanmin(y[pre]))
+        # the drop from the peak to the change, in the curve's range before the change (one
+        # noisy step down is no decline; a steady fall is one)
+        decline = (peak - at_change) / span if span > 0 else 0.0
         out[team] = {
-            "peak_before_change": float(y[i]),
+            "peak_before_change": peak,
             "peak_episode": int(x[i]),
             "at_change": at_change,
             "final": float(y[-1]),
-            "monotone_before_change": bool(np.all(np.diff(y[pre]) >= -0.1 * np.ptp(y[pre]))),
+            "decline_before_change": decline,
+            "marked_decline_before_change": bool(decline > 0.1),
         }
     return out
 

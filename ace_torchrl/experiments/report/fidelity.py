@@ -52,7 +52,14 @@ def _mpe_report(root: Path, preset: str, main: dict[str, Any] | None) -> dict[st
             )
         return report
     beside = (main or {}).get("beside")
-    return beside if beside and beside.get("backend") == "mpe" else None
+    if not beside or beside.get("backend") != "mpe":
+        return None
+    if beside.get("preset") != preset:  # a --beside tree of another setting
+        raise ValueError(
+            f"{root / preset / 'summary.json'}'s beside tree is of preset "
+            f"{beside.get('preset')!r}, not {preset!r}: rebuild it with ace-torchrl report"
+        )
+    return beside
 
 
 def _rows(preset: str, backend: str, report: dict[str, Any]) -> list[dict[str, Any]]:
@@ -154,7 +161,7 @@ def fidelity_markdown(rows: list[dict[str, Any]]) -> list[str]:
         said = []
         for team in TEAMS:
             dirs = {b: _direction(r[team]["diff"]) for b, r in by.items()}
-            agree = len(set(dirs.values())) == 1 and len(dirs) > 1
+            agree = len(dirs) > 1 and len(set(dirs.values())) == 1 and "n/a" not in dirs.values()
             words = ", ".join(f"{b}: {d}" for b, d in dirs.items())
             said.append(
                 f"{team} {words}" + (" (the same direction)" if agree else "")

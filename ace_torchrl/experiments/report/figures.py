@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import t as t_dist
 
 from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
 
@@ -34,8 +35,8 @@ def _stack(runs: list[RunRecord], curve: str, key: str) -> tuple[np.ndarray, np.
 def _band(ax, x, ys, color, label) -> np.ndarray:
     mean = np.nanmean(ys, 0)
     ax.plot(x, mean, color=color, label=label, lw=1.4)
-    if len(ys) > 1:
-        half = 1.96 * np.nanstd(ys, 0, ddof=1) / math.sqrt(len(ys))
+    if len(ys) > 1:  # the mean's 95% interval on len(ys) seeds (Student's t)
+        half = t_dist.ppf(0.975, len(ys) - 1) * np.nanstd(ys, 0, ddof=1) / math.sqrt(len(ys))
         ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.15, lw=0)
     return mean
 

@@ -245,7 +245,9 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
             lines.append(
                 f"- {team}: peak {s['peak_before_change']:.2f} at episode {s['peak_episode']:,}, "
                 f"{s['at_change']:.2f} at the change, {s['final']:.2f} at the end; "
-                f"{'no' if s['monotone_before_change'] else 'a'} marked decline before the change."
+                f"{'a' if s['marked_decline_before_change'] else 'no'} marked decline before the "
+                f"change (peak to change: {s['decline_before_change']:.0%} of its range before "
+                "the change)."
             )
         lines.append("")
     if report.get("final_eval"):

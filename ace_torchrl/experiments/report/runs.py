@@ -158,6 +158,9 @@ def _read_run(path: Path, label: str) -> RunRecord:
         rec.problem = "corrupt: summary.json gives no episode count ('episodes')"
     if rec.usable and len(rec.eval["episodes"]) == 0:
         rec.problem = "no evaluation curve (eval_every=0): the metrics need one"
+    for curve in ("train", "eval"):  # rows merged or edited: k is read from their order
+        if rec.usable and np.any(np.diff(getattr(rec, curve)["episodes"]) <= 0):
+            rec.problem = f"corrupt: metrics.csv's {curve} rows are not in increasing episodes"
     for team in ("hunters", "prey"):
         bad = ~np.isfinite(rec.eval[team])
         if rec.usable and bad.any():  # a level from the points before it would be no level
