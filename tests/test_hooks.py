@@ -219,6 +219,10 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
         assert list(env.phase) == [2, 2]
         hook.load_state_dict(saved)
         assert list(env.phase) == [1, 1]
+        fresh = make(2, partial(preset.make_env, "vmas", num_envs=2, seed=0))  # not started:
+        EnvChangeHook(preset.schedule, fresh).load_state_dict(saved)  # a resume's, before any
+        assert list(fresh.phase) == [1, 1]  # rollout (its workers did not exist: recursion)
+        fresh.close()
         static = make(2, partial(make_tag_env, "vmas", num_envs=1))  # 1 phase
         static.reset()
         try:
@@ -228,3 +232,59 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
             static.close()
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("hook_class", ["torchrl", "screened"])
+def test_a_trainer_with_an_es_buffer_trains_through_a_change(hook_class):
+    """TorchRL's ReplayBufferTrainer samples at every optimisation step: one world's batch
+    (25 transitions) after a change is fewer than a minibatch of 32, and ``train()`` died on
+    ES's WindowTooSmallError. ScreenedReplayBufferTrainer skips that batch's updates."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage
+    from torchrl.trainers import ReplayBufferTrainer
+
+    from ace_torchrl.data import ScreenedReplayBuffer, WindowTooSmallError
+    from ace_torchrl.envs import get_preset
+    from ace_torchrl.trainers import ScreenedReplayBufferTrainer
+    from ace_torchrl.trainers.replay import TRAINER_TAKES_SKIPPED_BATCHES
+
+    preset = get_preset("ablation").with_episodes(12)  # the change at episode 4
+    env = preset.make_env("vmas", num_envs=1, seed=0)
+    collector = Collector(env, None, frames_per_batch=25, total_frames=12 * 25)
+    param = torch.nn.Parameter(torch.zeros(()))
+    phases = []  # the phases each update's minibatch was played in
+
+    class Loss(torch.nn.Module):
+        def forward(self, td):
+            phases.append(td["phase"].unique().tolist())
+            return TensorDict({"loss_x": (param - 1) ** 2}, [])
+
+    trainer = Trainer(
+        collector=collector,
+        total_frames=12 * 25,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=Loss(),
+        optimizer=torch.optim.SGD([param], lr=0.1),
+        progress_bar=False,
+        save_trainer_file=None,
+    )
+    rb = ScreenedReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=32)
+    make = ReplayBufferTrainer if hook_class == "torchrl" else ScreenedReplayBufferTrainer
+    replay = make(rb, batch_size=32, flatten_tensordicts=True)
+    if hook_class == "screened" and not TRAINER_TAKES_SKIPPED_BATCHES:  # torchrl 0.11
+        with pytest.raises(RuntimeError, match=r"Trainer \(0\.11\.0\) fails on a batch with no"):
+            replay.register(trainer)  # refused before training: it could not skip a batch
+        return
+    replay.register(trainer)
+    hook = EnvChangeHook(
+        preset.schedule, env, collector=collector, on_change=lambda p, e: rb.mark_change()
+    )
+    hook.register(trainer)
+    if hook_class == "torchrl":
+        with pytest.raises(WindowTooSmallError):
+            trainer.train()
+        return
+    trainer.train()
+    assert hook.fired == [(1, 4)] and replay.skipped == 1  # 25 new transitions, then 50
+    assert phases[:4] == [[0]] * 4 and phases[4:] == [[1]] * 7  # no update in batch 5

@@ -1,5 +1,6 @@
-"""Trainer hooks: the environment-change hook."""
+"""Trainer hooks: the environment-change hook, and a replay hook for screened buffers."""
 
 from ace_torchrl.trainers.hooks import EnvChangeHook
+from ace_torchrl.trainers.replay import ScreenedReplayBufferTrainer
 
-__all__ = ["EnvChangeHook"]
+__all__ = ["EnvChangeHook", "ScreenedReplayBufferTrainer"]

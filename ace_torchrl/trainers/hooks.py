@@ -48,6 +48,15 @@ def _read(env: Any, name: str) -> Any:
     return values[0] if values and all(v == values[0] for v in values) else _MIXED
 
 
+def _set_phase(env: Any, phase: int) -> None:
+    """``env.set_phase(phase)``; a batched env that is not started yet is started first (its
+    workers do not exist before: a resume loads the hook's state before any rollout)."""
+    base = _batched(env)
+    if base is not None and base.is_closed:
+        base.start()
+    env.set_phase(phase)
+
+
 class EnvChangeHook(TrainerHookBase):
     """Switch a dynamic environment's phase on the episode count, exactly once per change.
 
@@ -154,7 +163,7 @@ class EnvChangeHook(TrainerHookBase):
         while (nxt := self.next_change) is not None and self.episodes >= nxt:
             phase = self.phase + 1
             self.fired.append((phase, self.episodes))
-            self.env.set_phase(phase)
+            _set_phase(self.env, phase)
             new.append(phase)
         if new:
             if self.collector is not None:
@@ -215,7 +224,7 @@ class EnvChangeHook(TrainerHookBase):
             current != target if isinstance(current, int) else current is _MIXED or bool(self.fired)
         )
         if stale:
-            self.env.set_phase(target)
+            _set_phase(self.env, target)
             if self.collector is not None:  # its worlds were reset in the old phase
                 self.collector.reset()
 
