@@ -459,3 +459,30 @@ def test_reset_parameters_recursive_resets_the_wrapped_networks():
     aw.reset_parameters_recursive()  # did nothing before
     after = list(ddpg.actor_network_params.values(True, True))
     assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True))
+
+
+def test_maddpg_imports_after_an_aw_loss_was_built():
+    """tensordict turns a class's out_keys list into a property at the first instance:
+    ``LOG_KEYS = tuple(AdaptiveWeightingLoss.out_keys)`` then raised a TypeError."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from torchrl.modules import Actor, ValueOperator\n"
+        "from torchrl.objectives import DDPGLoss\n"
+        "from ace_torchrl.objectives import AdaptiveWeightingLoss\n"
+        "class Q(torch.nn.Module):\n"
+        "    def __init__(self):\n"
+        "        super().__init__()\n"
+        "        self.net = torch.nn.Linear(5, 1)\n"
+        "    def forward(self, obs, act):\n"
+        "        return self.net(torch.cat([obs, act], -1))\n"
+        "q = ValueOperator(Q(), in_keys=['observation', 'action'])\n"
+        "AdaptiveWeightingLoss(DDPGLoss(Actor(torch.nn.Linear(3, 2)), q))\n"
+        "from ace_torchrl.experiments.maddpg import LOG_KEYS\n"
+        "print(LOG_KEYS[:2])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "('loss_actor', 'loss_value')"

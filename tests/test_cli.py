@@ -229,7 +229,7 @@ def test_ctrl_c_after_a_run_finished_says_so(tmp_path, capsys, monkeypatch):
                 "RUNS",
             ],
             "ace_torchrl.experiments.sweep.plan",
-            "before any run started",
+            "sweep stopped (a rerun skips the runs it finished)",
         ),
     ],
 )
@@ -247,3 +247,45 @@ def test_ctrl_c_in_a_report_or_a_sweeps_plan_is_one_line(
     err = capsys.readouterr().err
     assert err.startswith("ace-torchrl: interrupted: ") and words in err
     assert "Traceback" not in err and err.count("\n") == 1
+
+
+def test_ctrl_c_after_a_checkpoint_says_resume(tmp_path, capsys, monkeypatch):
+    """A second Ctrl-C while a stopped run cleans up (or any KeyboardInterrupt out of the loop
+    once a checkpoint exists) said "before training began; run the same command again",
+    which a rerun then refused: the directory holds a run to resume."""
+    from ace_torchrl.experiments.runner import Run
+
+    def interrupted(self, elapsed):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Run, "_summary", interrupted)  # after the loop's checkpoints
+    run_dir = tmp_path / "run"
+    assert main([*_train_argv(run_dir), "--checkpoint-every", "20"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == f"ace-torchrl: interrupted; resume with: ace-torchrl resume {run_dir}"
+    monkeypatch.undo()
+    assert main(["resume", str(run_dir)]) == 0 and (run_dir / "summary.json").exists()
+
+
+def test_a_signal_while_the_records_are_opened_stops_after_a_checkpoint(
+    tmp_path, capsys, monkeypatch
+):
+    """The handlers were installed after metrics.csv was opened: a Ctrl-C there left records
+    and no checkpoint, and neither a rerun nor a resume would take the directory."""
+    import os
+    import signal
+
+    from ace_torchrl.experiments import runner
+
+    opened = runner.open_metrics
+
+    def ctrl_c_then_open(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)
+        return opened(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "open_metrics", ctrl_c_then_open)
+    run_dir = tmp_path / "run"
+    assert main(_train_argv(run_dir)) == 130
+    assert f"resume with: ace-torchrl resume {run_dir}" in capsys.readouterr().err
+    monkeypatch.undo()
+    assert main(["resume", str(run_dir)]) == 0 and (run_dir / "summary.json").exists()

@@ -226,8 +226,12 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
         static = make(2, partial(make_tag_env, "vmas", num_envs=1))  # 1 phase
         static.reset()
         try:
-            with pytest.raises(ValueError, match="3 phases but env has 1"):
+            if batched == "serial":
+                with pytest.raises(ValueError, match="3 phases but env has 1"):
+                    EnvChangeHook(preset.schedule, static)
+            else:  # a worker process without the attribute would die answering: not asked
                 EnvChangeHook(preset.schedule, static)
+                assert static.rollout(2).batch_size == (2, 1, 2)  # its workers are alive
         finally:
             static.close()
     finally:

@@ -284,22 +284,20 @@ def _export_records(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parse(_parser(), argv)
+    args = None
     try:
+        args = _parse(_parser(), argv)  # (the parser imports the envs: seconds)
         return _main(args)
     except KeyboardInterrupt:  # outside a run's own handler: building it, a plan, a report
-        print(
-            f"ace-torchrl: interrupted: {args.command} stopped {_STOPPED_BEFORE[args.command]}; "
-            "run the same command again",
-            file=sys.stderr,
-        )
+        where = f"{args.command} stopped {_STOPPED[args.command]}; " if args else ""
+        print(f"ace-torchrl: interrupted: {where}run the same command again", file=sys.stderr)
         return 128 + signal.SIGINT
 
 
-_STOPPED_BEFORE = {  # where Ctrl-C outside a run's training loop leaves each command
+_STOPPED = {  # where Ctrl-C outside a run's training loop leaves each command
     "train": "before training began",
     "resume": "before training went on",
-    "sweep": "before any run started",
+    "sweep": "(a rerun skips the runs it finished)",
     "report": "before the report was complete",
     "report-index": "before the index was written",
     "export-records": "before every record was copied",
@@ -307,6 +305,7 @@ _STOPPED_BEFORE = {  # where Ctrl-C outside a run's training loop leaves each co
 
 
 def _main(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.checkpoint import latest_checkpoint
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
 
     quiet_torchrl_info()  # after the import: torchrl sets its logger up when imported
@@ -329,13 +328,14 @@ def _main(args: argparse.Namespace) -> int:
     except Interrupted as err:
         print(f"ace-torchrl: interrupted: {err}", file=sys.stderr)
         return 128 + err.signum
-    except KeyboardInterrupt:  # before the run's handler was installed, or after it finished
-        if not (run.run_dir / "summary.json").exists():
+    except KeyboardInterrupt:  # before the run's handler, or after it (a second signal)
+        if (run.run_dir / "summary.json").exists():
+            said = f" after the run finished; its records are in {run.run_dir}"
+        elif latest_checkpoint(run.run_dir) is not None:
+            said = f"; resume with: ace-torchrl resume {run.run_dir}"
+        else:
             raise
-        print(
-            f"ace-torchrl: interrupted after the run finished; its records are in {run.run_dir}",
-            file=sys.stderr,
-        )
+        print(f"ace-torchrl: interrupted{said}", file=sys.stderr)
         return 128 + signal.SIGINT
     except TrainingError as err:
         print(f"ace-torchrl: stopped: {err}", file=sys.stderr)

@@ -39,6 +39,7 @@ from ace_torchrl.modules import (
     JointSoftUpdate,
 )
 from ace_torchrl.objectives import AdaptiveWeightingLoss, TeamRewardBenchmarks
+from ace_torchrl.objectives.adaptive_weighting import AW_OUT_KEYS
 
 __all__ = ["MADDPG", "NonFiniteError"]
 
@@ -55,7 +56,7 @@ class NonFiniteError(FloatingPointError):
 
 #: The scalar entries of a loss output worth logging: the AW loss's outputs, a superset of
 #: plain DDPG's two losses (DDPGLoss's other outputs are per-sample tensors).
-LOG_KEYS = tuple(AdaptiveWeightingLoss.out_keys)
+LOG_KEYS = AW_OUT_KEYS  # (the class's out_keys is a property once one is built)
 
 
 class MADDPG:

@@ -274,8 +274,7 @@ class Run(Persistence, ChangeActions, Records):
         # trigger="detector" methods: a change detector per team, and the alarms' episodes
         self._change_detectors = {team: PageHinkley() for team in TEAMS.values()}
         self.detections: list[int] = []
-        # counters
-        self.episodes = 0
+        self.episodes = 0  # counters
         self.env_steps = 0
         self.updates = 0
         self._credit = 0.0
@@ -336,12 +335,14 @@ class Run(Persistence, ChangeActions, Records):
         """
         cfg = self.config
         total = self.schedule.num_episodes
+        handlers = self._install_signal_handlers()  # before any record: a checkpoint first
         if self.metrics is None:
             try:  # a resume drops the rows after its checkpoint, which the logger has
                 self.metrics, through = open_metrics(
                     self.run_dir, METRIC_COLUMNS, self._metrics_keep_rows, log_destination(cfg)
                 )
             except OSError as err:
+                restore_signal_handlers(handlers)
                 unlock_run_dir(self.__dict__.pop("_run_lock", None))
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
             if self.logger is not None and through is not None:
@@ -349,7 +350,6 @@ class Run(Persistence, ChangeActions, Records):
         progress = _progress(total, enabled=cfg.progress, initial=self.episodes)
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
-        handlers = self._install_signal_handlers()
         summary_path = self.run_dir / "summary.json"
         try:
             if self.episodes >= total and summary_path.exists():  # resumed after its end

@@ -61,6 +61,17 @@ _DELEGATED = (
     "target_value_network_params",
 )
 _STAT_KEYS = ("q05", "q50", "q95", "low_frac", "high_frac")
+#: What the wrapper adds to the wrapped loss's outputs (without the per-team statistics).
+AW_OUT_KEYS: tuple[str, ...] = (
+    "loss_actor",
+    "loss_value",
+    "aw_active",
+    "aw_benchmark",
+    "weight_mean",
+    "weight_abs_mean",
+    "weight_redrawn_frac",
+    *(f"weight_{k}" for k in _STAT_KEYS),
+)
 
 
 def _rew_key(reward_key: NestedKey, kind: str) -> NestedKey:
@@ -175,16 +186,7 @@ class AdaptiveWeightingLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = [  # noqa: RUF012 (TorchRL's LossModule convention)
-        "loss_actor",
-        "loss_value",
-        "aw_active",
-        "aw_benchmark",
-        "weight_mean",
-        "weight_abs_mean",
-        "weight_redrawn_frac",
-        *(f"weight_{k}" for k in _STAT_KEYS),
-    ]
+    out_keys = list(AW_OUT_KEYS)  # noqa: RUF012 (TorchRL's LossModule convention)
 
     def __init__(
         self,
@@ -241,7 +243,7 @@ class AdaptiveWeightingLoss(LossModule):
         # the wrapped loss's own keys (pred_value...) too, and the per-team statistics: what
         # forward writes, so that select_out_keys can keep or drop any of them
         wrapped = getattr(loss, "out_keys_source", loss.out_keys)
-        keys = list(dict.fromkeys([*wrapped, *type(self)._out_keys, *self.stat_keys]))
+        keys = list(dict.fromkeys([*wrapped, *AW_OUT_KEYS, *self.stat_keys]))
         self._out_keys = keys  # the source list (older tensordicts set it only once)
         self.out_keys = keys
 

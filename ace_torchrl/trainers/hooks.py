@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.trainers import TrainerHookBase
 
@@ -33,13 +33,14 @@ def _batched(env: Any) -> BatchedEnvBase | None:
 
 
 def _read(env: Any, name: str) -> Any:
-    """``env.<name>``, or ``None`` where it has none. Of a batched env, which answers with
+    """``env.<name>``, or ``None`` where it has none. Of a ``SerialEnv``, which answers with
     one value per worker: the value they share, ``_MIXED`` where they differ, ``None`` while
-    it is not started (its workers do not answer until then)."""
+    it is not started (its workers do not exist until then). A ``ParallelEnv`` is not asked:
+    a worker process that lacks the attribute dies answering, and takes the env with it."""
     base = _batched(env)
     if base is None:
         return getattr(env, name, None)
-    if base.is_closed:
+    if base.is_closed or not isinstance(base, SerialEnv):
         return None
     try:
         values = list(getattr(base, name))  # a list, or ParallelEnv's dispatcher of one
@@ -70,7 +71,8 @@ class EnvChangeHook(TrainerHookBase):
         schedule: the change schedule.
         env: anything with ``set_phase(int)`` (``make_tag_env``'s envs; a ``TransformedEnv``
             forwards it, and a ``SerialEnv`` or ``ParallelEnv`` of them sets it in every
-            worker). Where it says its ``phases``, the schedule must not walk past them.
+            worker). Where it says its ``phases``, the schedule must not walk past them (a
+            ``ParallelEnv``'s workers are not asked: set only, as an env that does not say).
 
     Keyword Args:
         on_change: callables ``f(phase, episodes)`` run after the switch, in order.
