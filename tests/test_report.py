@@ -665,3 +665,16 @@ def test_evaluation_rows_out_of_order_are_a_corrupt_run(tree):
     assert problems["ma-d/seed0"] == (
         "corrupt: metrics.csv's train rows are not in increasing episodes"
     )
+
+
+def test_runs_evaluated_only_after_the_change_have_no_shape(tree):
+    """The shape reads the curve up to the first change: with no evaluation there it raised
+    an IndexError."""
+    from ace_torchrl.experiments.report.build import _shape
+    from ace_torchrl.experiments.report.runs import load_runs
+
+    _, records = load_runs(tree)
+    for r in records:
+        late = r.eval["episodes"] > CHANGE
+        r.eval = {k: v[late] for k, v in r.eval.items()}
+    assert _shape(records) == {}

@@ -212,3 +212,29 @@ def test_records_are_on_the_disk_before_the_checkpoints_that_could_rewrite_them_
         ("fsync", "run"),
         ("remove", "checkpoints"),
     ]
+
+
+def test_a_resume_that_cannot_write_its_new_bookkeeping_is_refused_and_lets_go(
+    tmp_path, monkeypatch
+):
+    """The rewrite of config.json comes after the run is built: a full disk there let an
+    OSError out with the collector (and a wandb run) left open. It is a ConfigError, the
+    lock is released, config.json is as it was, and a plain resume then goes on."""
+    import errno
+
+    run_dir = tmp_path / "run"
+    _stopped_at_20(run_dir)
+    before = (run_dir / "config.json").read_bytes()
+    written = persistence.write_atomic
+
+    def full(path, text):
+        if Path(path).name == "config.json":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return written(path, text)
+
+    monkeypatch.setattr(persistence, "write_atomic", full)
+    with pytest.raises(ConfigError, match=r"config.json' with the new bookkeeping .*nothing was"):
+        Run.resume(run_dir, bookkeeping={"wandb_project": "elsewhere"})
+    monkeypatch.undo()
+    assert (run_dir / "config.json").read_bytes() == before
+    assert Run.resume(run_dir).run().summary["episodes"] > 20  # the lock was let go

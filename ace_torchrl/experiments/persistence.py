@@ -366,7 +366,16 @@ class Persistence:
             # resume leaves it as it was)
             saved = json.loads((run_dir / "config.json").read_text())
             saved.update({k: getattr(config, k) for k in bookkeeping})
-            write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
+            try:
+                write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
+            except OSError as err:  # a full disk: what was built is let go, the file kept
+                run.collector.shutdown()
+                if run.logger is not None:
+                    run.logger.finish()
+                raise ConfigError(
+                    f"could not write {str(run_dir / 'config.json')!r} with the new bookkeeping "
+                    f"({io_reason(err)}); nothing was resumed"
+                ) from err
         (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
         return run
 

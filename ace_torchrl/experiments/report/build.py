@@ -234,6 +234,8 @@ def _shape(records: list[RunRecord]) -> dict[str, Any]:
         x = records[0].eval["episodes"][:n]
         y = np.nanmean(np.stack([r.eval[team][:n] for r in records]), 0)
         pre = x <= (first_change or x[-1])
+        if not pre.any():  # no evaluation before the first change: no shape to give
+            continue
         i = int(np.nanargmax(np.where(pre, y, -np.inf)))
         peak, at_change = float(y[i]), float(y[pre][-1])
         span = float(np.nanmax(y[pre]) - np.nanmin(y[pre]))
