@@ -678,3 +678,27 @@ def test_runs_evaluated_only_after_the_change_have_no_shape(tree):
         late = r.eval["episodes"] > CHANGE
         r.eval = {k: v[late] for k, v in r.eval.items()}
     assert _shape(records) == {}
+
+
+def test_a_ratio_to_a_baseline_near_0_cannot_be_judged(tmp_path):
+    """MA-D's levels -1.4 to 1.6 (mean 0.1), ACE-D's 5 above on every seed: the ratio's
+    resampled denominators come near 0 and, divided by their size, make it huge and
+    positive, so its interval cleared 25% and the claim read "supported"."""
+    from ace_torchrl.metrics import paired_difference
+
+    root = tmp_path / "ablation"
+    for label, level in (("ma-d", -1.4), ("ace-d", 3.6)):
+        for seed in range(4):
+            write_run(root, label, seed, curve(level, 1000.0, seed))
+    (claim,) = [c for c in build_report(root)["claims"] if c["key"] == "reward"]
+    stat = claim["stat"]
+    assert stat["low"] > 0.25  # what "supported" was read from
+    assert stat["baseline"]["low"] < 0 < stat["baseline"]["high"]
+    assert claim["verdict"] == "cannot be judged"
+    assert claim["reason"].startswith("the baseline's level is not told from 0, its 95% interval")
+    # a baseline clear of 0: judged as before
+    clear = paired_difference(
+        {0: 12.0, 1: 13.0, 2: 14.0}, {0: 9.0, 1: 10.0, 2: 11.0}, relative=True
+    )
+    assert clear["baseline"]["low"] > 0 and clear["low"] > 0
+    assert "baseline" not in paired_difference({0: 1.0, 1: 2.0}, {0: 0.5, 1: 1.0})

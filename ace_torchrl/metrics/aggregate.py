@@ -75,7 +75,10 @@ def paired_difference(
     ``x`` and ``y`` map seed -> value (``None`` or NaN: that seed has no value and the pair
     is left out; ``n`` counts the pairs and ``seeds`` names them). ``relative``: the
     relative difference of the means, ``(mean(x) - mean(y)) / |mean(y)|`` (the paper's
-    growth rates and sigma), else the mean of the per-seed differences.
+    growth rates and sigma), else the mean of the per-seed differences. A relative one also
+    gives ``baseline``, the 95% interval of ``mean(y)`` over the same seeds: where it holds 0,
+    resampled denominators near 0 make the ratio's interval meaningless (a verdict then
+    cannot be drawn from it).
 
     Examples:
         >>> d = paired_difference({0: 3.0, 1: 5.0, 2: 4.0}, {0: 1.0, 1: 2.0, 2: 2.0})
@@ -121,6 +124,9 @@ def paired_difference(
         )
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
         out["low"], out["high"] = (low, high) if np.isfinite([low, high]).all() else (None, None)
+        if relative:
+            base = mean_ci(b.tolist())
+            out["baseline"] = {"low": base.get("low"), "high": base.get("high")}
     elif len(seeds) >= 2:
         out["low"] = out["high"] = out["mean"]
     return out

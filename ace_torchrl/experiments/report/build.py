@@ -80,6 +80,14 @@ def _verdict(stat: dict[str, Any], threshold: float, *, at_most: bool = False) -
             " 95% interval is the seeds' range"
         )
         return {"verdict": "cannot be judged", "reason": why}
+    base = stat.get("baseline") or {}
+    b_low, b_high = base.get("low"), base.get("high")
+    if b_low is not None and b_high is not None and b_low <= 0 <= b_high:
+        why = (
+            f"the baseline's level is not told from 0, its 95% interval [{b_low:.3f}, "
+            f"{b_high:.3f}] holding 0: a ratio to it has no meaningful interval"
+        )
+        return {"verdict": "cannot be judged", "reason": why}
     if at_most:  # the claim is "value <= threshold"
         if high <= threshold:
             return {"verdict": "supported", "reason": ""}
