@@ -127,3 +127,31 @@ def test_a_diverged_run_is_recorded_and_the_rebuilt_report_still_names_it(tree, 
     export_records(tree, out, overwrite=True)
     kept = sorted(p.name for p in (out / "ace-d" / "seed4").iterdir())
     assert kept == sorted(RECORD_FILES)
+
+
+def test_a_link_or_a_file_in_out_is_refused_before_anything_is_written(tree, tmp_path):
+    """A label folder in out that linked into runs_dir made --overwrite replace the source
+    run's own records; a file where a folder goes failed midway, after earlier copies."""
+    out = tmp_path / "records"
+    out.mkdir()
+    (out / "ma-d").symlink_to(tree / "ma-s", target_is_directory=True)
+    source = (tree / "ma-s" / "seed0" / "metrics.csv").read_bytes()
+    with pytest.raises(ConfigError, match=r"ma-d' is a link, or leads into runs_dir"):
+        export_records(tree, out, overwrite=True)
+    assert (tree / "ma-s" / "seed0" / "metrics.csv").read_bytes() == source
+    (out / "ma-d").unlink()
+    (out / "ma-s").write_text("")  # a file where ma-s's folder goes
+    with pytest.raises(ConfigError, match=r"ma-s' is a file where ma-s/seed0's folder goes"):
+        export_records(tree, out)
+    assert sorted(p.name for p in out.iterdir()) == ["ma-s"]  # nothing was copied first
+
+
+def test_a_cell_that_is_no_number_makes_its_run_corrupt_not_the_tree(tree, tmp_path, capsys):
+    """float() of a cell ran outside the run's own checks: a NUL tail in one run's
+    metrics.csv stopped export-records and report with a traceback."""
+    with open(tree / "ma-d" / "seed9" / "metrics.csv", "ab") as f:  # the partial run's
+        f.write(b"\0\0\0\0,1,2,3,4,5\n")
+    done = export_records(tree, tmp_path / "records")
+    assert "ma-d/seed0" in done.copied
+    problem = next(e["problem"] for e in build_report(tree)["excluded"] if e["run"] == "ma-d/seed9")
+    assert problem.startswith("corrupt: metrics.csv holds a value that is not a number")

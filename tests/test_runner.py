@@ -20,7 +20,7 @@ from ace_torchrl.experiments import (
     register,
 )
 from ace_torchrl.experiments.methods import Method
-from ace_torchrl.experiments.runner import METRIC_COLUMNS
+from ace_torchrl.experiments.runner import METRIC_COLUMNS, TrainingError
 
 
 def tiny(tmp_path, **overrides) -> TrainConfig:
@@ -385,3 +385,90 @@ def test_a_runs_peak_memory_is_its_own_not_its_parents():
     own, inherited = map(float, out.stdout.split())
     assert inherited > 1500  # the parent's peak, carried over
     assert 10 < own < inherited - 500  # the child's own
+
+
+@pytest.mark.parametrize("url", ["http://localhost:notaport", "http://[::1", "https://h:99999"])
+def test_a_malformed_wandb_base_url_is_offline_not_a_crash(url, monkeypatch):
+    """``urlsplit(...).port`` raised ValueError while the run was built: a traceback."""
+    from ace_torchrl.experiments.recording import wandb_online
+
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.setenv("WANDB_API_KEY", "k")
+    monkeypatch.setenv("WANDB_BASE_URL", url)
+    assert wandb_online(timeout=0.5) is False
+
+
+def test_the_config_reaches_a_logger_as_scalars_and_a_failure_there_spares_the_metrics():
+    """TensorBoard's add_hparams takes scalars and strings only: num_cells (a list) and
+    env_options (a dict) raised, and the failure silenced every metric after it."""
+    from ace_torchrl.experiments import TrainConfig
+    from ace_torchrl.experiments.recording import SafeLogger
+
+    class AddHparams:  # as torch.utils.tensorboard's SummaryWriter.add_hparams checks them
+        def __init__(self):
+            self.hparams, self.metrics = None, []
+
+        def log_hparams(self, cfg):
+            for k, v in cfg.items():
+                if v is not None and not isinstance(v, (bool, int, float, str, torch.Tensor)):
+                    raise ValueError(f"{k}: value should be one of int, float, str, bool")
+            self.hparams = cfg
+
+        def log_metrics(self, metrics, step=None):
+            self.metrics.append((dict(metrics), step))
+
+    inner = AddHparams()
+    logger = SafeLogger(inner)
+    cfg = TrainConfig(preset="ablation", method="ma-d", env_options={"mpe_faithful": True})
+    logger.log_hparams(cfg.to_dict())
+    assert json.loads(inner.hparams["num_cells"]) == list(cfg.num_cells)
+    assert json.loads(inner.hparams["env_options"]) == {"mpe_faithful": True}
+    assert inner.hparams["seed"] == cfg.seed and inner.hparams["wandb_group"] is None
+
+    def refuses(cfg):
+        raise RuntimeError("no hparams here")
+
+    inner.log_hparams = refuses
+    logger.log_hparams(cfg.to_dict())  # a warning, no more
+    logger.log_metrics({"train/a": 1.0}, step=10)
+    assert inner.metrics == [({"train/a": 1.0}, 10)]
+
+
+def test_a_metrics_tail_cut_by_a_crash_is_no_step_and_a_damaged_file_lets_go(tmp_path, monkeypatch):
+    """A resume noted the steps of the rows it dropped with int(): a NUL tail (a power loss)
+    raised ValueError, every time, and the run directory's lock was never released."""
+    from ace_torchrl.experiments import runner
+    from ace_torchrl.experiments.recording import open_metrics
+
+    run_dir = tmp_path / "rows"
+    run_dir.mkdir()
+    with open(run_dir / "metrics.csv", "wb") as f:
+        f.write(b"episodes,x\n10,1\n20,2\n30,3\n" + b"\0" * 16)
+    metrics, through = open_metrics(run_dir, ["episodes", "x"], 1, {"logger": "csv"})
+    metrics.close()
+    assert through == 30  # the rows' own steps; the tail is none
+    assert (run_dir / "metrics.csv").read_text().splitlines() == ["episodes,x", "10,1"]
+
+    def damaged(*args, **kwargs):
+        raise ValueError("a file damaged past parsing")
+
+    run = Run(tiny(tmp_path / "damaged"))
+    monkeypatch.setattr(runner, "open_metrics", damaged)
+    with pytest.raises(TrainingError, match=r"could not open metrics.csv \(ValueError: a file"):
+        run.run()
+    monkeypatch.undo()
+    assert Run(tiny(tmp_path / "damaged")).run().summary["episodes"] > 0  # lock released
+
+
+def test_a_wandb_group_on_a_resume_is_the_same_destination(tmp_path):
+    """wandb finds a run by project and id: a resume that set the group (as a sweep's rerun
+    may) reset the mark, and the replayed steps were sent twice."""
+    from ace_torchrl.experiments import TrainConfig
+    from ace_torchrl.experiments.recording import log_destination, logged_through
+
+    cfg = TrainConfig(preset="ablation", method="ma-d", logger="wandb")
+    assert logged_through(tmp_path, log_destination(cfg), [30, 40]) == 40
+    grouped = cfg.replace(wandb_group="ablation")
+    assert logged_through(tmp_path, log_destination(grouped), [30]) == 40
+    elsewhere = cfg.replace(wandb_project="other")
+    assert logged_through(tmp_path, log_destination(elsewhere), [30]) is None  # has none

@@ -183,8 +183,11 @@ def remove_checkpoints(run_dir: Path) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
-def io_reason(err: OSError) -> str:
-    """An I/O error in a few words: "the disk is full", or its own message."""
+def io_reason(err: Exception) -> str:
+    """An I/O error in a few words: "the disk is full", or its own message (another error:
+    its type and message, e.g. a file damaged past parsing)."""
+    if not isinstance(err, OSError):
+        return f"{type(err).__name__}: {err}"
     return "the disk is full" if err.errno == errno.ENOSPC else err.strerror or str(err)
 
 

@@ -268,9 +268,14 @@ def _report_index(args: argparse.Namespace) -> int:
 
 
 def _export_records(args: argparse.Namespace) -> int:
+    from ace_torchrl.experiments.checkpoint import io_reason
     from ace_torchrl.experiments.records import export_records
 
-    done = export_records(args.runs_dir, args.out, overwrite=args.overwrite)
+    try:
+        done = export_records(args.runs_dir, args.out, overwrite=args.overwrite)
+    except OSError as err:  # a full disk, say: the records written so far are whole files
+        print(f"ace-torchrl: error: export-records: {io_reason(err)}", file=sys.stderr)
+        return 1
     print(
         f"records: {len(done.copied)} copied, {len(done.unchanged)} unchanged, "
         f"{len(done.unfinished)} unfinished (not copied)"

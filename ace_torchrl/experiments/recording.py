@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -149,7 +150,18 @@ class SafeLogger:
             self._guard("log_metrics", dict(metrics), step=step)
 
     def log_hparams(self, cfg: Mapping[str, Any]) -> None:
-        self._guard("log_hparams", dict(cfg))
+        """The config, its lists and dicts as JSON text (TensorBoard's ``add_hparams`` takes
+        scalars and strings only). A failure here leaves the metrics logging."""
+        flat = {
+            k: v if v is None or isinstance(v, (bool, int, float, str)) else json.dumps(v)
+            for k, v in cfg.items()
+        }
+        if self._failed:
+            return
+        try:
+            self.logger.log_hparams(flat)
+        except Exception as err:  # the metrics matter more than the config's copy
+            _log.warning("logger %s could not log the config (%s)", type(self.logger).__name__, err)
 
     def finish(self) -> None:
         experiment = getattr(self.logger, "experiment", None)
@@ -165,11 +177,13 @@ LOGGED_THROUGH_FILE = "logged_through.json"
 
 
 def log_destination(config: Any) -> dict[str, Any]:
-    """Where a run's logger sends its steps: the kind, and for wandb the project and group
-    (the run id is the run directory's own, :func:`wandb_run_id`)."""
+    """Where a run's logger sends its steps: the kind, and for wandb the project (the run id
+    is the run directory's own, :func:`wandb_run_id`)."""
     if config.logger != "wandb":
         return {"logger": config.logger}
-    return {"logger": "wandb", "project": config.wandb_project, "group": config.wandb_group}
+    # wandb finds a run by project and id (the run directory's): its group, a display field
+    # (None is the preset), does not make another destination
+    return {"logger": "wandb", "project": config.wandb_project}
 
 
 def logged_through(
@@ -181,13 +195,14 @@ def logged_through(
     A resume plays again the steps after its checkpoint (``replayed``: those of the rows it
     dropped from ``metrics.csv``). The mark is the highest step ever replayed for this
     destination, so a second crash before the next checkpoint still skips what the first
-    attempt sent. A resume that logs somewhere else (another ``logger``, ``wandb_project`` or
-    ``wandb_group``) starts the mark afresh: the new destination has none of those steps.
+    attempt sent. A resume that logs somewhere else (another ``logger`` or ``wandb_project``)
+    starts the mark afresh: the new destination has none of those steps. Another
+    ``wandb_group`` is the same wandb run (wandb finds it by project and id).
 
     Examples:
         >>> import tempfile
         >>> run_dir = tempfile.mkdtemp()
-        >>> wandb = {"logger": "wandb", "project": "p", "group": "g"}
+        >>> wandb = {"logger": "wandb", "project": "p"}
         >>> logged_through(run_dir, wandb) is None  # a fresh run
         True
         >>> logged_through(run_dir, wandb, [30, 40])  # a crash at 40, resumed from 20
@@ -228,7 +243,10 @@ def open_metrics(
     through: list[int | None] = []
 
     def mark(dropped: list[dict[str, str]]) -> None:
-        replayed = [int(r["episodes"]) for r in dropped if r.get("episodes")]
+        replayed = []
+        for r in dropped:  # a tail cut by a crash (NUL bytes, half a row) is no step
+            with contextlib.suppress(TypeError, ValueError):
+                replayed.append(int(r["episodes"]))
         through.append(logged_through(run_dir, destination, replayed))
 
     metrics = MetricsCSV(Path(run_dir) / "metrics.csv", columns, keep_rows=keep_rows, on_drop=mark)
@@ -241,9 +259,13 @@ def wandb_online(timeout: float = 2.0) -> bool:
     """Whether wandb can log online: credentials exist and its server answers quickly."""
     if os.environ.get("WANDB_MODE", "").lower() in ("offline", "dryrun", "disabled"):
         return False
-    url = urllib.parse.urlsplit(os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai"))
-    host = url.hostname or "api.wandb.ai"
-    port = url.port or (80 if url.scheme == "http" else 443)  # a self-hosted server's own
+    try:
+        url = urllib.parse.urlsplit(os.environ.get("WANDB_BASE_URL", "https://api.wandb.ai"))
+        host = url.hostname or "api.wandb.ai"
+        port = url.port or (80 if url.scheme == "http" else 443)  # a self-hosted server's own
+    except ValueError as err:  # a malformed port or host: no server to reach
+        _log.warning("WANDB_BASE_URL is not a URL wandb can reach (%s); logging offline", err)
+        return False
     has_key = bool(os.environ.get("WANDB_API_KEY"))
     netrc = Path.home() / ".netrc"
     if not has_key and netrc.exists():  # `wandb login` writes the server's host there

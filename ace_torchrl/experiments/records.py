@@ -102,6 +102,14 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
     for r in kept:
         name = f"{r.label}/{r.path.name}"
         target = dst / r.label / r.path.name
+        for place in (target.parent, target):  # refused before anything is written
+            if place.exists() and not place.is_dir():
+                raise ConfigError(f"out: {str(place)!r} is a file where {name}'s folder goes")
+            if place.is_symlink() or a in place.resolve().parents or place.resolve() == a:
+                raise ConfigError(  # with overwrite, it wrote into runs_dir's own records
+                    f"out: {str(place)!r} is a link, or leads into runs_dir: an export writes "
+                    "into folders of its own"
+                )
         files = RECORD_FILES if r.usable else (*RECORD_FILES[:-1], DIVERGED_FILE)
         data = {f: (r.path / f).read_bytes() for f in files}
         old = {

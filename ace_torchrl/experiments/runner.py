@@ -341,7 +341,7 @@ class Run(Persistence, ChangeActions, Records):
                 self.metrics, through = open_metrics(
                     self.run_dir, METRIC_COLUMNS, self._metrics_keep_rows, log_destination(cfg)
                 )
-            except OSError as err:
+            except Exception as err:  # a full disk, or a file damaged past its rows' parsing
                 restore_signal_handlers(handlers)
                 unlock_run_dir(self.__dict__.pop("_run_lock", None))
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err

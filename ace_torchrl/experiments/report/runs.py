@@ -115,9 +115,19 @@ def _read_run(path: Path, label: str) -> RunRecord:
     try:
         with open(path / "metrics.csv") as f:
             rows = list(csv.DictReader(f))
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError, csv.Error) as err:  # missing, a folder, not text
         rec.problem = f"corrupt: metrics.csv unreadable ({err})"
         return rec
+    try:
+        return _read_curves(rec, rows, path, seed)
+    except ValueError as err:  # a cell that is no number (a tail cut by a crash, say)
+        rec.problem = f"corrupt: metrics.csv holds a value that is not a number ({err})"
+        return rec
+
+
+def _read_curves(
+    rec: RunRecord, rows: list[dict[str, str]], path: Path, seed: int | None
+) -> RunRecord:
     need = ("episodes", "hunters_return", "prey_return", "eval_TT_hunters")
     if not rows or any(k not in rows[0] for k in need):
         rec.problem = "corrupt: metrics.csv lacks episodes, returns or the evaluation curve"
