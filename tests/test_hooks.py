@@ -212,6 +212,7 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
         EnvChangeHook(preset.schedule, env)  # not started: its workers cannot answer yet
         env.reset()  # started: its workers answer
         hook = EnvChangeHook(preset.schedule, env)
+        before = hook.state_dict()  # before the first change
         assert hook.step(preset.schedule.change_episodes[0]) == [1]
         assert list(env.phase) == [1, 1]
         saved = hook.state_dict()
@@ -219,6 +220,8 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
         assert list(env.phase) == [2, 2]
         hook.load_state_dict(saved)
         assert list(env.phase) == [1, 1]
+        hook.load_state_dict(before)  # rolled back: phase 0 again, in every worker
+        assert list(env.phase) == [0, 0]
         fresh = make(2, partial(preset.make_env, "vmas", num_envs=2, seed=0))  # not started:
         EnvChangeHook(preset.schedule, fresh).load_state_dict(saved)  # a resume's, before any
         assert list(fresh.phase) == [1, 1]  # rollout (its workers did not exist: recursion)

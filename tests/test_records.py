@@ -155,3 +155,18 @@ def test_a_cell_that_is_no_number_makes_its_run_corrupt_not_the_tree(tree, tmp_p
     assert "ma-d/seed0" in done.copied
     problem = next(e["problem"] for e in build_report(tree)["excluded"] if e["run"] == "ma-d/seed9")
     assert problem.startswith("corrupt: metrics.csv holds a value that is not a number")
+
+
+def test_damaged_bytes_name_the_file_they_are_in(tree):
+    """A summary.json that is not text was blamed on metrics.csv; a diverged.json that is
+    not text lost the run's "diverged" listing; an empty episode cell crashed the report."""
+    (tree / "ma-d" / "seed1" / "summary.json").write_bytes(b'{"episodes": \xff}')
+    partial = tree / "ma-d" / "seed9"  # no summary.json: diverged, its record damaged
+    (partial / "diverged.json").write_bytes(b"\xff\xfe")
+    cut = tree / "ma-s" / "seed2" / "metrics.csv"
+    head, *rows = cut.read_text().splitlines()
+    cut.write_text("\n".join([head, *rows, "," * head.count(",")]) + "\n")
+    problems = {e["run"]: e["problem"] for e in build_report(tree)["excluded"]}
+    assert problems["ma-d/seed1"] == "corrupt: summary.json is not JSON"
+    assert problems["ma-d/seed9"].startswith("diverged: ? at episode ?")
+    assert problems["ma-s/seed2"] == "corrupt: metrics.csv has a row without its episode count"

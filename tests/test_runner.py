@@ -425,6 +425,15 @@ def test_the_config_reaches_a_logger_as_scalars_and_a_failure_there_spares_the_m
     assert json.loads(inner.hparams["env_options"]) == {"mpe_faithful": True}
     assert inner.hparams["seed"] == cfg.seed and inner.hparams["wandb_group"] is None
 
+    class Wandb(AddHparams):  # keeps lists and dicts: given them as they are
+        def log_hparams(self, cfg):
+            self.hparams = cfg
+
+    structured = Wandb()
+    SafeLogger(structured).log_hparams(cfg.to_dict())
+    assert structured.hparams["num_cells"] == cfg.to_dict()["num_cells"]  # a list
+    assert structured.hparams["env_options"] == {"mpe_faithful": True}
+
     def refuses(cfg):
         raise RuntimeError("no hparams here")
 
@@ -469,6 +478,11 @@ def test_a_wandb_group_on_a_resume_is_the_same_destination(tmp_path):
     cfg = TrainConfig(preset="ablation", method="ma-d", logger="wandb")
     assert logged_through(tmp_path, log_destination(cfg), [30, 40]) == 40
     grouped = cfg.replace(wandb_group="ablation")
+    assert logged_through(tmp_path, log_destination(grouped), [30]) == 40
+    # a mark written before the group left the destination (2026-12-25) is kept too
+    (tmp_path / "logged_through.json").write_text(
+        json.dumps({"destination": {**log_destination(cfg), "group": None}, "through": 40})
+    )
     assert logged_through(tmp_path, log_destination(grouped), [30]) == 40
     elsewhere = cfg.replace(wandb_project="other")
     assert logged_through(tmp_path, log_destination(elsewhere), [30]) is None  # has none

@@ -150,17 +150,26 @@ class SafeLogger:
             self._guard("log_metrics", dict(metrics), step=step)
 
     def log_hparams(self, cfg: Mapping[str, Any]) -> None:
-        """The config, its lists and dicts as JSON text (TensorBoard's ``add_hparams`` takes
-        scalars and strings only). A failure here leaves the metrics logging."""
-        flat = {
-            k: v if v is None or isinstance(v, (bool, int, float, str)) else json.dumps(v)
-            for k, v in cfg.items()
-        }
+        """The config as it is (wandb keeps its lists and dicts), or, where the logger takes
+        scalars and strings only (TensorBoard's ``add_hparams``), with them as JSON text. A
+        failure here leaves the metrics logging."""
         if self._failed:
             return
+        cfg = dict(cfg)
         try:
-            self.logger.log_hparams(flat)
-        except Exception as err:  # the metrics matter more than the config's copy
+            self.logger.log_hparams(cfg)
+        except (TypeError, ValueError):
+            flat = {
+                k: v if v is None or isinstance(v, (bool, int, float, str)) else json.dumps(v)
+                for k, v in cfg.items()
+            }
+            try:
+                self.logger.log_hparams(flat)
+            except Exception as err:  # the metrics matter more than the config's copy
+                _log.warning(
+                    "logger %s could not log the config (%s)", type(self.logger).__name__, err
+                )
+        except Exception as err:
             _log.warning("logger %s could not log the config (%s)", type(self.logger).__name__, err)
 
     def finish(self) -> None:
@@ -189,7 +198,7 @@ def log_destination(config: Any) -> dict[str, Any]:
 def logged_through(
     run_dir: str | Path, destination: Mapping[str, Any], replayed: Sequence[int] = ()
 ) -> int | None:
-    """The last step that ``destination`` (the run's logger: kind, wandb project and group)
+    """The last step that ``destination`` (the run's logger: its kind, and wandb's project)
     already has, or ``None``; kept in ``RUN_DIR/logged_through.json`` (written atomically).
 
     A resume plays again the steps after its checkpoint (``replayed``: those of the rows it
@@ -220,7 +229,10 @@ def logged_through(
     except (OSError, ValueError):  # none yet (a fresh run, or one from an older version)
         saved = None
     if isinstance(saved, dict):
-        if saved.get("destination") != destination:
+        before = saved.get("destination")
+        if isinstance(before, dict) and before.get("logger") == "wandb":
+            before = {k: v for k, v in before.items() if k != "group"}  # kept until 2026-12-25
+        if before != destination:
             through = None  # another destination: it has none of the earlier steps
         elif isinstance(saved.get("through"), int):
             through = saved["through"] if through is None else max(saved["through"], through)

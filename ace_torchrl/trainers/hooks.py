@@ -23,6 +23,7 @@ __all__ = ["EnvChangeHook"]
 
 ChangeCallback = Callable[[int, int], None]  # (new phase index, episodes so far)
 _MIXED = object()  # the workers of a batched env disagree
+_UNASKED = object()  # a started ParallelEnv: its workers are not asked (see _read)
 
 
 def _batched(env: Any) -> BatchedEnvBase | None:
@@ -35,13 +36,15 @@ def _batched(env: Any) -> BatchedEnvBase | None:
 def _read(env: Any, name: str) -> Any:
     """``env.<name>``, or ``None`` where it has none. Of a ``SerialEnv``, which answers with
     one value per worker: the value they share, ``_MIXED`` where they differ, ``None`` while
-    it is not started (its workers do not exist until then). A ``ParallelEnv`` is not asked:
-    a worker process that lacks the attribute dies answering, and takes the env with it."""
+    it is not started (its workers do not exist until then). A started ``ParallelEnv`` is not
+    asked (``_UNASKED``): a worker process that lacks the attribute dies answering."""
     base = _batched(env)
     if base is None:
         return getattr(env, name, None)
-    if base.is_closed or not isinstance(base, SerialEnv):
+    if base.is_closed:
         return None
+    if not isinstance(base, SerialEnv):
+        return _UNASKED
     try:
         values = list(getattr(base, name))  # a list, or ParallelEnv's dispatcher of one
     except AttributeError:
@@ -115,7 +118,7 @@ class EnvChangeHook(TrainerHookBase):
         phases = _read(env, "phases")
         if phases is _MIXED:
             raise ValueError("env's workers play different phases lists: give them one")
-        if phases is not None and len(phases) < schedule.num_phases:
+        if phases is not None and phases is not _UNASKED and len(phases) < schedule.num_phases:
             raise ValueError(
                 f"the schedule walks through {schedule.num_phases} phases but env has {len(phases)}"
             )
@@ -220,11 +223,12 @@ class EnvChangeHook(TrainerHookBase):
         # before the first change loaded into a hook whose env has changed since (a rollback)
         target = self.fired[-1][0] if self.fired else 0
         current = _read(self.env, "phase")
-        # an env that does not say its phase is set only when a change had fired (workers
-        # in different phases are set)
-        stale = (
-            current != target if isinstance(current, int) else current is _MIXED or bool(self.fired)
-        )
+        # an env that does not say its phase is set only when a change had fired; workers in
+        # different phases, and a ParallelEnv's (unasked), are always set
+        if isinstance(current, int):
+            stale = current != target
+        else:
+            stale = current is _MIXED or current is _UNASKED or bool(self.fired)
         if stale:
             _set_phase(self.env, target)
             if self.collector is not None:  # its worlds were reset in the old phase

@@ -3,7 +3,6 @@ that every run followed the same protocol."""
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import itertools
 import json
@@ -93,8 +92,15 @@ class RunRecord:
         return list(itertools.pairwise(bounds))
 
 
+class _NotANumber(ValueError):
+    """A ``metrics.csv`` cell that is no number (a tail cut by a crash, say)."""
+
+
 def _column(rows: list[dict[str, str]], key: str) -> np.ndarray:
-    return np.array([float(r.get(key) or "nan") for r in rows])
+    try:
+        return np.array([float(r.get(key) or "nan") for r in rows])
+    except ValueError as err:
+        raise _NotANumber(f"{key}: {err}") from None
 
 
 def _read_run(path: Path, label: str) -> RunRecord:
@@ -120,7 +126,7 @@ def _read_run(path: Path, label: str) -> RunRecord:
         return rec
     try:
         return _read_curves(rec, rows, path, seed)
-    except ValueError as err:  # a cell that is no number (a tail cut by a crash, say)
+    except _NotANumber as err:
         rec.problem = f"corrupt: metrics.csv holds a value that is not a number ({err})"
         return rec
 
@@ -133,6 +139,9 @@ def _read_curves(
         rec.problem = "corrupt: metrics.csv lacks episodes, returns or the evaluation curve"
         return rec
     episodes = _column(rows, "episodes")
+    if not np.isfinite(episodes).all():  # a row cut short by a crash, say
+        rec.problem = "corrupt: metrics.csv has a row without its episode count"
+        return rec
     rec.train = {
         "episodes": episodes,
         "hunters": _column(rows, "hunters_return"),
@@ -151,15 +160,18 @@ def _read_curves(
         rec.summary = json.loads((path / "summary.json").read_text())
     except FileNotFoundError:
         rec.problem = f"partial: no summary.json ({int(episodes[-1])} episodes so far)"
-        with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
-            d = json.loads((path / DIVERGED_FILE).read_text())
+        if (path / DIVERGED_FILE).exists():
+            try:
+                d = json.loads((path / DIVERGED_FILE).read_text())
+            except (OSError, ValueError):  # not JSON, or not text
+                d = {}
             d = d if isinstance(d, dict) else {}  # a damaged record still says it diverged
             rec.diverged = d
             rec.problem = (
                 f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')} (update "
                 f"{d.get('updates', '?')}); the runner stopped there (no summary.json)"
             )
-    except json.JSONDecodeError:
+    except ValueError:  # not JSON (a UnicodeDecodeError too: not text)
         rec.problem = "corrupt: summary.json is not JSON"
     if rec.summary is not None and not isinstance(rec.summary, dict):
         rec.problem = f"corrupt: summary.json holds a {type(rec.summary).__name__}, not an object"
