@@ -128,8 +128,9 @@ class Persistence:
 
     def _check_buffer_fits(self) -> None:
         """Refuse a ``buffer_size`` whose transitions cannot fit in this machine's memory
-        (RAM and swap; a CUDA device's own on a CUDA run), before anything is written: the storage is allocated at the first
-        transition, and failed there with a traceback after the run directory was made.
+        (RAM and swap; a CUDA device's own on a CUDA run), before anything is written: the
+        storage is allocated at the first transition, and failed there with a traceback
+        after the run directory was made.
         Each transition is priced at its observations and actions alone (float32), about
         half of what the buffer stores, so no buffer that fits is refused."""
         where = "this machine's memory"

@@ -156,18 +156,17 @@ class SafeLogger:
         if self._failed:
             return
         cfg = dict(cfg)
-        try:
-            self.logger.log_hparams(cfg)
-        except (TypeError, ValueError):
-            flat = {
-                k: v if v is None or isinstance(v, (bool, int, float, str)) else json.dumps(v)
-                for k, v in cfg.items()
-            }
+        try:  # (the metrics matter more than the config's copy: a failure is a warning)
             try:
-                self.logger.log_hparams(flat)
-            except Exception as err:  # the metrics matter more than the config's copy
-                _log.warning(
-                    "logger %s could not log the config (%s)", type(self.logger).__name__, err
+                self.logger.log_hparams(cfg)
+            except (TypeError, ValueError):  # scalars and strings only
+                self.logger.log_hparams(
+                    {
+                        k: v
+                        if v is None or isinstance(v, (bool, int, float, str))
+                        else json.dumps(v)
+                        for k, v in cfg.items()
+                    }
                 )
         except Exception as err:
             _log.warning("logger %s could not log the config (%s)", type(self.logger).__name__, err)

@@ -105,7 +105,8 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
         for place in (target.parent, target):  # refused before anything is written
             if place.exists() and not place.is_dir():
                 raise ConfigError(f"out: {str(place)!r} is a file where {name}'s folder goes")
-            if place.is_symlink() or a in place.resolve().parents or place.resolve() == a:
+            real = place.resolve()
+            if place.is_symlink() or real == a or a in real.parents:
                 raise ConfigError(  # with overwrite, it wrote into runs_dir's own records
                     f"out: {str(place)!r} is a link, or leads into runs_dir: an export writes "
                     "into folders of its own"

@@ -46,7 +46,7 @@ def _read(env: Any, name: str) -> Any:
     if not isinstance(base, SerialEnv):
         return _UNASKED
     try:
-        values = list(getattr(base, name))  # a list, or ParallelEnv's dispatcher of one
+        values = list(getattr(base, name))  # one per worker
     except AttributeError:
         return None
     return values[0] if values and all(v == values[0] for v in values) else _MIXED
@@ -75,7 +75,7 @@ class EnvChangeHook(TrainerHookBase):
         env: anything with ``set_phase(int)`` (``make_tag_env``'s envs; a ``TransformedEnv``
             forwards it, and a ``SerialEnv`` or ``ParallelEnv`` of them sets it in every
             worker). Where it says its ``phases``, the schedule must not walk past them (a
-            ``ParallelEnv``'s workers are not asked: set only, as an env that does not say).
+            ``ParallelEnv``'s workers are not asked: a loaded state always sets their phase).
 
     Keyword Args:
         on_change: callables ``f(phase, episodes)`` run after the switch, in order.
