@@ -527,7 +527,7 @@ class _FakeLogger:
     """Stands in for the wandb logger: records what the run gives it."""
 
     def __init__(self, seen: list, **kwargs) -> None:
-        self.seen, self.finished = seen, 0
+        self.seen, self.finished = seen, []
         seen.append(self)
         self.kwargs = kwargs
 
@@ -537,8 +537,8 @@ class _FakeLogger:
     def log_scalar(self, name, value, step=None) -> None:
         pass
 
-    def finish(self) -> None:
-        self.finished += 1
+    def finish(self, exit_code: int = 0) -> None:
+        self.finished.append(exit_code)
 
 
 def test_a_resumed_wandb_run_continues_the_same_wandb_run(tmp_path, monkeypatch):
@@ -559,7 +559,7 @@ def test_a_resumed_wandb_run_continues_the_same_wandb_run(tmp_path, monkeypatch)
     ids = [logger.kwargs["run_id"] for logger in seen]
     assert len(ids) == 2 and ids[0] == ids[1] and len(ids[0]) >= 8
     assert (run_dir / "wandb_run_id").read_text().strip() == ids[0]
-    assert [logger.finished for logger in seen] == [1, 1]
+    assert [logger.finished for logger in seen] == [[0], [0]]  # once each, done
     Run(config(tmp_path / "other", logger="wandb"))
     assert seen[-1].kwargs["run_id"] != ids[0]  # another run, another id
     Run(config(tmp_path / "csv"))

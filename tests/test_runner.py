@@ -190,6 +190,7 @@ def test_ornstein_uhlenbeck_noise_option(tmp_path):
 def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.delenv("WANDB_SILENT", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc credentials
     import time
 
@@ -199,6 +200,9 @@ def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
     offline = list((result.run_dir / "wandb").glob("offline-run-*"))
     assert offline, list(result.run_dir.iterdir())
     assert (result.run_dir / "metrics.csv").exists()
+    # the process's environment as it was: WANDB_MODE=offline (TorchRL's "dryrun") stayed set,
+    # and every later run of the process, the user's own wandb.init too, was offline
+    assert "WANDB_MODE" not in os.environ and "WANDB_SILENT" not in os.environ
 
 
 def test_wandb_disabled_by_the_user_writes_no_wandb_files(tmp_path, monkeypatch):
@@ -486,3 +490,156 @@ def test_a_wandb_group_on_a_resume_is_the_same_destination(tmp_path):
     assert logged_through(tmp_path, log_destination(grouped), [30]) == 40
     elsewhere = cfg.replace(wandb_project="other")
     assert logged_through(tmp_path, log_destination(elsewhere), [30]) is None  # has none
+
+
+class _RunLog:
+    """A logger's experiment that records how its run ended (wandb's ``finish``)."""
+
+    def __init__(self):
+        self.exit_codes = []
+
+    def finish(self, exit_code=None):
+        self.exit_codes.append(exit_code)
+
+
+class _StandInLogger:
+    """A TorchRL logger that drops what it is given, around ``experiment``."""
+
+    def __init__(self, experiment):
+        self.experiment = experiment
+
+    def log_metrics(self, metrics, step=None):
+        pass
+
+    def log_scalar(self, name, value, step=None):
+        pass
+
+    def log_hparams(self, cfg):
+        pass
+
+
+def _logging_to(monkeypatch, experiment):
+    """Runs built from here log to a stand-in around ``experiment``."""
+    from ace_torchrl.experiments import runner
+    from ace_torchrl.experiments.recording import SafeLogger
+
+    monkeypatch.setattr(
+        runner, "make_logger", lambda *a, **k: SafeLogger(_StandInLogger(experiment))
+    )
+
+
+def _logged(monkeypatch, tmp_path, **overrides):
+    """A tiny run whose logger records how it ended; its experiment, and its collector's
+    shutdowns."""
+    experiment = _RunLog()
+    _logging_to(monkeypatch, experiment)
+    run = Run(tiny(tmp_path, logger="wandb", method="ma-d", **overrides))
+    monkeypatch.undo()
+    closed = []
+    shutdown = run.collector.shutdown
+    run.collector.shutdown = lambda *a, **k: (closed.append(True), shutdown(*a, **k))[1]
+    return run, experiment, closed
+
+
+def test_a_failed_run_ends_its_logger_failed_and_lets_go_of_its_env(tmp_path, monkeypatch):
+    """A run that raised (a NaN, metrics.csv that could not open) left its wandb run open and,
+    where metrics.csv failed, its collector too; the next run of the process logged there."""
+    from ace_torchrl.experiments import runner
+
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "done")
+    run.run()
+    assert experiment.exit_codes == [0] and closed == [True]
+
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "nan")
+    with torch.no_grad():
+        run.agent.critic.rest.weights[0][0, 0, 0] = float("inf")
+    with pytest.raises(TrainingError, match=r"became (nan|inf)"):
+        run.run()
+    assert experiment.exit_codes == [1] and closed == [True]
+
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "csv")
+
+    def damaged(*args, **kwargs):
+        raise ValueError("a file damaged past parsing")
+
+    monkeypatch.setattr(runner, "open_metrics", damaged)
+    with pytest.raises(TrainingError, match=r"could not open metrics\.csv"):
+        run.run()
+    assert experiment.exit_codes == [1] and closed == [True]
+    monkeypatch.undo()
+
+    import signal
+
+    from ace_torchrl.experiments.runner import Interrupted
+
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "stopped")
+    original = run._record_episodes
+
+    def stop(batch):  # what the signal handler does, after the first batch
+        run._stop = signal.SIGTERM
+        return original(batch)
+
+    run._record_episodes = stop
+    with pytest.raises(Interrupted):
+        run.run()
+    assert experiment.exit_codes == [128 + signal.SIGTERM] and closed == [True]
+
+    def refused(self, ckpt, state):
+        raise ConfigError("the checkpoint does not fit")
+
+    _logging_to(monkeypatch, experiment)
+    monkeypatch.setattr(Run, "_restore", refused)
+    with pytest.raises(ConfigError, match="does not fit"):
+        Run.resume(run.run_dir)
+    assert experiment.exit_codes == [128 + signal.SIGTERM, 1]  # the resumed run, refused
+
+
+def test_a_logger_run_ends_once_with_its_exit_code(caplog):
+    """wandb's finish gets the exit code; a writer without one (TensorBoard's) is closed, which
+    flushes it; a second finish does nothing, and a failing one is a warning."""
+    from ace_torchrl.experiments.recording import SafeLogger
+
+    class Holder:
+        def __init__(self, experiment):
+            self.experiment = experiment
+
+    wandb_run = _RunLog()
+    logger = SafeLogger(Holder(wandb_run))
+    logger.finish(130)
+    logger.finish(0)
+    assert wandb_run.exit_codes == [130]
+
+    class Writer:
+        closed = 0
+
+        def close(self):
+            Writer.closed += 1
+
+    SafeLogger(Holder(Writer())).finish(1)
+    assert Writer.closed == 1
+
+    class Broken:
+        def finish(self, exit_code=None):
+            raise OSError("disk full")
+
+    SafeLogger(Holder(Broken())).finish(1)
+    assert "could not finish (disk full)" in caplog.text
+
+
+def test_a_failed_wandb_run_leaves_the_next_run_of_the_process_its_own(tmp_path, monkeypatch):
+    """wandb.init returns the run still open in a script: after a run that diverged, the next
+    run of the same process (a loop over seeds) logged into the diverged run."""
+    import wandb
+
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    run = Run(tiny(tmp_path / "a", logger="wandb", method="ma-d"))
+    with torch.no_grad():
+        run.agent.critic.rest.weights[0][0, 0, 0] = float("inf")
+    with pytest.raises(TrainingError):
+        run.run()
+    assert wandb.run is None  # finished, not left for the next wandb.init to return
+    result = Run(tiny(tmp_path / "b", logger="wandb", method="ma-d")).run()
+    own = list((result.run_dir / "wandb").glob("offline-run-*"))
+    assert own and (result.run_dir / "wandb_run_id").read_text().strip() in own[0].name

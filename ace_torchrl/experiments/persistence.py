@@ -170,6 +170,25 @@ class Persistence:
         write_atomic(run_dir / "config.json", json.dumps(resolved, indent=2, sort_keys=True))
         return run_dir
 
+    def _release(self, exit_code: int) -> None:
+        """Let go what the run holds, of whatever was built: the collector's env, metrics.csv,
+        the logger's run (finished with ``exit_code``: 0 done, else failed, interrupted or
+        refused) and the run directory's lock. A failed run in a process that goes on (a
+        script's loop over seeds) must not leave its wandb run open: the next run's
+        ``wandb.init`` would return it and log there. ``exit_code`` 0 lets a failure to let
+        go raise; otherwise (another error is on its way) it is suppressed."""
+        parts = self.__dict__
+        try:
+            for name, close in (("collector", "shutdown"), ("metrics", "close")):
+                thing = parts.get(name)
+                if thing is not None:
+                    with contextlib.suppress(Exception) if exit_code else contextlib.nullcontext():
+                        getattr(thing, close)()
+            if parts.get("logger") is not None:
+                self.logger.finish(exit_code)
+        finally:
+            unlock_run_dir(parts.pop("_run_lock", None))
+
     def _record_divergence(self, err: Exception) -> None:
         """``diverged.json``: what turned non-finite, at which episode and update. A report
         lists the run as diverged, not as one still going; best effort (the run is failing
@@ -362,21 +381,24 @@ class Persistence:
             config = config.replace(**bookkeeping)
             validate(config)
         run = cls(config, _resuming=True)
-        run._restore(ckpt, state)
-        if rewrite:  # config.json says what the run now does, once it is resumed (a refused
-            # resume leaves it as it was)
-            saved = json.loads((run_dir / "config.json").read_text())
-            saved.update({k: getattr(config, k) for k in bookkeeping})
-            try:
-                write_atomic(run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True))
-            except OSError as err:  # a full disk: what was built is let go, the file kept
-                run.collector.shutdown()
-                if run.logger is not None:
-                    run.logger.finish()
-                raise ConfigError(
-                    f"could not write {str(run_dir / 'config.json')!r} with the new bookkeeping "
-                    f"({io_reason(err)}); nothing was resumed"
-                ) from err
+        try:  # a refused resume lets go what was built (the lock is resume()'s to let go)
+            run._restore(ckpt, state)
+            if rewrite:  # config.json says what the run now does, once it is resumed (a
+                # refused resume leaves it as it was)
+                saved = json.loads((run_dir / "config.json").read_text())
+                saved.update({k: getattr(config, k) for k in bookkeeping})
+                try:
+                    write_atomic(
+                        run_dir / "config.json", json.dumps(saved, indent=2, sort_keys=True)
+                    )
+                except OSError as err:  # a full disk: the file is kept as it was
+                    raise ConfigError(
+                        f"could not write {str(run_dir / 'config.json')!r} with the new "
+                        f"bookkeeping ({io_reason(err)}); nothing was resumed"
+                    ) from err
+        except BaseException:
+            run._release(1)
+            raise
         (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
         return run
 

@@ -17,7 +17,7 @@ import os
 import socket
 import urllib.parse
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +118,7 @@ class SafeLogger:
     def __init__(self, logger: Any) -> None:
         self.logger = logger
         self._failed = False
+        self._finished = False
         self._skip_through: int | None = None
 
     def skip_through(self, step: int) -> None:
@@ -171,13 +172,22 @@ class SafeLogger:
         except Exception as err:
             _log.warning("logger %s could not log the config (%s)", type(self.logger).__name__, err)
 
-    def finish(self) -> None:
+    def finish(self, exit_code: int = 0) -> None:
+        """End the logger's run, as TorchRL's ``Logger.shutdown`` does, with ``exit_code``
+        (wandb marks a run failed by any but 0): wandb's ``finish``, or a writer's ``close``
+        (TensorBoard's, which flushes). A run left open is the one the next ``wandb.init``
+        of the process returns: a later run there would log into it. Once; best effort."""
+        if self._finished:
+            return
+        self._finished = True
         experiment = getattr(self.logger, "experiment", None)
-        if experiment is not None and hasattr(experiment, "finish"):
-            try:
-                experiment.finish()
-            except Exception as err:  # pragma: no cover - best effort
-                _log.warning("logger finish failed: %s", err)
+        try:
+            if callable(getattr(experiment, "finish", None)):
+                experiment.finish(exit_code=exit_code)
+            elif callable(getattr(experiment, "close", None)):
+                experiment.close()
+        except Exception as err:  # a logger never fails a run, nor hides its error
+            _log.warning("logger %s could not finish (%s)", type(self.logger).__name__, err)
 
 
 #: Where a run keeps the last step its logger's destination has (:func:`logged_through`).
@@ -336,48 +346,80 @@ def make_logger(
         if os.environ.get("WANDB_MODE", "").lower() == "disabled":  # the user's own switch
             _log.info("wandb: WANDB_MODE=disabled; metrics.csv only")
             return None
-        import wandb
-
-        from ace_torchrl.compat import WandbLogger
-
-        offline = not wandb_online()
-        if offline:
-            os.environ["WANDB_MODE"] = "offline"
-            _log.info(
-                "wandb: no account or no network; logging offline (sync later with `wandb sync`)"
-            )
-        os.environ.setdefault("WANDB_SILENT", "true")
-
-        def start(offline: bool) -> WandbLogger:
-            return WandbLogger(
-                exp_name,
-                offline=offline,
-                save_dir=str(run_dir),
-                id=run_id,
-                project=project,
-                group=group,
-                job_type=job_type,
-                log_env_packages=False,
-                settings=wandb.Settings(init_timeout=60, silent=True),
-            )
-
-        try:
-            experiment = start(offline)
-        except Exception as err:  # a logger never stops a run: offline, then metrics.csv only
-            if offline:
-                _log.warning("wandb could not start (%s); metrics.csv only", err)
-                return None
-            _log.warning("wandb could not start online (%s); logging offline", err)
-            os.environ["WANDB_MODE"] = "offline"
-            try:
-                experiment = start(True)
-            except Exception as err2:
-                _log.warning("wandb could not start offline either (%s); metrics.csv only", err2)
-                return None
+        # wandb reads these at its init only; TorchRL's offline WandbLogger sets WANDB_MODE
+        # for the process: kept, one offline run (a network blip) made every later run of
+        # the process offline, and the user's own wandb.init after it
+        with _environment_kept("WANDB_MODE", "WANDB_SILENT"):
+            experiment = _start_wandb(exp_name, run_dir, project, group, job_type, run_id)
+        if experiment is None:
+            return None
         logger = SafeLogger(experiment)
     if config is not None:
         logger.log_hparams(config)
     return logger
+
+
+@contextlib.contextmanager
+def _environment_kept(*names: str) -> Iterator[None]:
+    """Put the environment variables ``names`` back as they were (unset: unset) on the way out."""
+    before = {name: os.environ.get(name) for name in names}
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def _start_wandb(
+    exp_name: str,
+    run_dir: Path,
+    project: str | None,
+    group: str | None,
+    job_type: str | None,
+    run_id: str | None,
+) -> Any:
+    """TorchRL's ``WandbLogger``: online where wandb can be reached, else offline; ``None``
+    (metrics.csv alone) where it cannot start at all."""
+    import wandb
+
+    from ace_torchrl.compat import WandbLogger
+
+    offline = not wandb_online()
+    if offline:
+        os.environ["WANDB_MODE"] = "offline"
+        _log.info("wandb: no account or no network; logging offline (sync later with `wandb sync`)")
+    os.environ.setdefault("WANDB_SILENT", "true")
+
+    def start(offline: bool) -> WandbLogger:
+        return WandbLogger(
+            exp_name,
+            offline=offline,
+            save_dir=str(run_dir),
+            id=run_id,
+            project=project,
+            group=group,
+            job_type=job_type,
+            log_env_packages=False,
+            settings=wandb.Settings(init_timeout=60, silent=True),
+        )
+
+    try:
+        experiment = start(offline)
+    except Exception as err:  # a logger never stops a run: offline, then metrics.csv only
+        if offline:
+            _log.warning("wandb could not start (%s); metrics.csv only", err)
+            return None
+        _log.warning("wandb could not start online (%s); logging offline", err)
+        os.environ["WANDB_MODE"] = "offline"
+        try:
+            experiment = start(True)
+        except Exception as err2:
+            _log.warning("wandb could not start offline either (%s); metrics.csv only", err2)
+            return None
+    return experiment
 
 
 def quiet_torchrl_info() -> None:

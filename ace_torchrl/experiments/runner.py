@@ -40,7 +40,6 @@ from ace_torchrl.experiments.change_actions import ChangeActions
 from ace_torchrl.experiments.checkpoint import (
     io_reason,
     remove_checkpoints,
-    unlock_run_dir,
     write_atomic,
 )
 from ace_torchrl.experiments.config import (
@@ -171,8 +170,8 @@ class Run(Persistence, ChangeActions, Records):
     def __init__(self, config: TrainConfig, *, _resuming: bool = False) -> None:
         try:
             self._build(config, _resuming)
-        except BaseException:  # the run directory's lock is released (it is held until run())
-            unlock_run_dir(self.__dict__.pop("_run_lock", None))
+        except BaseException:  # what was built is let go (the lock is held until run())
+            self._release(1)
             raise
 
     def _build(self, config: TrainConfig, _resuming: bool) -> None:
@@ -343,7 +342,7 @@ class Run(Persistence, ChangeActions, Records):
                 )
             except Exception as err:  # a full disk, or a file damaged past its rows' parsing
                 restore_signal_handlers(handlers)
-                unlock_run_dir(self.__dict__.pop("_run_lock", None))
+                self._release(1)
                 raise TrainingError(f"could not open metrics.csv ({io_reason(err)})") from err
             if self.logger is not None and through is not None:
                 self.logger.skip_through(through)
@@ -351,10 +350,10 @@ class Run(Persistence, ChangeActions, Records):
         start = last = time.perf_counter() - self._elapsed
         next_checkpoint = self._next_checkpoint()
         summary_path = self.run_dir / "summary.json"
+        exit_code = 1  # the logger's run ends failed unless the run gets to its end
         try:
             if self.episodes >= total and summary_path.exists():  # resumed after its end
-                if self.logger is not None:
-                    self.logger.finish()
+                exit_code = 0
                 return RunResult(self.run_dir, json.loads(summary_path.read_text()))
             # resumed at its end without its summary.json (deleted): no batch is played past
             # the schedule; the summary is written again (the final cross-play evaluated again)
@@ -401,6 +400,7 @@ class Run(Persistence, ChangeActions, Records):
                 regular = next_checkpoint is not None and self.episodes >= next_checkpoint
                 if self._stop is not None:  # no reset follows unless a regular one was due
                     path = self.checkpoint(replay_reset=not regular)
+                    exit_code = 128 + self._stop  # as the shell's for a signal (130: SIGINT)
                     raise Interrupted(self._stop, self.run_dir, path, self.episodes)
                 if regular:
                     self.checkpoint()
@@ -420,6 +420,7 @@ class Run(Persistence, ChangeActions, Records):
                 self.checkpoint(state=end_state)
             else:  # a finished run needs none (e.g. a sweep's, or the demo's)
                 remove_checkpoints(self.run_dir)
+            exit_code = 0
         except OSError as err:  # metrics.csv or summary.json: a full disk, say
             raise TrainingError(
                 f"could not write the run's records ({io_reason(err)}) at episode "
@@ -433,11 +434,7 @@ class Run(Persistence, ChangeActions, Records):
         finally:
             restore_signal_handlers(handlers)
             progress.close()
-            self.collector.shutdown()
-            self.metrics.close()
-            unlock_run_dir(self.__dict__.pop("_run_lock", None))
-        if self.logger is not None:
-            self.logger.finish()
+            self._release(exit_code)
         return RunResult(self.run_dir, summary)
 
     # --------------------------------------------------------------- the steps
