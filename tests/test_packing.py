@@ -192,3 +192,31 @@ def test_a_batch_sampled_from_another_buffer_reads_back_with_this_buffers_index(
     assert out["index"].tolist() == list(range(8))
     assert torch.equal(out["obs"], batch["obs"])
     assert [k for k, _, _ in rb.transform[0]._layout] == ["obs"]
+
+
+def test_a_groups_own_batch_dims_come_back_and_survive_the_state():
+    """TorchRL's multi-agent layout, a group ``[B, n_agents]``: unpacked, the group came back
+    ``[B]``, so per-agent operations (``unbind(1)``) failed or acted on another dimension."""
+    gen = torch.Generator().manual_seed(0)
+    data = TensorDict(
+        {
+            "agents": TensorDict(
+                {"obs": torch.randn(6, 3, 4, generator=gen), "inner": {"x": torch.ones(6, 3, 2)}},
+                [6, 3],
+            ),
+            "next": {"agents": TensorDict({"reward": torch.randn(6, 3, 1, generator=gen)}, [6, 3])},
+        },
+        [6],
+    )
+    data["agents", "inner"].batch_size = [6, 3, 2]  # a group inside a group, deeper still
+    rb = buffer()
+    rb.extend(data)
+    back = rb.storage.get(torch.arange(6))
+    back = rb.transform[0](back)
+    assert back["agents"].batch_size == (6, 3) and back["next", "agents"].batch_size == (6, 3)
+    assert back["agents", "inner"].batch_size == (6, 3, 2) and back["next"].batch_size == (6,)
+    assert (back.exclude("index") == data).all()
+    fresh = PackTransitions()
+    fresh.load_state_dict(rb.transform[0].state_dict())
+    assert fresh(rb.storage.get(torch.arange(6)))["next", "agents"].batch_size == (6, 3)
+    assert len(rb.sample(4)["agents"].unbind(1)) == 3

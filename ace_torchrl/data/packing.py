@@ -81,6 +81,8 @@ class PackTransitions(Transform):
             unravel_key(k): torch.as_tensor(m, dtype=torch.bool) for k, m in (zeros or {}).items()
         }
         self._layout: list[tuple[NestedKey, tuple[int, ...], torch.dtype]] | None = None
+        # nested tensordicts with batch dims of their own (a TorchRL group's [B, n_agents])
+        self._groups: list[tuple[NestedKey, tuple[int, ...]]] = []
         self._bitpack = True  # False: a state saved before bit-packing (one float per flag)
         self._row_dtype = torch.float32  # float64 when a leaf is (learned with the layout)
 
@@ -96,6 +98,14 @@ class PackTransitions(Transform):
                     f"PackTransitions: {key!r} is {dtype}, which a real row cannot hold; "
                     "store it without PackTransitions"
                 )
+        self._groups = sorted(  # parents first: each is made inside the one above it
+            (
+                (key, tuple(value.batch_size[ndim:]))
+                for key, value in td.items(include_nested=True)
+                if isinstance(value, TensorDictBase) and value.batch_dims > ndim
+            ),
+            key=lambda group: len(unravel_key(group[0])) if isinstance(group[0], tuple) else 1,
+        )
         wide = any(dtype == torch.float64 for _, _, dtype in layout)
         self._row_dtype = torch.float64 if wide else torch.float32
         self._layout = layout
@@ -204,6 +214,8 @@ class PackTransitions(Transform):
         sizes, n_bits = self._sizes()
         start = sum(sizes)
         bits = self._unpack_bits(packed[..., start:], n_bits) if n_bits else None
+        for key, dims in self._groups:  # their batch dims, as they were stored
+            out.set(key, TensorDict({}, batch_size=(*lead, *dims), device=out.device))
         start, bit = 0, 0
         for (key, shape, dtype), size in zip(self._layout, sizes, strict=True):
             numel = math.prod(shape)
@@ -235,7 +247,8 @@ class PackTransitions(Transform):
             "packed_key": self.packed_key,
             "zeros": dict(self._zeros),
             "row_dtype": self._row_dtype,
-            "version": 3,
+            "groups": list(self._groups),
+            "version": 4,
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -244,3 +257,4 @@ class PackTransitions(Transform):
         self.packed_key = state["packed_key"]
         self._zeros = dict(state.get("zeros", {}))
         self._row_dtype = state.get("row_dtype", torch.float32)  # earlier states: float32
+        self._groups = list(state.get("groups", []))  # earlier states: the root's batch only
