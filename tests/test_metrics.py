@@ -138,6 +138,8 @@ class TestSteadyState:
             steady_state(EP, settling(), change=0, window=0)
         with pytest.raises(ValueError, match="same length"):
             steady_state(EP, settling()[:-1], change=0)
+        with pytest.raises(ValueError, match="min_points must be >= 1 point, got 0"):
+            steady_state([], [], change=0, min_points=0)  # a NumPy error on no points before
 
     def test_smooth_is_trailing(self):
         assert smooth([1, 3, 5, 7], 3).tolist() == [1.0, 2.0, 3.0, 5.0]
@@ -208,6 +210,9 @@ class TestPageHinkley:
     def test_matching(self):
         m = match_detections([3_000, 10_500, 12_000, 41_000], [10_000, 35_000], max_delay=5_000)
         assert m == {"delays": [500], "missed": 1, "false_alarms": 3}
+        # two alarms at one episode: the second is a false one (it was counted as matched)
+        m = match_detections([10_500, 10_500, 41_000], [10_000, 35_000], max_delay=5_000)
+        assert m == {"delays": [500], "missed": 1, "false_alarms": 2}
 
     def test_bad_parameters(self):
         with pytest.raises(ValueError, match="window must be >= 3"):

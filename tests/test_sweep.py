@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import re
+import shutil
 import signal
 
 import pytest
@@ -202,11 +203,14 @@ class TestPlan:
         jobs = plan("ablation", "ma-d:lr_actor=1e-3,ma-d:lr_critic=1e-3", "0-1", tmp_path, **TINY)
         assert [(j.label, j.config.seed, j.action) for j in jobs] == [
             ("ma-d-0.001", 0, "resume"),  # the run already there
-            ("ma-d-lr_actor_0.001", 1, "train"),  # none yet: the sweep's own label
+            # none yet: beside it (it went to "ma-d-lr_actor_0.001", which a report read as
+            # another method, each of the two folders with part of its seeds)
+            ("ma-d-0.001", 1, "train"),
             ("ma-d-lr_critic_0.001", 0, "train"),
             ("ma-d-lr_critic_0.001", 1, "train"),
         ]
         assert jobs[0].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed0")
+        assert jobs[1].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed1")
 
     def test_a_run_of_the_defaults_is_the_run_of_their_values(self, tmp_path):
         """ace-d's folder (aw_mode None) is ace-d:aw_mode=robust's run: it was picked, then
@@ -431,6 +435,34 @@ def test_a_failing_run_does_not_stop_the_sweep(tmp_path):
     assert done[1].result["ok"] and (done[1].run_dir / "summary.json").exists()
 
 
+def test_a_diverged_run_is_final_and_a_retried_job_gets_its_new_result(tmp_path, capsys):
+    """A rerun resumed a diverged run (diverged.json: final, as a report lists it) to the same
+    NaN every time, so the sweep never finished, and deleted its record alone (copied back,
+    no checkpoints) to train it again. A job given to run_sweep again kept its old result."""
+    options = {**TINY, "checkpoint_every": 10, "lr_actor": 1e38, "lr_critic": 1e38}  # NaN soon
+    jobs = plan("ablation", "ma-d", "0", tmp_path, **options)
+    jobs[0].result = {"ok": True, "stale": True}  # as a first try left it
+    (job,) = run_sweep(jobs, workers=1)
+    assert not job.result["ok"] and "became nan" in job.result["error"]
+    assert (job.run_dir / "diverged.json").exists()
+    args = ["sweep", "--preset", "ablation", "--methods", "ma-d", "--seeds", "0"]
+    args += ["--runs-dir", str(tmp_path), "--episodes", "60", "--workers", "1"]
+    args += [f"{k}={v}" for k, v in options.items() if k != "episodes"]
+    args = [a.replace("(16, 16)", "16,16") for a in args]
+    for again in ("`ace-torchrl resume", "delete its folder to train it again"):
+        assert [j.action for j in plan("ablation", "ma-d", "0", tmp_path, **options)] == ["skip"]
+        assert main(args) == 0
+        out = capsys.readouterr().out
+        assert "1 already finished" in out and "ma-d/seed0: skipped: diverged (" in out, out
+        assert "at episode" in out and again in out
+        if again.startswith("`"):  # its record alone, as export-records copies it back
+            for name in os.listdir(job.run_dir):
+                if name not in ("config.json", "metrics.csv", "diverged.json"):
+                    path = job.run_dir / name
+                    shutil.rmtree(path) if path.is_dir() else path.unlink()
+    assert sorted(os.listdir(job.run_dir)) == ["config.json", "diverged.json", "metrics.csv"]
+
+
 def test_a_dead_worker_does_not_lose_the_sweep(tmp_path, monkeypatch):
     """A worker killed mid-run (out of memory): its job's result says what happened, and the
     sweep returns instead of raising."""
@@ -522,6 +554,34 @@ def test_a_ray_address_ray_cannot_use_is_refused_naming_it(tmp_path, monkeypatch
     jobs = plan("ablation", "ma-d", "0", tmp_path, **TINY)
     with pytest.raises(ConfigError, match=r"ray_address: Ray could not start or connect.*foo"):
         run_sweep(jobs, executor="ray", workers=1, ray_address="foo")
+
+
+def test_ray_tasks_get_each_run_directory_as_the_planner_found_it(tmp_path, monkeypatch):
+    """The default --runs-dir is relative ("runs"): its tasks were sent it so, and a cluster
+    node's worker (whose working directory is its own) wrote the runs elsewhere."""
+    import sys
+    import types
+
+    sent = []
+
+    class Remote:
+        def __init__(self, fn):
+            self.fn = fn
+
+        def remote(self, action, config, threads):
+            sent.append(config["run_dir"])
+            return {"ok": True}
+
+    fake = types.SimpleNamespace(
+        is_initialized=lambda: True,
+        remote=lambda **kw: Remote,
+        get=lambda ref: ref,
+    )
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.chdir(tmp_path)
+    jobs = plan("ablation", "ma-d", "0-1", "runs", **TINY)
+    run_sweep(jobs, executor="ray", workers=1)
+    assert sent == [str(tmp_path / "runs" / "ablation" / "ma-d" / f"seed{s}") for s in (0, 1)]
 
 
 def test_ray_executor_on_tiny_runs(tmp_path):
@@ -625,6 +685,17 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-d", "--seeds", "0", "--ray-address", "x:1"], "add --executor ray"),
         # planned as runs before, then every worker failed on it (exit 1)
         (["--methods", "ma-d", "--seeds", "0", 'env_options={"bogus": true}'], "['bogus']"),
+        # values make_tag_env refuses, and a buffer no machine here holds: each run's worker
+        # refused them, one after the other (exit 1)
+        (
+            ["--methods", "ma-d", "--seeds", "0-1", 'env_options={"num_hunters": 0}'],
+            "env_options: num_hunters must be an int >= 1, got 0",
+        ),
+        (
+            ["--methods", "ma-d", "--seeds", "0", 'env_options={"mpe_faithful": "yes"}'],
+            "env_options: mpe_faithful must be a bool or None",
+        ),
+        (["--methods", "ma-d", "--seeds", "0", "buffer_size=10000000000000"], "cannot fit in"),
     ],
 )
 def test_cli_sweep_refuses_bad_input(tmp_path, capsys, argv, message):

@@ -25,10 +25,14 @@ import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ace_torchrl.experiments.config import ConfigError, TrainConfig
 from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
+
+if TYPE_CHECKING:
+    from ace_torchrl.experiments.sweep import Job
 
 __all__ = ["main"]
 
@@ -211,7 +215,9 @@ def _sweep(args: argparse.Namespace) -> int:
     failed = [j for j in jobs if not j.result.get("ok")]
     for j in jobs:
         state = (
-            "skipped"
+            _diverged_state(j)
+            if j.result.get("diverged") is not None
+            else "skipped"
             if j.result.get("skipped")
             else "ok"
             if j.result.get("ok")
@@ -223,6 +229,22 @@ def _sweep(args: argparse.Namespace) -> int:
         print("sweep interrupted: rerun the same command to finish it")
         return 128 + interrupted
     return 1 if failed else 0
+
+
+def _diverged_state(job: Job) -> str:
+    """A sweep's line for a run that diverged before (it is final: a report lists it)."""
+    from ace_torchrl.experiments.checkpoint import latest_checkpoint
+
+    d = job.result["diverged"]
+    again = (
+        f"`ace-torchrl resume {job.run_dir}` tries it again"
+        if latest_checkpoint(job.run_dir) is not None
+        else "delete its folder to train it again"
+    )
+    return (
+        f"skipped: diverged ({d.get('what', '?')} at episode {d.get('episode', '?')}), kept "
+        f"as the report lists it; {again}"
+    )
 
 
 def _report(args: argparse.Namespace) -> int:

@@ -47,6 +47,7 @@ from ace_torchrl.experiments.config import (
 )
 from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
+from ace_torchrl.experiments.run_env import check_buffer_fits
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -85,21 +86,6 @@ class Interrupted(RuntimeError):
 RUN_RECORDS = ("metrics.csv", "summary.json", "checkpoints", LOGGED_THROUGH_FILE)
 
 
-def _memory_bytes() -> int | None:
-    """RAM plus swap, in bytes (``None`` where the OS does not say)."""
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):
-        return None
-    swap = 0
-    with (
-        contextlib.suppress(OSError, ValueError, IndexError, StopIteration),
-        open("/proc/meminfo") as f,
-    ):
-        swap = next(int(ln.split()[1]) * 1024 for ln in f if ln.startswith("SwapTotal:"))
-    return ram + swap
-
-
 class Persistence:
     """What :class:`~ace_torchrl.experiments.runner.Run` needs to survive: state, checkpoints,
     resume, signal handling. Mixed into ``Run``; it reads the run's attributes."""
@@ -127,27 +113,8 @@ class Persistence:
         return run_dir
 
     def _check_buffer_fits(self) -> None:
-        """Refuse a ``buffer_size`` whose transitions cannot fit in this machine's memory
-        (RAM and swap; a CUDA device's own on a CUDA run), before anything is written: the
-        storage is allocated at the first transition, and failed there with a traceback
-        after the run directory was made.
-        Each transition is priced at its observations and actions alone (float32), about
-        half of what the buffer stores, so no buffer that fits is refused."""
-        where = "this machine's memory"
-        memory = _memory_bytes()
-        if torch.device(self.config.device).type == "cuda":  # the storage sits on the device
-            where = f"{self.config.device}'s memory"
-            memory = torch.cuda.get_device_properties(torch.device(self.config.device)).total_memory
-        per_env = self.env.batch_size.numel()
-        specs = (self.env.full_observation_spec, self.env.full_action_spec)
-        floats = sum(leaf.numel() for spec in specs for leaf in spec.zero().values(True, True))
-        need = self.config.buffer_size * (floats // per_env) * 4
-        if memory is not None and need > memory:
-            raise ConfigError(
-                f"buffer_size={self.config.buffer_size} cannot fit in {where}: its "
-                f"transitions need more than {need / 2**30:.1f} GiB, and it holds "
-                f"{memory / 2**30:.1f} GiB"
-            )
+        """:func:`~ace_torchrl.experiments.run_env.check_buffer_fits` for this run's env."""
+        check_buffer_fits(self.config, self.env)
 
     def _prepare_run_dir(self) -> Path:
         run_dir = self._fresh_run_dir()  # checked again: another process may have started

@@ -16,13 +16,15 @@ ran on different machines.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from ace_torchrl.experiments.checkpoint import check_writable_dir, write_atomic
 from ace_torchrl.experiments.config import ConfigError
 
-__all__ = ["DIVERGED_FILE", "RECORD_FILES", "Exported", "export_records"]
+__all__ = ["DIVERGED_FILE", "RECORD_FILES", "Exported", "export_records", "read_diverged"]
 
 #: A run's record, in the order it is written: ``summary.json`` (what marks a run finished)
 #: last, so an interrupted export never leaves a record that looks finished.
@@ -32,6 +34,19 @@ RECORD_FILES = ("config.json", "metrics.csv", "summary.json")
 #: is exported too (``config.json``, ``metrics.csv``, this), so that a report rebuilt from
 #: the records still lists the seed as diverged instead of losing it.
 DIVERGED_FILE = "diverged.json"
+
+
+def read_diverged(run_dir: str | Path) -> dict[str, Any] | None:
+    """The ``DIVERGED_FILE`` of the run in ``run_dir`` (what, episode, updates), ``{}`` where
+    it is damaged (the run still diverged), ``None`` where there is none."""
+    path = Path(run_dir) / DIVERGED_FILE
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):  # not JSON, or not text
+        return {}
+    return record if isinstance(record, dict) else {}
 
 
 @dataclass

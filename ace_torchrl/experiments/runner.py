@@ -35,7 +35,7 @@ from ace_torchrl.data import (
     ScreenedReplayBuffer,
 )
 from ace_torchrl.envs import get_preset
-from ace_torchrl.envs.presets import REWARDS, Preset
+from ace_torchrl.envs.presets import Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
 from ace_torchrl.experiments.checkpoint import (
     io_reason,
@@ -43,7 +43,6 @@ from ace_torchrl.experiments.checkpoint import (
     write_atomic,
 )
 from ace_torchrl.experiments.config import (
-    ConfigError,
     TrainConfig,
     aw_settings,
     buffer_settings,
@@ -66,6 +65,7 @@ from ace_torchrl.experiments.recording import (
     open_metrics,
     wandb_run_id,
 )
+from ace_torchrl.experiments.run_env import make_run_env
 from ace_torchrl.experiments.run_records import (
     METRIC_COLUMNS,
     Records,
@@ -285,18 +285,7 @@ class Run(Persistence, ChangeActions, Records):
 
     # --------------------------------------------------------------------- set-up
     def _make_env(self, *, num_envs: int, seed: int):
-        cfg = self.config
-        try:
-            return self.preset.make_env(
-                cfg.backend,
-                num_envs=num_envs,
-                seed=seed,
-                device=cfg.device,
-                max_steps=cfg.max_steps,
-                **{**REWARDS[cfg.reward], **cfg.env_options},
-            )
-        except ValueError as err:  # an option make_tag_env refuses
-            raise ConfigError(f"env_options: {err}" if cfg.env_options else str(err)) from None
+        return make_run_env(self.config, num_envs=num_envs, seed=seed)
 
     def _make_buffer(self):
         cfg = self.config

@@ -36,6 +36,8 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
+from ace_torchrl.experiments.records import DIVERGED_FILE, read_diverged
+from ace_torchrl.experiments.run_env import check_envs
 from ace_torchrl.experiments.sweep_local import SweepInterrupted, run_local
 from ace_torchrl.experiments.sweep_spec import parse_methods, parse_seeds
 
@@ -87,15 +89,16 @@ def plan(
     jobs = []
     computes: dict[str, str] = {}  # what a run computes -> the label that runs it
     group = options.pop("wandb_group", None) or preset
+    root = Path(runs_dir) / preset
     for label, method, overrides in parse_methods(methods):
         _refuse_sweep_fields(overrides, f"an option of method {label!r}")
+        planned = []  # each seed's config, and the label its run is already under (or None)
         for seed in parse_seeds(seeds):
-            run_dir = Path(runs_dir) / preset / label / f"seed{seed}"
             config = TrainConfig(
                 preset=preset,
                 method=method,
                 seed=seed,
-                run_dir=str(run_dir),
+                run_dir=str(root / label / f"seed{seed}"),
                 progress=False,
                 **{"wandb_group": group, **options, **overrides},  # a method's own group wins
             )
@@ -106,16 +109,25 @@ def plan(
                     f"methods: {computes[same]!r} and {label!r} are the same run (the "
                     "overrides give the defaults' values): keep one"
                 )
-            where = label
-            if not run_dir.exists():  # the same run under another label (overrides in
-                where = _label_in_tree(run_dir.parent.parent, seed, same) or label  # another
-                run_dir = run_dir.parent.parent / where / f"seed{seed}"  # order, say)
-                config = config.replace(run_dir=str(run_dir))
+            if (root / label / f"seed{seed}").exists():
+                planned.append((config, label))
+            else:  # the same run under another label (overrides in another order, say)
+                planned.append((config, _label_in_tree(root, seed, same)))
+        # the new seeds go beside the method's runs: under the label they are found under
+        # where its own has none (one folder, which a report reads as one method)
+        found = [where for _, where in planned if where is not None]
+        home = label if (root / label).is_dir() or not found else found[0]
+        for config, where in planned:
+            where = where or home
+            run_dir = root / where / f"seed{config.seed}"
+            config = config.replace(run_dir=str(run_dir))
             action = _train_action(run_dir)
             if action != "skip":  # a finished run is only read: a read-only archive reruns
                 check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
             jobs.append(Job(run_dir, config, action, where))
+    # an env_options value make_tag_env refuses: here, not in every run's worker (exit 2)
+    check_envs((j.config for j in jobs if j.action != "skip"), memory=False)
     return jobs
 
 
@@ -161,21 +173,35 @@ def _what_it_computes(config: TrainConfig) -> str:
 
 
 def check_jobs_here(jobs: Sequence[Job]) -> None:
-    """:func:`~ace_torchrl.experiments.config.check_here` for every job a local sweep runs."""
-    for job in jobs:
-        if job.action != "skip":
-            check_here(job.config)
+    """:func:`~ace_torchrl.experiments.config.check_here` for every job a local sweep runs,
+    and a ``buffer_size`` this machine cannot hold (each distinct env built once, one world)."""
+    todo = [job.config for job in jobs if job.action != "skip"]
+    for config in todo:
+        check_here(config)
+    check_envs(todo, memory=True)
 
 
 def _train_action(run_dir: Path) -> str:
-    """``skip`` a finished run, ``resume`` one with a checkpoint, else ``train`` it."""
+    """``skip`` a finished run or one that diverged, ``resume`` one with a checkpoint, else
+    ``train`` it. A diverged run is final, as a report reads it: resumed, it plays its last
+    good checkpoint's episodes again to the same non-finite value (a rerun of the sweep
+    never finished), and its exported record alone was deleted and trained again."""
     from ace_torchrl.experiments.checkpoint import latest_checkpoint
 
-    if (run_dir / "summary.json").exists():
+    if (run_dir / "summary.json").exists() or (run_dir / DIVERGED_FILE).exists():
         return "skip"
     if (run_dir / "config.json").exists() and latest_checkpoint(run_dir) is not None:
         return "resume"
     return "train"
+
+
+def skipped(run_dir: Path) -> dict[str, Any]:
+    """The result of a job not run: its run finished, or diverged (what its
+    ``DIVERGED_FILE`` says, under ``diverged``: ``ace-torchrl resume`` tries it again)."""
+    diverged = read_diverged(run_dir)
+    if diverged is not None and not (run_dir / "summary.json").exists():
+        return {"ok": True, "skipped": True, "diverged": diverged}
+    return {"ok": True, "skipped": True}
 
 
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
@@ -244,9 +270,11 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
             try:  # looked at again under the lock: another sweep over this tree may have
                 clean_temporary(run_dir)  # finished it, or checkpointed it, since (and a
                 action = _train_action(run_dir)  # checkpoint set aside by a kill is back)
-                if action == "skip":
-                    summary = json.loads((run_dir / "summary.json").read_text())
-                    return {"ok": True, "skipped": True, "summary": summary, "pid": os.getpid()}
+                if action == "skip":  # finished, or diverged, since the plan
+                    result = {**skipped(run_dir), "pid": os.getpid()}
+                    if "diverged" not in result:
+                        result["summary"] = json.loads((run_dir / "summary.json").read_text())
+                    return result
                 if action == "train":
                     shutil.rmtree(run_dir)  # start again
             finally:
@@ -351,9 +379,8 @@ def run_sweep(
         raise ConfigError(f"ray_address={ray_address!r} is a Ray option: use executor='ray'")
     workers, threads = resolve_workers(workers)
     todo = [j for j in jobs if j.action != "skip"]
-    for job in jobs:
-        if job.action == "skip":
-            job.result = {"ok": True, "skipped": True}
+    for job in jobs:  # a job run again (a retry of the failed ones) gets its new result
+        job.result = skipped(job.run_dir) if job.action == "skip" else {}
     if not todo:
         return list(jobs)
     if executor == "local":
@@ -378,7 +405,16 @@ def run_sweep(
             # memory is returned when it ends, its peak_rss_mb is its own, and nothing it set
             # in the process (WANDB_MODE, torch's threads) reaches the next run
             remote = ray.remote(num_cpus=threads, max_calls=1)(_execute)
-            refs = [remote.remote(j.action, j.config.to_dict(), threads) for j in todo]
+            # each run's directory as this process finds it: a task's working directory is
+            # its worker's, not this one's (the tree must be a filesystem every node mounts)
+            refs = [
+                remote.remote(
+                    j.action,
+                    j.config.replace(run_dir=str(Path(j.run_dir).absolute())).to_dict(),
+                    threads,
+                )
+                for j in todo
+            ]
             for job, ref in zip(todo, refs, strict=True):
                 try:
                     job.result = ray.get(ref)

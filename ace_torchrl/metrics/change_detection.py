@@ -130,18 +130,21 @@ def match_detections(
         {'delays': [500], 'missed': 0, 'false_alarms': 2}
         >>> match_detections([10000], [10000], max_delay=5000)  # before the change fired
         {'delays': [], 'missed': 1, 'false_alarms': 1}
+        >>> match_detections([10500, 10500], [10000], max_delay=5000)  # one detects it
+        {'delays': [500], 'missed': 0, 'false_alarms': 1}
     """
-    used: set[int] = set()
+    alarms = sorted(detections)
+    used: set[int] = set()  # the alarms (their places in ``alarms``) that detected a change
     delays: list[int | None] = []
     for c in changes:
         hit = next(
-            (d for d in sorted(detections) if c < d <= c + max_delay and d not in used), None
+            (i for i, d in enumerate(alarms) if c < d <= c + max_delay and i not in used), None
         )
-        delays.append(None if hit is None else hit - c)
+        delays.append(None if hit is None else alarms[hit] - c)
         if hit is not None:
             used.add(hit)
-    return {
+    return {  # (by place: a second alarm at a detecting alarm's episode is a false one)
         "delays": [d for d in delays if d is not None],
         "missed": sum(d is None for d in delays),
-        "false_alarms": sum(d not in used for d in detections),
+        "false_alarms": len(alarms) - len(used),
     }

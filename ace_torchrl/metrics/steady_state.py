@@ -187,6 +187,8 @@ def steady_state(
         raise ValueError("tolerance and noise must be >= 0")
     if window < 1:
         raise ValueError(f"window must be >= 1 point, got {window}")
+    if min_points < 1:  # an empty segment would then be judged (and fail on no points)
+        raise ValueError(f"min_points must be >= 1 point, got {min_points}")
     ep = np.asarray(episodes, dtype=float)
     y = np.asarray(values, dtype=float)
     if ep.shape != y.shape:

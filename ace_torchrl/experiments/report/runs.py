@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ace_torchrl.experiments.config import ConfigError
-from ace_torchrl.experiments.records import DIVERGED_FILE
+from ace_torchrl.experiments.records import read_diverged
 
 __all__ = ["PROTOCOL_FIELDS", "TEAMS", "RunRecord", "load_runs"]
 
@@ -160,12 +160,8 @@ def _read_curves(
         rec.summary = json.loads((path / "summary.json").read_text())
     except FileNotFoundError:
         rec.problem = f"partial: no summary.json ({int(episodes[-1])} episodes so far)"
-        if (path / DIVERGED_FILE).exists():
-            try:
-                d = json.loads((path / DIVERGED_FILE).read_text())
-            except (OSError, ValueError):  # not JSON, or not text
-                d = {}
-            d = d if isinstance(d, dict) else {}  # a damaged record still says it diverged
+        d = read_diverged(path)  # a damaged record ({}) still says it diverged
+        if d is not None:
             rec.diverged = d
             rec.problem = (
                 f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')} (update "
