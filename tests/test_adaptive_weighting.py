@@ -318,6 +318,20 @@ class TestAdaptiveWeightingLoss:
         assert torch.equal(off_cpu._generator.get_state(), on_cpu._generator.get_state())
         assert not torch.equal(off_cpu._generator.get_state(), seeded()._generator.get_state())
 
+    def test_no_seed_draws_from_torchs_generator(self):
+        """seed=None seeded every loss with 0: two teams' losses redrew alike, and
+        torch.manual_seed did not reach their draws."""
+        ddpg = single_agent_ddpg()
+
+        def states(global_seed: int) -> list[torch.Tensor]:
+            torch.manual_seed(global_seed)
+            return [AdaptiveWeightingLoss(ddpg, m=2)._generator.get_state() for _ in range(2)]
+
+        first, second = states(5)
+        assert not torch.equal(first, second)  # one loss after another: their own draws
+        assert torch.equal(states(5)[0], first)  # torch.manual_seed sets them
+        assert not torch.equal(states(6)[0], first)
+
     def test_multi_agent_group_with_soft_update(self):
         env = make_tag_env("vmas", num_envs=16, seed=0)
         ddpg = group_ddpg_loss(env, "agent")

@@ -135,7 +135,9 @@ class AdaptiveWeightingLoss(LossModule):
         eps: the smallest benchmark spread ``"robust"`` divides by. A window of equal
             values (spread 0, e.g. a sparse reward no episode of the window scored) then
             gives the weights 0, 1 and 2 by the sign of ``rew_i - median``.
-        seed: seeds the generator of the ``"paper_signed"`` and ``"one_plus"`` redraws.
+        seed: seeds the generator of the ``"paper_signed"`` and ``"one_plus"`` redraws;
+            ``None`` draws its seed from torch's global generator (``torch.manual_seed``
+            sets it).
 
     The ``rew_i`` key is the benchmark's kind of reward beside the wrapped loss's reward key,
     as both are when the wrapper is built: the loss's ``(group, "reward")`` itself for a
@@ -235,7 +237,10 @@ class AdaptiveWeightingLoss(LossModule):
         self.eps = float(eps)
         self._active = False
         self._generator = torch.Generator()
-        self._generator.manual_seed(0 if seed is None else int(seed))
+        if seed is None:  # from torch's global generator, as TorchRL's noise modules draw:
+            # torch.manual_seed sets it, and two losses built one after the other differ
+            seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+        self._generator.manual_seed(int(seed))
         self._teams = dict(benchmark.sizes) if isinstance(benchmark, TeamRewardBenchmarks) else {}
         # one record of which targets have an updater: SoftUpdate(aw) marks the wrapped loss's
         self._has_update_associated = loss._has_update_associated
