@@ -213,6 +213,9 @@ class TestPageHinkley:
         # two alarms at one episode: the second is a false one (it was counted as matched)
         m = match_detections([10_500, 10_500, 41_000], [10_000, 35_000], max_delay=5_000)
         assert m == {"delays": [500], "missed": 1, "false_alarms": 2}
+        # an alarm after the second change is its detection, not the first one's (late)
+        m = match_detections([12_500], [10_000, 12_000], max_delay=5_000)
+        assert m == {"delays": [500], "missed": 1, "false_alarms": 0}
 
     def test_bad_parameters(self):
         with pytest.raises(ValueError, match="window must be >= 3"):

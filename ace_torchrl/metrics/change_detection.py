@@ -120,8 +120,10 @@ def match_detections(
 ) -> dict[str, object]:
     """Score alarms against true changes.
 
-    Each change is detected by the first alarm in ``(change, change + max_delay]``; its
-    delay is that alarm's episode minus the change's. Every other alarm is a false alarm.
+    Each change is detected by the first alarm in ``(change, change + max_delay]``, a window
+    that ends at the next change (an alarm after it was raised on the next environment's
+    episodes); its delay is that alarm's episode minus the change's. Every other alarm is a
+    false alarm.
     An alarm *at* the change's episode is one: it was raised on the episodes that end
     there, which the old environment played (the change fires after them).
 
@@ -132,14 +134,16 @@ def match_detections(
         {'delays': [], 'missed': 1, 'false_alarms': 1}
         >>> match_detections([10500, 10500], [10000], max_delay=5000)  # one detects it
         {'delays': [500], 'missed': 0, 'false_alarms': 1}
+        >>> match_detections([12500], [10000, 12000], max_delay=5000)  # the second change's
+        {'delays': [500], 'missed': 1, 'false_alarms': 0}
     """
     alarms = sorted(detections)
     used: set[int] = set()  # the alarms (their places in ``alarms``) that detected a change
     delays: list[int | None] = []
-    for c in changes:
-        hit = next(
-            (i for i, d in enumerate(alarms) if c < d <= c + max_delay and i not in used), None
-        )
+    ordered = sorted(changes)
+    for c, after in zip(ordered, [*ordered[1:], None], strict=True):
+        last = c + max_delay if after is None else min(c + max_delay, after)
+        hit = next((i for i, d in enumerate(alarms) if c < d <= last and i not in used), None)
         delays.append(None if hit is None else alarms[hit] - c)
         if hit is not None:
             used.add(hit)
