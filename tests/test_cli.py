@@ -27,7 +27,37 @@ TINY = [
 
 def test_console_script_is_installed():
     scripts = {e.name: e.value for e in md.entry_points(group="console_scripts")}
-    assert scripts["ace-torchrl"] == "ace_torchrl.experiments.cli:main"
+    assert scripts["ace-torchrl"] == "ace_torchrl._launch:main"
+
+
+def test_ctrl_c_while_the_cli_is_imported_is_one_line(tmp_path):
+    """The console script imported the CLI (torch, torchrl, the simulators: seconds) before
+    any handler: a Ctrl-C then was a traceback. (A Ctrl-C stands in as the import raising
+    KeyboardInterrupt, in a fresh process that has not imported it yet.)"""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        """
+        import sys
+
+        class CtrlC:  # the import of the CLI's package, interrupted
+            def find_spec(self, name, path=None, target=None):
+                if name == "ace_torchrl.experiments":
+                    raise KeyboardInterrupt
+
+        sys.meta_path.insert(0, CtrlC())
+        from ace_torchrl._launch import main
+        sys.exit(main(["train", "--preset", "ablation"]))
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 130, out.stderr
+    assert out.stderr.strip() == (
+        "ace-torchrl: interrupted while starting, before anything was done; run the same "
+        "command again"
+    )
 
 
 def test_train_writes_the_run_directory_and_prints_phases(tmp_path, capsys):

@@ -315,6 +315,30 @@ def test_nan_in_a_reward_stops_with_its_name_and_episode(tmp_path):
     assert not (tmp_path / "run" / "diverged.json").exists()  # going on again
 
 
+def test_a_nan_names_the_updates_made_before_it(tmp_path):
+    """The count was the batches' before the one that failed: a NaN in a batch's second
+    update said 'update 0', after one update had moved the parameters."""
+    from ace_torchrl.experiments.maddpg import NonFiniteError
+
+    run = Run(config(tmp_path / "run"))
+    update, calls = run.agent.update, []
+
+    def second_fails(sample):
+        calls.append(run.episodes)
+        if len(calls) == 2:
+            raise NonFiniteError("loss_value", float("nan"))
+        return update(sample)
+
+    run.agent.update = second_fails
+    with pytest.raises(
+        TrainingError, match=r"loss_value became nan at episode \d+, after 1 updates;"
+    ):
+        run.run()
+    assert calls[0] == calls[1]  # (both in one batch: the old count said 0)
+    assert run.updates == 1
+    assert json.loads((tmp_path / "run" / "diverged.json").read_text())["updates"] == 1
+
+
 def test_nan_in_a_loss_or_gradient_stops_before_touching_the_parameters(tmp_path):
     run = Run(config(tmp_path / "run"))
     with torch.no_grad():

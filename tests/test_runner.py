@@ -200,9 +200,37 @@ def test_wandb_goes_offline_by_itself(tmp_path, monkeypatch):
     offline = list((result.run_dir / "wandb").glob("offline-run-*"))
     assert offline, list(result.run_dir.iterdir())
     assert (result.run_dir / "metrics.csv").exists()
-    # the process's environment as it was: WANDB_MODE=offline (TorchRL's "dryrun") stayed set,
-    # and every later run of the process, the user's own wandb.init too, was offline
     assert "WANDB_MODE" not in os.environ and "WANDB_SILENT" not in os.environ
+
+
+def test_an_offline_run_leaves_the_rest_of_the_process_as_it_was(tmp_path):
+    """Going offline set WANDB_MODE (TorchRL's offline WandbLogger: "dryrun"), which wandb's
+    process-wide settings take in at their first setup: every later run of the process, and
+    the user's own wandb.init after it, was offline. (A fresh process: those settings are
+    made once per process.)"""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        f"""
+        import os, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from conftest import tiny_config
+        from ace_torchrl.experiments import Run
+        Run(tiny_config({str(tmp_path / "run")!r}, logger="wandb", method="ma-d")).run()
+        from wandb.sdk import wandb_setup
+        print("MODE", os.environ.get("WANDB_MODE"), wandb_setup.singleton().settings.mode)
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env["HOME"] = str(tmp_path)  # no credentials: the run logs offline
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert list((tmp_path / "run" / "wandb").glob("offline-run-*"))  # this run: offline
+    assert "MODE None online" in out.stdout, out.stdout  # the process: as it was
 
 
 def test_wandb_disabled_by_the_user_writes_no_wandb_files(tmp_path, monkeypatch):
@@ -242,8 +270,8 @@ def test_a_wandb_that_cannot_start_never_stops_the_run(tmp_path, monkeypatch):
     started = []
 
     class Unreachable:
-        def __init__(self, exp_name, *, offline, **kwargs):
-            started.append(offline)
+        def __init__(self, exp_name, *, offline, settings, **kwargs):
+            started.append(offline or settings.mode == "offline")  # (the run's own mode)
             raise RuntimeError("CommError: Failed to get resume status")
 
     monkeypatch.setattr(recording, "wandb_online", lambda: True)
@@ -546,9 +574,30 @@ def test_a_failed_run_ends_its_logger_failed_and_lets_go_of_its_env(tmp_path, mo
     where metrics.csv failed, its collector too; the next run of the process logged there."""
     from ace_torchrl.experiments import runner
 
-    run, experiment, closed = _logged(monkeypatch, tmp_path / "done")
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "done", keep_checkpoints=True)
     run.run()
     assert experiment.exit_codes == [0] and closed == [True]
+    # resumed after its end with a summary.json it cannot read: failed, not done
+    (run.run_dir / "summary.json").write_text("{not json")
+    _logging_to(monkeypatch, experiment)
+    resumed = Run.resume(run.run_dir)
+    monkeypatch.undo()
+    with pytest.raises(ValueError):
+        resumed.run()
+    assert experiment.exit_codes == [0, 1]
+
+    # a run whose env fails to close at its end: the rest is let go all the same, and the
+    # failure raised (the metrics file and the logger's run were left open)
+    run, experiment, closed = _logged(monkeypatch, tmp_path / "unclosed")
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("the env would not close")
+
+    run.collector.shutdown = fails
+    with pytest.raises(RuntimeError, match="would not close"):
+        run.run()
+    assert experiment.exit_codes == [1] and run.metrics._file.closed
+    assert Run.resume(run.run_dir).episodes == 60  # its lock let go too
 
     run, experiment, closed = _logged(monkeypatch, tmp_path / "nan")
     with torch.no_grad():

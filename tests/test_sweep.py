@@ -674,6 +674,8 @@ def test_cli_sweep_then_report(tmp_path, capfd, monkeypatch):
         (["--methods", "ma-d", "--seeds", "0", "backend=mpe"], "use the --option form (--backend)"),
         (["--methods", "ma-d", "--seeds", "0", "logger=wandb"], "(--logger)"),
         (["--methods", "ma-d", "--seeds", "0", "episodes=60"], "(--episodes)"),
+        # met plan()'s parameter of that name: a TypeError traceback (exit 1)
+        (["--methods", "ma-d", "--seeds", "0", "preset=ablation"], "(--preset)"),
         # a method's own would silently beat the option
         (["--methods", "ma-d:episodes=120", "--seeds", "0"], "(--episodes)"),
         (["--methods", "ma-d,es:backend=mpe", "--seeds", "0"], "(--backend)"),

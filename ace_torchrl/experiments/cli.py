@@ -153,8 +153,9 @@ def _refuse_option_fields(overrides: dict, fields: Sequence[str]) -> None:
 #: The option that sets a config field, where it is not ``--<field-with-dashes>``.
 _OPTION_OF = {"progress": "--no-progress"}
 
-#: The config fields ``sweep`` sets from its own options.
-_SWEEP_OPTION_FIELDS = ("backend", "logger", "episodes")
+#: The config fields ``sweep`` sets from its own options (a ``preset=`` met ``plan``'s
+#: parameter of that name: a TypeError traceback).
+_SWEEP_OPTION_FIELDS = ("backend", "logger", "episodes", "preset")
 
 
 def _print_summary(summary: dict) -> None:

@@ -142,19 +142,25 @@ class Persistence:
         the logger's run (finished with ``exit_code``: 0 done, else failed, interrupted or
         refused) and the run directory's lock. A failed run in a process that goes on (a
         script's loop over seeds) must not leave its wandb run open: the next run's
-        ``wandb.init`` would return it and log there. ``exit_code`` 0 lets a failure to let
-        go raise; otherwise (another error is on its way) it is suppressed."""
+        ``wandb.init`` would return it and log there. Each part is let go, whatever the others
+        do; with ``exit_code`` 0 the first failure to let go is raised after them (the run
+        fails, its logger's run too), otherwise (another error is on its way) none is."""
         parts = self.__dict__
+        failure: Exception | None = None
+        for name, close in (("collector", "shutdown"), ("metrics", "close")):
+            thing = parts.get(name)
+            if thing is not None:
+                try:
+                    getattr(thing, close)()
+                except Exception as err:
+                    failure = failure or err
         try:
-            for name, close in (("collector", "shutdown"), ("metrics", "close")):
-                thing = parts.get(name)
-                if thing is not None:
-                    with contextlib.suppress(Exception) if exit_code else contextlib.nullcontext():
-                        getattr(thing, close)()
             if parts.get("logger") is not None:
-                self.logger.finish(exit_code)
+                self.logger.finish(1 if failure is not None else exit_code)
         finally:
             unlock_run_dir(parts.pop("_run_lock", None))
+        if failure is not None and not exit_code:
+            raise failure
 
     def _record_divergence(self, err: Exception) -> None:
         """``diverged.json``: what turned non-finite, at which episode and update. A report

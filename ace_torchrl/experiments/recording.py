@@ -17,7 +17,7 @@ import os
 import socket
 import urllib.parse
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -346,31 +346,13 @@ def make_logger(
         if os.environ.get("WANDB_MODE", "").lower() == "disabled":  # the user's own switch
             _log.info("wandb: WANDB_MODE=disabled; metrics.csv only")
             return None
-        # wandb reads these at its init only; TorchRL's offline WandbLogger sets WANDB_MODE
-        # for the process: kept, one offline run (a network blip) made every later run of
-        # the process offline, and the user's own wandb.init after it
-        with _environment_kept("WANDB_MODE", "WANDB_SILENT"):
-            experiment = _start_wandb(exp_name, run_dir, project, group, job_type, run_id)
+        experiment = _start_wandb(exp_name, run_dir, project, group, job_type, run_id)
         if experiment is None:
             return None
         logger = SafeLogger(experiment)
     if config is not None:
         logger.log_hparams(config)
     return logger
-
-
-@contextlib.contextmanager
-def _environment_kept(*names: str) -> Iterator[None]:
-    """Put the environment variables ``names`` back as they were (unset: unset) on the way out."""
-    before = {name: os.environ.get(name) for name in names}
-    try:
-        yield
-    finally:
-        for name, value in before.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
 
 
 def _start_wandb(
@@ -382,28 +364,32 @@ def _start_wandb(
     run_id: str | None,
 ) -> Any:
     """TorchRL's ``WandbLogger``: online where wandb can be reached, else offline; ``None``
-    (metrics.csv alone) where it cannot start at all."""
+    (metrics.csv alone) where it cannot start at all.
+
+    Offline is this run's own setting (``wandb.Settings(mode="offline")``), not the
+    process's: TorchRL's ``offline=True`` sets ``WANDB_MODE``, which wandb's process-wide
+    settings take in at their first setup, so one offline run (a network blip) made every
+    later run of the process offline, and the user's own ``wandb.init`` after it."""
     import wandb
 
     from ace_torchrl.compat import WandbLogger
 
     offline = not wandb_online()
     if offline:
-        os.environ["WANDB_MODE"] = "offline"
         _log.info("wandb: no account or no network; logging offline (sync later with `wandb sync`)")
-    os.environ.setdefault("WANDB_SILENT", "true")
 
     def start(offline: bool) -> WandbLogger:
+        mode = {"mode": "offline"} if offline else {}
         return WandbLogger(
             exp_name,
-            offline=offline,
+            offline=False,  # (True would set WANDB_MODE for the process)
             save_dir=str(run_dir),
             id=run_id,
             project=project,
             group=group,
             job_type=job_type,
             log_env_packages=False,
-            settings=wandb.Settings(init_timeout=60, silent=True),
+            settings=wandb.Settings(init_timeout=60, silent=True, **mode),
         )
 
     try:
@@ -413,7 +399,6 @@ def _start_wandb(
             _log.warning("wandb could not start (%s); metrics.csv only", err)
             return None
         _log.warning("wandb could not start online (%s); logging offline", err)
-        os.environ["WANDB_MODE"] = "offline"
         try:
             experiment = start(True)
         except Exception as err2:

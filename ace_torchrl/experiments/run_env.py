@@ -82,9 +82,12 @@ def check_buffer_fits(config: TrainConfig, env: Any) -> None:
 
 
 def check_envs(configs: Iterable[TrainConfig], *, memory: bool) -> None:
-    """Build each distinct env of ``configs`` once, with one world: an ``env_options`` value
-    that every run of it would refuse is refused here (``ConfigError``), before any starts;
-    with ``memory`` (the runs train on this machine), a ``buffer_size`` that cannot fit too."""
+    """Build each distinct env of ``configs`` once, with one world, on the CPU (its specs are
+    the device's; a CUDA context would stay with this process for the whole sweep): an
+    ``env_options`` value that every run of it would refuse is refused here
+    (``ConfigError``), before any starts; with ``memory`` (the runs train on this machine),
+    a ``buffer_size`` that cannot fit too. A simulator this process cannot import (a Ray
+    driver without mpe2, say) is left to the runs, which say so."""
     seen = set()
     for config in configs:
         key = (
@@ -100,9 +103,10 @@ def check_envs(configs: Iterable[TrainConfig], *, memory: bool) -> None:
         if key in seen:
             continue
         seen.add(key)
-        env = make_run_env(
-            config if memory else config.replace(device="cpu"), num_envs=1, seed=config.seed
-        )
+        try:
+            env = make_run_env(config.replace(device="cpu"), num_envs=1, seed=config.seed)
+        except ImportError:
+            continue
         try:
             if memory:
                 check_buffer_fits(config, env)

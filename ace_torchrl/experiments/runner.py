@@ -342,8 +342,9 @@ class Run(Persistence, ChangeActions, Records):
         exit_code = 1  # the logger's run ends failed unless the run gets to its end
         try:
             if self.episodes >= total and summary_path.exists():  # resumed after its end
-                exit_code = 0
-                return RunResult(self.run_dir, json.loads(summary_path.read_text()))
+                result = RunResult(self.run_dir, json.loads(summary_path.read_text()))
+                exit_code = 0  # (a summary that cannot be read is a failure)
+                return result
             # resumed at its end without its summary.json (deleted): no batch is played past
             # the schedule; the summary is written again (the final cross-play evaluated again)
             for batch in self.collector if self.episodes < total else ():
@@ -418,7 +419,8 @@ class Run(Persistence, ChangeActions, Records):
         except NonFiniteError as err:
             self._record_divergence(err)  # a report tells it from a run still going
             raise TrainingError(
-                f"{err} at episode {self.episodes} (update {self.updates}); {self._last_good()}"
+                f"{err} at episode {self.episodes}, after {self.updates} updates; "
+                f"{self._last_good()}"
             ) from err
         finally:
             restore_signal_handlers(handlers)
@@ -472,6 +474,7 @@ class Run(Persistence, ChangeActions, Records):
         chunk = 1 if self.method.sampler == "per" else SAMPLE_CHUNK  # PER: fresh priorities
         for sample in minibatches(self.buffer, due if ready else 0, cfg.batch_size, chunk):
             out = self.agent.update(sample)
+            self.updates += 1  # (a NaN in the next one names the updates made before it)
             if self.method.sampler == "per":
                 self.buffer.update_priority(
                     sample.get("index"), sample.get("td_error").detach().amax(-1)
@@ -481,6 +484,5 @@ class Run(Persistence, ChangeActions, Records):
                     value = out.get(key).detach().float()
                     sums[key] = sums[key] + value if key in sums else value
             done += 1
-        self.updates += done
         means = {k: (v / done).item() for k, v in sums.items()} if done else {}
         return means, due - done, done

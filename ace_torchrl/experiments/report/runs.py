@@ -164,8 +164,8 @@ def _read_curves(
         if d is not None:
             rec.diverged = d
             rec.problem = (
-                f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')} (update "
-                f"{d.get('updates', '?')}); the runner stopped there (no summary.json)"
+                f"diverged: {d.get('what', '?')} at episode {d.get('episode', '?')}, after "
+                f"{d.get('updates', '?')} updates; the runner stopped there (no summary.json)"
             )
     except ValueError:  # not JSON (a UnicodeDecodeError too: not text)
         rec.problem = "corrupt: summary.json is not JSON"
