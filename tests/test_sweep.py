@@ -543,6 +543,30 @@ def test_a_worker_hit_while_starting_is_reported_so():
     }
 
 
+def test_a_worker_interrupted_after_its_checkpoint_says_a_rerun_resumes_it(tmp_path):
+    """A second signal while a run stopped (its checkpoint written, its logger finishing)
+    reached the worker as a KeyboardInterrupt, reported "interrupted before it started"."""
+    from multiprocessing import Pipe
+
+    (job,) = plan("ablation", "ma-d", "0", tmp_path, **TINY)
+
+    def hit(action, config, threads):
+        raise KeyboardInterrupt
+
+    results, previous = [], signal.getsignal(signal.SIGTERM)
+    try:
+        for stopped in (False, True):
+            if stopped:
+                _interrupt_at(job, 20)  # a run that checkpointed and stopped
+            recv, send = Pipe(duplex=False)
+            sweep_local._worker(send, hit, job.action, job.config.to_dict(), 1)
+            results.append(recv.recv()["error"])
+    finally:  # (the worker sets its process's SIGTERM handler: this one is pytest's)
+        signal.signal(signal.SIGTERM, previous)
+    assert results[0] == "interrupted before it started (KeyboardInterrupt())"
+    assert results[1].endswith("rerun the sweep to resume it from its last checkpoint")
+
+
 def test_a_ray_address_ray_cannot_use_is_refused_naming_it(tmp_path, monkeypatch):
     """Ray's own ValueError or AuthenticationError came out as a traceback (exit 1)."""
     ray = pytest.importorskip("ray", reason="the ray extra is not installed")

@@ -50,10 +50,26 @@ def _worker(conn: Connection, execute: Callable, action: str, config: dict, thre
     signal.signal(signal.SIGTERM, _raise_interrupted)  # until the run sets its own
     try:
         result = execute(action, config, threads)
-    except KeyboardInterrupt as err:
-        result = {"ok": False, "error": f"interrupted before it started ({err!r})"}
+    except KeyboardInterrupt as err:  # before the run's handlers, or a second signal after
+        result = {"ok": False, "error": _interrupted_outside(config, err)}
     conn.send(result)
     conn.close()
+
+
+def _interrupted_outside(config: dict, err: BaseException) -> str:
+    """What a job's interrupt outside its run's own handlers left: a second signal while the
+    run stopped (it checkpointed first: a rerun resumes it), or none of it yet."""
+    from pathlib import Path
+
+    from ace_torchrl.experiments.checkpoint import latest_checkpoint
+
+    run_dir = Path(config["run_dir"]) if config.get("run_dir") else None
+    if run_dir is not None and run_dir.is_dir() and latest_checkpoint(run_dir) is not None:
+        return (
+            f"interrupted ({err!r}) outside its training loop; rerun the sweep to resume it "
+            "from its last checkpoint"
+        )
+    return f"interrupted before it started ({err!r})"
 
 
 def _died(exitcode: int | None, interrupted: int | None) -> dict[str, Any]:
