@@ -47,7 +47,6 @@ from ace_torchrl.experiments.config import (
 )
 from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
-from ace_torchrl.experiments.run_env import check_buffer_fits
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -111,10 +110,6 @@ class Persistence:
             )
         check_writable_dir(run_dir, "run_dir")  # a file in its way, say
         return run_dir
-
-    def _check_buffer_fits(self) -> None:
-        """:func:`~ace_torchrl.experiments.run_env.check_buffer_fits` for this run's env."""
-        check_buffer_fits(self.config, self.env)
 
     def _prepare_run_dir(self) -> Path:
         run_dir = self._fresh_run_dir()  # checked again: another process may have started

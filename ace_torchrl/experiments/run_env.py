@@ -12,25 +12,32 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from ace_torchrl.experiments.config import ConfigError, TrainConfig
 
-__all__ = ["check_buffer_fits", "check_envs", "make_run_env"]
+if TYPE_CHECKING:
+    from ace_torchrl.envs.presets import Preset
+
+__all__ = ["check_buffer_fits", "check_envs", "make_run_env", "run_preset"]
+
+
+def run_preset(config: TrainConfig) -> Preset:
+    """The preset a run of ``config`` plays: its own, at ``config.episodes`` where given."""
+    from ace_torchrl.envs import get_preset
+
+    preset = get_preset(config.preset)
+    return preset if config.episodes is None else preset.with_episodes(config.episodes)
 
 
 def make_run_env(config: TrainConfig, *, num_envs: int, seed: int) -> Any:
     """The env of a run of ``config``, with ``num_envs`` worlds seeded ``seed``."""
-    from ace_torchrl.envs import get_preset
     from ace_torchrl.envs.presets import REWARDS
 
-    preset = get_preset(config.preset)
-    if config.episodes is not None:
-        preset = preset.with_episodes(config.episodes)
     try:
-        return preset.make_env(
+        return run_preset(config).make_env(
             config.backend,
             num_envs=num_envs,
             seed=seed,

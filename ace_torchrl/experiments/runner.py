@@ -34,7 +34,6 @@ from ace_torchrl.data import (
     RowGatherStorage,
     ScreenedReplayBuffer,
 )
-from ace_torchrl.envs import get_preset
 from ace_torchrl.envs.presets import Preset
 from ace_torchrl.experiments.change_actions import ChangeActions
 from ace_torchrl.experiments.checkpoint import (
@@ -65,7 +64,7 @@ from ace_torchrl.experiments.recording import (
     open_metrics,
     wandb_run_id,
 )
-from ace_torchrl.experiments.run_env import make_run_env
+from ace_torchrl.experiments.run_env import check_buffer_fits, make_run_env, run_preset
 from ace_torchrl.experiments.run_records import (
     METRIC_COLUMNS,
     Records,
@@ -180,14 +179,13 @@ class Run(Persistence, ChangeActions, Records):
         self.config = cfg = config
         self._resuming = _resuming
         self.method: Method = get_method(cfg.method)
-        preset = get_preset(cfg.preset)
-        self.preset: Preset = preset if cfg.episodes is None else preset.with_episodes(cfg.episodes)
+        self.preset: Preset = run_preset(cfg)
         self.schedule = self.preset.schedule
         if not _resuming:
             self._fresh_run_dir()  # a directory that holds a run is refused before any build
         torch.manual_seed(cfg.seed)
         self.env = self._make_env(num_envs=cfg.num_envs, seed=cfg.seed)  # may refuse env_options
-        self._check_buffer_fits()  # nothing is written before this point
+        check_buffer_fits(cfg, self.env)  # nothing is written before this point
         self.run_dir = Path(cfg.run_dir) if _resuming else self._prepare_run_dir()
         cfg = self.config  # resolved (run_dir, episodes)
         aw_options, settings = None, aw_settings(cfg)

@@ -11,6 +11,7 @@ import threading
 from collections.abc import Callable
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -59,8 +60,6 @@ def _worker(conn: Connection, execute: Callable, action: str, config: dict, thre
 def _interrupted_outside(config: dict, err: BaseException) -> str:
     """What a job's interrupt outside its run's own handlers left: a second signal while the
     run stopped (it checkpointed first: a rerun resumes it), or none of it yet."""
-    from pathlib import Path
-
     from ace_torchrl.experiments.checkpoint import latest_checkpoint
 
     run_dir = Path(config["run_dir"]) if config.get("run_dir") else None
