@@ -112,8 +112,28 @@ def test_a_readme_the_index_did_not_write_is_left_alone(tmp_path, capsys):
     assert (tmp_path / "README.md").read_text() == "# my project\n"
     assert not (tmp_path / "index.json").exists()
     (tmp_path / "README.md").unlink()  # its own README is rewritten, again and again
+    _report(tmp_path, "ablation", [_claim(1, "speed", "contradicted", -0.33)])
     assert main(["report-index", str(tmp_path)]) == 0
     assert main(["report-index", str(tmp_path)]) == 0
+
+
+def test_a_directory_without_any_report_is_refused_and_left_empty(tmp_path, capsys):
+    """A mistyped path (or one setting's report folder) wrote an index of nothing but "not run"."""
+    assert main(["report-index", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"reports_dir: {tmp_path} holds no setting's report" in err
+    assert "one setting's report" not in err
+    assert list(tmp_path.iterdir()) == []
+    _report(tmp_path, "ablation", [_claim(1, "speed", "contradicted", -0.33)])
+    assert main(["report-index", str(tmp_path / "ablation")]) == 2
+    assert "summary.json is one setting's report: name the directory above it" in (
+        capsys.readouterr().err
+    )
+    runs = tmp_path / "other" / "obstacles" / "runs" / "ma-d" / "seed0"
+    runs.mkdir(parents=True)  # a sweep under way, its finished runs exported: indexed
+    (runs / "summary.json").write_text("{}")
+    assert main(["report-index", str(tmp_path / "other")]) == 0
+    assert "no report yet: 1 finished runs" in (tmp_path / "other" / "README.md").read_text()
 
 
 @pytest.mark.parametrize(

@@ -220,8 +220,32 @@ def index_markdown(index: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _refuse_without_reports(root: Path) -> None:
+    """A directory with no setting's report nor runs: a mistyped path, not an index to write."""
+    if any(
+        (root / p / "summary.json").exists()
+        or any((root / p / "runs").glob("*/seed*/summary.json"))
+        for p in PAPER
+    ):
+        return
+    hint = (
+        f"; {root / 'summary.json'} is one setting's report: name the directory above it"
+        if (root / "summary.json").exists()
+        else ""
+    )
+    raise ValueError(
+        f"reports_dir: {root} holds no setting's report (no <setting>/summary.json nor "
+        f"<setting>/runs/ for any of {', '.join(PAPER)}); nothing written{hint}. Write a "
+        "setting's report with: ace-torchrl report RUNS_DIR --out REPORTS_DIR/<setting>"
+    )
+
+
 def write_index(reports_dir: str | Path) -> Path:
-    """``REPORTS_DIR/README.md`` and ``REPORTS_DIR/index.json``; returns the README's path."""
+    """``REPORTS_DIR/README.md`` and ``REPORTS_DIR/index.json``; returns the README's path.
+
+    Settings without a report are listed as not run; a directory with no setting's report
+    nor recorded runs at all is refused (``ValueError`` naming ``reports_dir``).
+    """
     root = Path(reports_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"reports_dir: {root} is not a directory")
@@ -231,6 +255,7 @@ def write_index(reports_dir: str | Path) -> Path:
             f"reports_dir: {readme} is not an index that ace-torchrl report-index wrote (it "
             f"does not start with {TITLE!r}); it is left alone: name the reports' directory"
         )
+    _refuse_without_reports(root)
     index = build_index(root)
     (root / "index.json").write_text(json.dumps(index, indent=2))
     readme.write_text(index_markdown(index))
