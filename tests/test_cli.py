@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.metadata as md
 import json
 import logging
+import time
 
 import pytest
 
@@ -219,6 +220,33 @@ def test_ctrl_c_while_a_run_is_built_is_one_line_and_the_same_command_runs(
     monkeypatch.setattr(Run, "_make_env", built)
     assert main(_train_argv(run_dir)) == 0
     assert (run_dir / "summary.json").exists()
+
+
+def test_sigterm_while_a_run_is_built_is_one_line_and_exit_143(tmp_path, capsys, monkeypatch):
+    """SIGTERM before a run's own handler (its env being built) killed the process silently;
+    it is now handled as Ctrl-C is there, and the CLI's handler is put back after."""
+    import os
+    import signal
+
+    from ace_torchrl.experiments.runner import Run
+
+    def terminated(self, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises here; a default SIGTERM would have killed pytest
+        raise AssertionError("SIGTERM was not handled")
+
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(Run, "_make_env", terminated)
+    run_dir = tmp_path / "run"
+    assert main(_train_argv(run_dir)) == 143
+    err = capsys.readouterr().err
+    assert err.strip() == (
+        "ace-torchrl: interrupted (SIGTERM): train stopped before training began; run the same "
+        "command again"
+    )
+    assert signal.getsignal(signal.SIGTERM) is before
+    monkeypatch.undo()
+    assert main(_train_argv(run_dir)) == 0 and (run_dir / "summary.json").exists()
 
 
 def test_ctrl_c_after_a_run_finished_says_so(tmp_path, capsys, monkeypatch):

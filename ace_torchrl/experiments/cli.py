@@ -14,7 +14,8 @@
 Exit status: 0 done; 2 bad input (one line naming the option, before anything is built or
 written); 1 a fault stopped the run (a NaN, an unwritable checkpoint: one line, the last
 good checkpoint named); 130 / 143 SIGINT / SIGTERM (a checkpoint was written; the line says
-how to resume).
+how to resume; before a run trains, or in a plan or a report, nothing is lost and the line
+says to run the same command again).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import json
 import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -311,15 +313,39 @@ def _export_records(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM outside a run's or a sweep's own handler (which replace this one while they
+    run): handled as Ctrl-C is there, with exit status 143, not a silent kill."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise _Terminated(signum)
+
+
+def _signum(err: KeyboardInterrupt) -> int:
+    return getattr(err, "signum", signal.SIGINT)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = None
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         args = _parse(_parser(), argv)  # (the parser imports the envs: seconds)
         return _main(args)
-    except KeyboardInterrupt:  # outside a run's own handler: building it, a plan, a report
+    except KeyboardInterrupt as err:  # outside a run's own handler: building it, a plan, a report
         where = f"{args.command} stopped {_STOPPED[args.command]}; " if args else ""
-        print(f"ace-torchrl: interrupted: {where}run the same command again", file=sys.stderr)
-        return 128 + signal.SIGINT
+        name = "" if _signum(err) == signal.SIGINT else f" ({signal.Signals(_signum(err)).name})"
+        print(f"ace-torchrl: interrupted{name}: {where}run the same command again", file=sys.stderr)
+        return 128 + _signum(err)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 _STOPPED = {  # where Ctrl-C outside a run's training loop leaves each command
@@ -356,7 +382,7 @@ def _main(args: argparse.Namespace) -> int:
     except Interrupted as err:
         print(f"ace-torchrl: interrupted: {err}", file=sys.stderr)
         return 128 + err.signum
-    except KeyboardInterrupt:  # before the run's handler, or after it (a second signal)
+    except KeyboardInterrupt as err:  # before the run's handler, or after it (a second signal)
         if (run.run_dir / "summary.json").exists():
             said = f" after the run finished; its records are in {run.run_dir}"
         elif latest_checkpoint(run.run_dir) is not None:
@@ -364,7 +390,7 @@ def _main(args: argparse.Namespace) -> int:
         else:
             raise
         print(f"ace-torchrl: interrupted{said}", file=sys.stderr)
-        return 128 + signal.SIGINT
+        return 128 + _signum(err)
     except TrainingError as err:
         print(f"ace-torchrl: stopped: {err}", file=sys.stderr)
         return 1
