@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import partial
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -126,6 +127,58 @@ def test_bad_arguments():
         EnvChangeHook(ChangeSchedule(10, (5,)), object())
     with pytest.raises(ValueError, match="2 phases but env has 1"):
         EnvChangeHook(ChangeSchedule(10, (5,)), make_tag_env("vmas", num_envs=1, seed=0))
+
+
+def test_bad_callbacks_done_keys_and_episodes_are_refused_up_front():
+    """They were taken unchecked: a bad callback failed at the change, after the env had
+    switched and the change was recorded, leaving the run half-switched."""
+    schedule = ChangeSchedule(10, (5,))
+    with pytest.raises(TypeError, match="on_change must be callables"):
+        EnvChangeHook(schedule, Recorder(), on_change=[print, 1])
+    with pytest.raises(TypeError, match="done_key must be a str or a tuple of str"):
+        EnvChangeHook(schedule, Recorder(), done_key=("next", 3))
+    hook = EnvChangeHook(schedule, Recorder(), done_key="done")
+    for bad in (7.9, -5, True):
+        with pytest.raises(ValueError, match="episodes must be an int >= 0"):
+            hook.step(bad)
+    assert hook.episodes == 0 and hook.fired == []
+
+
+def test_a_collector_that_plays_another_env_is_refused():
+    """A collector built from an env factory makes its own env: the hook switched the one it
+    was given, recorded the change, and every batch stayed in phase 0."""
+    schedule = ChangeSchedule(16, (8,))
+    factory = partial(make_tag_env, "vmas", num_envs=2, seed=0, schedule=schedule)
+    env = factory()
+    collector = Collector(factory, policy=None, frames_per_batch=50, total_frames=-1)
+    with pytest.raises(ValueError, match=r"give the hook collector\.env"):
+        EnvChangeHook(schedule, env, collector=collector)
+    hook = EnvChangeHook(schedule, collector.env, collector=collector)  # its own env: taken
+    ops = []
+    trainer = SimpleNamespace(  # what register uses of TorchRL's Trainer
+        collector=collector,
+        register_op=lambda name, op: ops.append(name),
+        register_module=lambda name, module: ops.append(name),
+    )
+    with pytest.raises(ValueError, match=r"give the hook collector\.env"):
+        EnvChangeHook(schedule, env).register(trainer)  # the trainer's collector, checked too
+    assert ops == []
+    hook.register(trainer)
+    assert ops == ["batch_process", "post_steps", "env_change"]
+    collector.shutdown()
+
+
+def test_a_collector_with_worker_processes_is_refused():
+    from torchrl.collectors import MultiSyncCollector
+
+    schedule = ChangeSchedule(16, (8,))
+    factory = partial(make_tag_env, "vmas", num_envs=2, seed=0, schedule=schedule)
+    collector = MultiSyncCollector([factory], None, frames_per_batch=50, total_frames=50)
+    try:
+        with pytest.raises(ValueError, match="collector: a MultiSyncCollector plays its envs"):
+            EnvChangeHook(schedule, factory(), collector=collector)
+    finally:
+        collector.shutdown()
 
 
 def test_registers_on_torchrls_trainer():

@@ -10,9 +10,11 @@ MA-S, a logger...) and records the event. Trigger logic in the style of Stable-B
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from numbers import Integral
 from typing import Any
 
 from tensordict import TensorDictBase
+from torchrl.collectors import MultiCollector
 from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.trainers import TrainerHookBase
@@ -26,10 +28,16 @@ _MIXED = object()  # the workers of a batched env disagree
 _UNASKED = object()  # a started ParallelEnv: its workers are not asked (see _read)
 
 
-def _batched(env: Any) -> BatchedEnvBase | None:
-    """The TorchRL batched env (``SerialEnv``, ``ParallelEnv``) ``env`` is or wraps."""
+def _base(env: Any) -> Any:
+    """``env`` without its ``TransformedEnv`` wrappers."""
     while isinstance(env, TransformedEnv):
         env = env.base_env
+    return env
+
+
+def _batched(env: Any) -> BatchedEnvBase | None:
+    """The TorchRL batched env (``SerialEnv``, ``ParallelEnv``) ``env`` is or wraps."""
+    env = _base(env)
     return env if isinstance(env, BatchedEnvBase) else None
 
 
@@ -50,6 +58,35 @@ def _read(env: Any, name: str) -> Any:
     except AttributeError:
         return None
     return values[0] if values and all(v == values[0] for v in values) else _MIXED
+
+
+def _drives(env: Any, target: Any) -> bool:
+    """Whether ``env.set_phase`` reaches ``target``: it is ``target`` (either may be wrapped
+    in transforms), or an object that switches several envs (its ``envs``) reaches it."""
+    if _base(env) is _base(target):
+        return True
+    return any(_drives(e, target) for e in getattr(env, "envs", ()) or ())
+
+
+def _check_collector(collector: Any, env: Any) -> None:
+    """Refuse a collector whose env the hook's ``set_phase`` would not reach: its batches
+    would be played in the old phase while the hook reports the change as fired."""
+    if collector is None:
+        return
+    if isinstance(collector, MultiCollector):  # AsyncCollector too: one worker process
+        raise ValueError(
+            f"collector: a {type(collector).__name__} plays its envs in worker processes, "
+            "where env.set_phase cannot reach them; use torchrl.collectors.Collector, built "
+            "from the env given to the hook"
+        )
+    played = getattr(collector, "env", None)
+    if played is not None and not _drives(env, played):
+        raise ValueError(
+            f"env: the hook would switch a {type(_base(env)).__name__} that the collector "
+            f"does not play (it plays a {type(_base(played)).__name__} of its own: a "
+            "collector built from an env factory makes one); give the hook collector.env, or "
+            "build the collector from the hook's env"
+        )
 
 
 def _set_phase(env: Any, phase: int) -> None:
@@ -79,7 +116,10 @@ class EnvChangeHook(TrainerHookBase):
 
     Keyword Args:
         on_change: callables ``f(phase, episodes)`` run after the switch, in order.
-        collector: a TorchRL collector to reset after the switch.
+        collector: a TorchRL collector to reset after the switch. Its env must be ``env``
+            (or what ``env`` switches): a collector that makes its own env (from a factory)
+            or plays it in worker processes (``MultiSyncCollector``, ``AsyncCollector``) is
+            refused, as its batches would never change phase.
         logger: a TorchRL logger; each change is logged as ``env/phase`` at the episode.
         done_key: where :meth:`count` finds finished episodes in a batch.
 
@@ -122,11 +162,17 @@ class EnvChangeHook(TrainerHookBase):
             raise ValueError(
                 f"the schedule walks through {schedule.num_phases} phases but env has {len(phases)}"
             )
+        callbacks = [on_change] if callable(on_change) else list(on_change)
+        for cb in callbacks:
+            if not callable(cb):
+                raise TypeError(f"on_change must be callables f(phase, episodes), got {cb!r}")
+        key = done_key if isinstance(done_key, tuple) else (done_key,)
+        if not key or not all(isinstance(k, str) for k in key):
+            raise TypeError(f"done_key must be a str or a tuple of str, got {done_key!r}")
+        _check_collector(collector, env)
         self.schedule = schedule
         self.env = env
-        self.callbacks: list[ChangeCallback] = (
-            [on_change] if callable(on_change) else list(on_change)
-        )
+        self.callbacks: list[ChangeCallback] = callbacks
         self.collector = collector
         self.logger = logger
         self.done_key = done_key
@@ -163,6 +209,8 @@ class EnvChangeHook(TrainerHookBase):
     def step(self, episodes: int | None = None) -> list[int]:
         """Fire every change due at ``episodes`` (default: the count); returns the new phases."""
         if episodes is not None:
+            if not isinstance(episodes, Integral) or isinstance(episodes, bool) or episodes < 0:
+                raise ValueError(f"episodes must be an int >= 0, got {episodes!r}")
             self.episodes = int(episodes)
         new: list[int] = []
         while (nxt := self.next_change) is not None and self.episodes >= nxt:
@@ -198,7 +246,8 @@ class EnvChangeHook(TrainerHookBase):
                 "registering the hook"
             )
         if self.collector is None:
-            self.collector = getattr(trainer, "collector", None)
+            _check_collector(collector, self.env)
+            self.collector = collector
         trainer.register_op("batch_process", self.count)
         trainer.register_op("post_steps", self.step)
         trainer.register_module(name, self)
