@@ -114,6 +114,12 @@ class TestRegistration:
         for field in ("episodes", "max_steps"):  # ChangeSchedule's or the env's error, after
             with pytest.raises(ValueError, match=rf"ace/ablation: {field} must be an int >= 1"):
                 AceTagTask.ABLATION.get_task({field: 0})
+        # refused only when the env was built, inside Experiment(...), without the task's name
+        with pytest.raises(ValueError, match="ace/ablation: mpe_faithful must be a bool"):
+            AceTagTask.ABLATION.get_task({"mpe_faithful": "false"})
+        with pytest.raises(ValueError, match="ace/ablation: mpe_faithful=false is a VMAS option"):
+            AceTagTask.ABLATION.get_task({"backend": "mpe", "mpe_faithful": False})
+        AceTagTask.ABLATION.get_task({"backend": "mpe", "mpe_faithful": True})  # mpe2's own
 
     def test_a_switch_that_is_not_a_bool_is_named(self):
         """From Python a string slips past the dataclass: "false" is truthy, so it was on."""
@@ -577,3 +583,34 @@ class TestBenchmark:
             r"episode 10000 .*raise experiment.max_n_frames",
         ):
             self._benchmark(tmp_path, more_tasks=[AceTagTask.ABLATION])
+
+    def test_an_es_window_no_batch_fills_is_refused_before_any_experiment(self, tmp_path):
+        """MaddpgAce refused it only when its experiment was built: after the experiments
+        before it (BenchMARL's MADDPG here) had trained."""
+        from benchmarl.algorithms import MaddpgConfig
+        from benchmarl.models import MlpConfig
+
+        from ace_torchrl.integrations.benchmarl import AceBenchmark
+
+        experiment, _ = _tiny(tmp_path)
+        frames = experiment.config.collected_frames_per_batch(False)
+        wide = MaddpgAceConfig.get_from_yaml()
+        wide.min_window = frames + 1
+        built = []
+
+        def benchmark(ace):
+            return AceBenchmark(
+                algorithm_configs=[MaddpgConfig.get_from_yaml(), ace],
+                model_config=MlpConfig.get_from_yaml(),
+                tasks=[experiment.task],
+                seeds={0},
+                experiment_config=experiment.config,
+                callbacks=[lambda: built.append(1) or Phases()],
+            )
+
+        with pytest.raises(ValueError, match=rf"fewer than min_window={frames + 1}"):
+            benchmark(wide)
+        experiment.config.off_policy_use_prioritized_replay_buffer = True
+        with pytest.raises(ValueError, match="cannot be combined"):
+            benchmark(MaddpgAceConfig.get_from_yaml())
+        assert built == []

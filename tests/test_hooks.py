@@ -294,11 +294,12 @@ def test_a_serial_or_parallel_env_is_read_through_its_workers(batched):
         env.close()
 
 
-@pytest.mark.parametrize("hook_class", ["torchrl", "screened"])
+@pytest.mark.parametrize("hook_class", ["torchrl", "screened", "screened-iterate"])
 def test_a_trainer_with_an_es_buffer_trains_through_a_change(hook_class):
     """TorchRL's ReplayBufferTrainer samples at every optimisation step: one world's batch
     (25 transitions) after a change is fewer than a minibatch of 32, and ``train()`` died on
-    ES's WindowTooSmallError. ScreenedReplayBufferTrainer skips that batch's updates."""
+    ES's WindowTooSmallError. ScreenedReplayBufferTrainer skips that batch's updates, with
+    ``iterate=True`` too (it drew through the buffer's iterator unchecked, and died)."""
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage
     from torchrl.trainers import ReplayBufferTrainer
@@ -331,8 +332,9 @@ def test_a_trainer_with_an_es_buffer_trains_through_a_change(hook_class):
     )
     rb = ScreenedReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=32)
     make = ReplayBufferTrainer if hook_class == "torchrl" else ScreenedReplayBufferTrainer
-    replay = make(rb, batch_size=32, flatten_tensordicts=True)
-    if hook_class == "screened" and not TRAINER_TAKES_SKIPPED_BATCHES:  # torchrl 0.11
+    iterate = {"iterate": True} if hook_class == "screened-iterate" else {}
+    replay = make(rb, batch_size=32, flatten_tensordicts=True, **iterate)
+    if hook_class != "torchrl" and not TRAINER_TAKES_SKIPPED_BATCHES:  # torchrl 0.11
         with pytest.raises(RuntimeError, match=r"Trainer \(0\.11\.0\) fails on a batch with no"):
             replay.register(trainer)  # refused before training: it could not skip a batch
         return

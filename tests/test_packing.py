@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -174,6 +176,24 @@ def test_an_extend_with_other_leaves_than_the_first_is_refused():
         rb.extend(extra)  # silently dropped before
     with pytest.raises(KeyError, match=r"missing: \['phase'\]"):
         rb.extend(transitions(4).exclude("phase"))
+    assert len(rb) == 4
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "dtype"),
+    [
+        ("phase", torch.full((4, 1), 2.5), "torch.float32"),  # was truncated to 2
+        (("next", "done"), torch.full((4, 3, 1), 2), "torch.int64"),  # flipped a neighbour bit
+        ("obs", torch.zeros(4, 3, 4, dtype=torch.float64), "torch.float64"),  # was rounded
+    ],
+)
+def test_an_extend_with_other_dtypes_than_the_first_is_refused(key, value, dtype):
+    rb = buffer()
+    rb.extend(transitions(4))
+    other = transitions(4)
+    other.set(key, value)
+    with pytest.raises(TypeError, match=re.escape(f"{key!r} is {dtype}, the layout")):
+        rb.extend(other)
     assert len(rb) == 4
 
 

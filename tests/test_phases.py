@@ -104,8 +104,9 @@ class TestChangeSchedule:
             2,
         ]
         assert s.num_phases == 3
-        with pytest.raises(ValueError, match="episode must be >= 0"):
-            s.phase_at(-1)
+        for bad in (-1, 2.5, True):  # 2.5 was phase 0
+            with pytest.raises(ValueError, match="episode must be an int >= 0"):
+                s.phase_at(bad)
 
     @pytest.mark.parametrize(
         "episodes, changes, words",
@@ -119,6 +120,7 @@ class TestChangeSchedule:
             (10.0, (), "num_episodes must be an int"),
             (100, (5.5,), r"change_episodes\[0\] must be an int"),
             (100, 50, "sequence of ints"),
+            (100, {60, 40}, "sequence of ints"),  # a set's order is incidental
         ],
     )
     def test_bad_schedules_refused(self, episodes, changes, words):

@@ -321,6 +321,24 @@ class TestBadInput:
         sampler.mark_change()
         with pytest.raises(ValueError, match="ndim=1"):
             sampler.extend(torch.zeros(4, 2, dtype=torch.long))
+        assert not sampler.screening  # not left screening a window that can never grow
+
+    def test_a_change_marked_before_an_ndim_2_storage_was_seen_is_refused_cleanly(self):
+        """The plain buffer's sampler took the change, then every extend wrote its rows and
+        raised, and every draw was a WindowTooSmallError: screening stuck for good."""
+        rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(40, ndim=2),
+            sampler=ChangePointSampler(min_window=1),
+            batch_size=8,
+        )
+        rb.extend(TensorDict({"x": torch.zeros(4, 5)}, [4, 5]))
+        rb.sampler.mark_change()  # the storage not seen yet: taken
+        with pytest.raises(ValueError, match="ndim=1"):
+            rb.extend(TensorDict({"x": torch.ones(4, 5)}, [4, 5]))
+        assert not rb.sampler.screening
+        assert rb.sample().shape == (8,)  # not screening: drawn from every row, as before
+        with pytest.raises(ValueError, match="ndim=2"):
+            rb.sampler.mark_change()  # the storage, seen now, is refused by name
 
 
 def test_a_key_given_as_a_one_element_tuple_is_a_field_not_slots():

@@ -48,6 +48,9 @@ class TestParsing:
             ("1,,2", "'' is not a seed or a range"),
             ("-1", "'-1' is not a seed or a range"),
             ("0-2,2", "lists a seed twice"),
+            # one run's evaluation env would be seeded as the other's training env
+            ("3,10003", "seeds: 3 and 10003 both named: seed 3's evaluation env is seeded"),
+            ("10002,0-4", "2 and 10002 both named"),
             # refused before the range is expanded (it filled the memory, or overflowed)
             ("0-4294967295", "'0-4294967295' goes past the largest seed"),
             ("0-99999999999999999999", "goes past the largest seed"),

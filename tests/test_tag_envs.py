@@ -172,3 +172,34 @@ def test_bookkeeping_keys(backend):
     assert nxt["step_count"][:, : env.max_steps].squeeze(-1).tolist()[0] == list(
         range(1, env.max_steps + 1)
     )
+
+
+@pytest.mark.parametrize(
+    ("build", "words"),
+    [
+        (lambda: _vmas(continuous_actions="no"), "continuous_actions must be a bool"),
+        (lambda: _vmas(mpe_faithful=1), "mpe_faithful must be a bool"),
+        (lambda: _vmas(seed=1.5), "seed must be an int >= 0"),
+        (lambda: _vmas(seed=2**32), "seed must be below 2\\*\\*32"),
+        (lambda: _mpe(seed=1.5), "seed must be an int >= 0"),
+        (lambda: _mpe(seed=True), "seed must be an int >= 0"),
+        (lambda: _mpe(vectorized="yes"), "vectorized must be a bool"),
+    ],
+)
+def test_the_env_classes_refuse_what_make_tag_env_refuses(build, words):
+    """Built directly (not through make_tag_env), they took "no" for continuous actions and
+    seed=1.5 for seed 1."""
+    with pytest.raises(ValueError, match=words):
+        build()
+
+
+def _vmas(**kwargs):
+    from ace_torchrl.envs.vmas_tag import VmasTagEnv
+
+    return VmasTagEnv(num_envs=1, **kwargs)
+
+
+def _mpe(**kwargs):
+    from ace_torchrl.envs.mpe_tag import MPETagEnv
+
+    return MPETagEnv(num_envs=1, **kwargs)

@@ -156,6 +156,11 @@ class PackTransitions(Transform):
                 raise ValueError(
                     f"PackTransitions: {key!r} has shape {tuple(value.shape)}, the layout says {shape}"
                 )
+            if value.dtype != dtype:  # a float in an int leaf was truncated, and a non-bool
+                raise TypeError(  # flag's bits spilled into its neighbours' words
+                    f"PackTransitions: {key!r} is {value.dtype}, the layout (learned from the "
+                    f"first extend) says {dtype}; cast it before extending"
+                )
             flat = value.reshape(*lead, -1)
             if dtype == torch.bool and self._bitpack:
                 flags.append(flat)

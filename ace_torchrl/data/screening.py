@@ -151,7 +151,7 @@ class ChangePointSampler(WindowState, Sampler):
         >>> rb = ReplayBuffer(storage=LazyTensorStorage(10), batch_size=4,
         ...                   sampler=ChangePointSampler(screened_key="screened", min_window=1))
         >>> _ = rb.extend(torch.zeros(10))
-        >>> rb.sampler.mark_change()
+        >>> rb.sampler.mark_change(storage=rb.storage)
         >>> _ = rb.extend(torch.ones(2))
         >>> data, info = rb.sample(return_info=True)
         >>> data.tolist(), info["screened"].tolist()
@@ -282,6 +282,10 @@ class ChangePointSampler(WindowState, Sampler):
     def _extend_window(self, index: torch.Tensor | tuple) -> None:
         self._check_process()
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
+            # a change marked before this sampler saw its storage: the rows are written, and a
+            # window that could never grow would refuse every draw; screening ends, and the
+            # first draw refuses the storage
+            self._end_screening()
             raise ValueError(
                 "ChangePointSampler supports storages with ndim=1 (one transition per slot); "
                 "flatten the data (e.g. batch.reshape(-1)) before extending the buffer"

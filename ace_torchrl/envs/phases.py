@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
+from numbers import Integral
 from typing import Any
 
 __all__ = [
@@ -277,9 +279,9 @@ class ChangeSchedule:
             raise ValueError(f"num_episodes must be an int >= 1, got {self.num_episodes!r}")
         if self.num_episodes < 1:
             raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}")
-        if isinstance(self.change_episodes, (str, bytes)) or not isinstance(
+        if isinstance(self.change_episodes, (str, bytes, AbstractSet)) or not isinstance(
             self.change_episodes, Iterable
-        ):
+        ):  # a set's order is its hashing's, not the changes'
             raise ValueError(
                 f"change_episodes must be a sequence of ints, got {self.change_episodes!r}"
             )
@@ -306,8 +308,8 @@ class ChangeSchedule:
 
     def phase_at(self, episode: int) -> int:
         """The phase index in which (0-based) ``episode`` is played."""
-        if episode < 0:
-            raise ValueError(f"episode must be >= 0, got {episode}")
+        if isinstance(episode, bool) or not isinstance(episode, Integral) or episode < 0:
+            raise ValueError(f"episode must be an int >= 0, got {episode!r}")
         return sum(c <= episode for c in self.change_episodes)
 
     def scaled(self, num_episodes: int) -> ChangeSchedule:

@@ -17,6 +17,7 @@ from ace_torchrl.envs._common import (
     PREY_GROUP,
     EpisodeBookkeeping,
     PhasedTagEnvMixin,
+    check_bool,
     check_int,
     draw_seed,
 )
@@ -81,6 +82,12 @@ class VmasTagEnv(PhasedTagEnvMixin, VmasEnv):
     ) -> None:
         check_int(num_envs, "num_envs", minimum=1)
         check_int(max_steps, "max_steps", minimum=1)
+        check_bool(continuous_actions, "continuous_actions")
+        check_bool(mpe_faithful, "mpe_faithful")
+        if seed is not None:
+            check_int(seed, "seed", minimum=0)
+            if seed >= 2**32:  # VMAS seeds numpy's legacy generator with it
+                raise ValueError(f"seed must be below 2**32 on the vmas backend, got {seed!r}")
         for name, value in (
             ("num_hunters", num_hunters),
             ("num_prey", num_prey),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from ace_torchrl.experiments.config import MAX_SEED, ConfigError
+from ace_torchrl.experiments.config import EVAL_SEED_OFFSET, MAX_SEED, ConfigError
 from ace_torchrl.experiments.overrides import parse_overrides
 
 __all__ = ["MAX_LABEL", "MAX_SEEDS", "parse_methods", "parse_seeds"]
@@ -42,8 +42,17 @@ def parse_seeds(text: str) -> list[int]:
                 f"seeds: {text.strip()!r} names more than {MAX_SEEDS} seeds"
             )
         seeds.extend(range(lo, hi + 1))
-    if len(set(seeds)) != len(seeds):
+    named = set(seeds)
+    if len(named) != len(seeds):
         raise ConfigError(f"seeds: {text!r} lists a seed twice")
+    clash = next((s for s in seeds if s + EVAL_SEED_OFFSET in named), None)
+    if clash is not None:  # mpe2 draws both runs' worlds from the same seed then
+        raise ConfigError(
+            f"seeds: {clash} and {clash + EVAL_SEED_OFFSET} both named: seed {clash}'s "
+            f"evaluation env is seeded {clash} + {EVAL_SEED_OFFSET}, seed "
+            f"{clash + EVAL_SEED_OFFSET}'s training env, so one run would be evaluated on the "
+            "other's training worlds; leave one of them out"
+        )
     return seeds
 
 

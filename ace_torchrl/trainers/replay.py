@@ -26,7 +26,7 @@ class ScreenedReplayBufferTrainer(ReplayBufferTrainer):
     serve a minibatch.
 
     ``sample`` raises ``StopIteration`` while the buffer's ``can_sample(batch_size)`` is
-    False: TorchRL's ``Trainer.optim_steps`` takes that as the end of the batch's updates,
+    False (with ``iterate=True``, at the buffer's own batch size, which its iterator draws): TorchRL's ``Trainer.optim_steps`` takes that as the end of the batch's updates,
     and the next batch tries again. Training goes on through a change, with no update until
     the screening window holds a minibatch, as the package's runner does. ``skipped`` counts
     the batches whose updates were skipped. Arguments and :meth:`register` are TorchRL's;
@@ -68,12 +68,14 @@ class ScreenedReplayBufferTrainer(ReplayBufferTrainer):
 
     def _can_sample(self) -> bool:
         rb = self.replay_buffer
+        # iterate=True draws through the buffer's iterator, at the buffer's own batch size
+        size = rb._batch_size if self.iterate else self.batch_size or rb._batch_size
         if hasattr(rb, "can_sample"):
-            return bool(rb.can_sample(self.batch_size))
-        return _sampler_can_sample(rb.sampler, rb.storage, self.batch_size or rb._batch_size)
+            return bool(rb.can_sample(size))
+        return _sampler_can_sample(rb.sampler, rb.storage, size)
 
     def sample(self, batch: TensorDictBase) -> TensorDictBase:
-        if not self.iterate and not self._can_sample():
+        if not self._can_sample():  # with iterate=True too: its iterator's sample() raises
             self.skipped += 1
             raise StopIteration  # Trainer.optim_steps: this batch's updates end here
         return super().sample(batch)

@@ -34,10 +34,36 @@ from ace_torchrl.objectives import (
     RewardBenchmark,
 )
 
-__all__ = ["AW_STOPS", "MaddpgAce", "MaddpgAceConfig", "group_seed"]
+__all__ = ["AW_STOPS", "MaddpgAce", "MaddpgAceConfig", "check_screening", "group_seed"]
 
 #: when a group's AW switches off before ``aw_max_duration`` (see :class:`MaddpgAce`)
 AW_STOPS = ("steady", "never")
+
+
+def check_screening(algorithm: Any, experiment_config: Any, *, has_rnn: bool) -> None:
+    """Refuse (``ValueError``) ES settings that BenchMARL cannot run: with prioritized replay
+    or an RNN model, or a window no batch can fill. ``algorithm`` is a ``MaddpgAce`` or its
+    config (``screening``, ``min_window``, ``on_policy``); :class:`AceBenchmark` checks every
+    config with it before any experiment trains."""
+    if not algorithm.screening:
+        return
+    on_policy = algorithm.on_policy() if callable(algorithm.on_policy) else algorithm.on_policy
+    if experiment_config.off_policy_use_prioritized_replay_buffer:
+        raise ValueError(
+            "maddpg_ace: screening=true replaces the sampler, so it cannot be combined "
+            "with experiment.off_policy_use_prioritized_replay_buffer=true"
+        )
+    if has_rnn:
+        raise ValueError("maddpg_ace: screening=true does not support RNN models")
+    window = algorithm.min_window or experiment_config.train_minibatch_size(on_policy)
+    frames = experiment_config.collected_frames_per_batch(on_policy)
+    if frames < window:
+        raise ValueError(
+            f"maddpg_ace: after a change the ES window holds one batch of "
+            f"experiment.off_policy_collected_frames_per_batch={frames} transitions, "
+            f"fewer than min_window={window} (default: off_policy_train_batch_size), "
+            "and BenchMARL cannot skip the update: lower min_window or collect more"
+        )
 
 
 class MaddpgAce(Maddpg):
@@ -99,24 +125,7 @@ class MaddpgAce(Maddpg):
     def _check(self) -> None:
         _check_options(self)
         self._warn_without_changes()
-        cfg = self.experiment_config
-        if self.screening:
-            if cfg.off_policy_use_prioritized_replay_buffer:
-                raise ValueError(
-                    "maddpg_ace: screening=true replaces the sampler, so it cannot be combined "
-                    "with experiment.off_policy_use_prioritized_replay_buffer=true"
-                )
-            if self.has_rnn:
-                raise ValueError("maddpg_ace: screening=true does not support RNN models")
-            window = self.min_window or cfg.train_minibatch_size(self.on_policy)
-            frames = cfg.collected_frames_per_batch(self.on_policy)
-            if frames < window:
-                raise ValueError(
-                    f"maddpg_ace: after a change the ES window holds one batch of "
-                    f"experiment.off_policy_collected_frames_per_batch={frames} transitions, "
-                    f"fewer than min_window={window} (default: off_policy_train_batch_size), "
-                    "and BenchMARL cannot skip the update: lower min_window or collect more"
-                )
+        check_screening(self, self.experiment_config, has_rnn=self.has_rnn)
 
     def _warn_without_changes(self) -> None:
         """A dynamic ``ace/<preset>`` task changes only through :class:`EnvChangeCallback`;

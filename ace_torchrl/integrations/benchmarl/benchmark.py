@@ -17,6 +17,7 @@ from benchmarl.environments import Task, TaskClass
 from benchmarl.experiment import Callback, Experiment, ExperimentConfig
 from benchmarl.models.common import ModelConfig
 
+from ace_torchrl.integrations.benchmarl.algorithm import MaddpgAceConfig, check_screening
 from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback, check_experiment
 from ace_torchrl.integrations.benchmarl.task import AceTagClass, AceTagTask
 
@@ -36,7 +37,10 @@ class AceBenchmark(Benchmark):
     Before any experiment is built, a change of an ``ace/`` task that falls outside an
     algorithm's frames (``experiment_config.max_n_frames``, shared by every experiment and
     not fitted to the task's schedule) is refused, naming the task and the change, as
-    :class:`EnvChangeCallback` would refuse it only when that experiment starts.
+    :class:`EnvChangeCallback` would refuse it only when that experiment starts. So is a
+    ``maddpg_ace`` config whose Experience Screening BenchMARL cannot run (prioritized
+    replay, an RNN model, a window no batch fills), which ``MaddpgAce`` would refuse only
+    when its experiment is built, after the experiments before it have trained.
 
     Args:
         algorithm_configs: the algorithms, as BenchMARL's ``Benchmark`` takes them.
@@ -94,6 +98,14 @@ class AceBenchmark(Benchmark):
             critic_model_config=critic_model_config,
         )
         self.callbacks = callbacks
+        critic = critic_model_config if critic_model_config is not None else model_config
+        for algorithm_config in self.algorithm_configs:  # not when its experiment is reached
+            if isinstance(algorithm_config, MaddpgAceConfig):
+                check_screening(
+                    algorithm_config,
+                    experiment_config,
+                    has_rnn=bool(model_config.is_rnn or critic.is_rnn),
+                )
         for task in self.tasks:
             built = task.get_task() if isinstance(task, Task) else task
             if not isinstance(built, AceTagClass):

@@ -107,6 +107,13 @@ class AceTagClass(TaskClass):
                 isinstance(value, bool) or not isinstance(value, int) or value < 1
             ):
                 raise ValueError(f"{full}: {field} must be an int >= 1 or null, got {value!r}")
+        faithful = options.mpe_faithful
+        if faithful is not None and not isinstance(faithful, bool):
+            raise ValueError(f"{full}: mpe_faithful must be a bool or null, got {faithful!r}")
+        if options.backend == "mpe" and faithful is False:
+            raise ValueError(
+                f"{full}: mpe_faithful=false is a VMAS option; the 'mpe' backend is mpe2 itself"
+            )
         return options
 
     # ------------------------------------------------------------------ the preset
