@@ -201,3 +201,22 @@ def test_the_loss_follows_parameters_that_are_replaced_or_reloaded():
     other.loss.to(torch.float64)
     double = sample.apply(lambda t: t.double() if t.is_floating_point() else t)
     assert other.loss(double)["loss_value"].dtype == torch.float64
+
+
+@pytest.mark.parametrize(
+    ("options", "words"),
+    [
+        ({"prioritized": True}, "with prioritized"),
+        ({"adaptive_weighting": {}}, "adaptive_weighting"),
+    ],
+)
+def test_compile_with_per_sample_weights_says_it_runs_eager(options, words):
+    """The compiled update has no per-sample weights: AW and PER took the eager path silently."""
+    env = make_tag_env("vmas", num_envs=2, seed=0)
+    with pytest.warns(UserWarning, match=rf"compile=True\): .*{words}.* runs eager"):
+        MADDPG(env, compile=True, **options)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MADDPG(env, **options)  # eager asked for: nothing to say

@@ -19,6 +19,7 @@ With Adaptive Weighting the ``DDPGLoss`` is wrapped in an
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -70,8 +71,11 @@ class MADDPG:
         num_cells: hidden sizes of every actor and critic.
         share_params: one parameter set per team instead of per agent.
         lr_actor, lr_critic: Adam learning rates.
-        gamma: discount. tau: soft-update rate. max_grad_norm: gradient clipping (per
-            network; ``None`` or 0: none).
+        gamma: discount. tau: soft-update rate. max_grad_norm: gradient clipping, one
+            total norm over all the actors' gradients (every agent of every team) and one
+            over all the critics', as ``clip_grad_norm_`` on each optimiser group
+            (``openai/maddpg`` clips each variable of each agent on its own); ``None`` or
+            0: none.
         actor_reg: weight of MADDPG's actor regulariser, the mean square of the actors'
             pre-``tanh`` outputs (``openai/maddpg``: 1e-3); it keeps the deterministic actors
             out of ``tanh`` saturation at lr 1e-2.
@@ -150,6 +154,13 @@ class MADDPG:
             )
             self.aw = AdaptiveWeightingLoss(self.ddpg, benchmark=benchmark, **options)
             self.loss = self.aw
+        if compile and (adaptive_weighting is not None or prioritized):
+            warnings.warn(  # JointDDPGLoss takes the compiled path only without weights
+                "MADDPG(compile=True): the compiled update has no per-sample weights, so "
+                f"with {'adaptive_weighting' if adaptive_weighting is not None else 'prioritized'}"
+                " every update runs eager (the same losses)",
+                stacklevel=2,
+            )
         self.policy = JointPolicy(self.actor)
         self.make_optimizers()
 
