@@ -397,3 +397,80 @@ def test_the_compiled_loss_keeps_other_batch_shapes_eager():
     assert "_compiled_losses" not in agent.ddpg.__dict__
     agent.ddpg.compile = False  # the eager losses of the same samples as one dimension
     torch.testing.assert_close(out["loss_value"], agent.ddpg(batch)["loss_value"])
+
+
+def test_the_td_target_bootstraps_truncations_and_not_terminations(double_precision):
+    """Against the formula, not TorchRL (which both paths read ``terminated`` the way of):
+    ``r + gamma * (1 - terminated) * Q'(o', mu'(o'))`` with both target networks, on a batch
+    with terminated rows, time-limit truncations (done, not terminated) and running rows, for
+    the direct path, TorchRL's ``DDPGLoss.loss_value`` and the fused losses."""
+    from tensordict import TensorDict
+
+    from ace_torchrl.modules import JointActor, JointCritic, JointLayout
+    from ace_torchrl.modules.joint_fused import joint_losses
+
+    torch.manual_seed(0)
+    layout = JointLayout({"adversary": (3, 12, 2), "agent": (2, 10, 2)}, -1.0, 1.0)
+    actor = JointActor(layout, num_cells=(16, 16))
+    critic = JointCritic(layout, num_cells=(16, 16))
+    loss = JointDDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.set_keys(
+        state_action_value=(JOINT, "state_action_value"),
+        reward=(JOINT, "reward"),
+        done=(JOINT, "done"),
+        terminated=(JOINT, "terminated"),
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.9)
+    with torch.no_grad():  # the target weights away from the online ones: a mix-up shows
+        # (not the actor's action bounds, buffers the target actor holds a copy of)
+        leaves = loss._leaf_lists()
+        for p in [*leaves.target_actor, *leaves.target_critic]:
+            for t in p if isinstance(p, (list, tuple)) else [p]:
+                t.add_(0.05 * torch.randn_like(t))
+    b, n = 32, layout.n_agents
+    terminated = torch.zeros(b, 1, 1, dtype=torch.bool)
+    terminated[:8] = True
+    truncated = torch.zeros(b, 1, 1, dtype=torch.bool)
+    truncated[8:16] = True
+    obs = torch.randn(b, n, layout.obs_dim) * layout.obs_mask
+    next_obs = torch.randn(b, n, layout.obs_dim) * layout.obs_mask
+    reward = torch.randn(b, n, 1)
+    act = torch.rand(b, n, layout.action_dim) * 2 - 1
+    batch = TensorDict(
+        {
+            JOINT: {"observation": obs, "action": act, "behaviour_action": act},
+            "next": {
+                JOINT: {
+                    "observation": next_obs,
+                    "reward": reward,
+                    "done": (terminated | truncated).expand(b, n, 1).clone(),
+                    "terminated": terminated.expand(b, n, 1).clone(),
+                }
+            },
+        },
+        [b],
+    )
+    with torch.no_grad():
+        target = loss._leaf_lists()
+        next_act = actor.functional(next_obs, *target.target_actor)
+        w, bias, rest_w, rest_b = target.target_critic
+        first = critic.first_layer(next_obs, next_act, w, bias)
+        q_next = critic.head(first, rest_w, rest_b, inplace=False).reshape(b, n)
+    expected = reward.squeeze(-1) + 0.9 * (~terminated.reshape(b, 1)) * q_next
+    assert torch.equal(expected[:8], reward.squeeze(-1)[:8])  # the batch tests both branches
+    assert not torch.isclose(expected[8:], reward.squeeze(-1)[8:]).any()
+    direct = loss.loss_value(batch.clone())[1]["target_value"]
+    torchrl = DDPGLoss.loss_value(loss, batch.clone())[1]["target_value"]
+    fused = joint_losses(
+        actor,
+        critic,
+        loss._gamma_on(torch.device("cpu")),
+        obs,
+        act,
+        next_obs,
+        reward,
+        batch["next", JOINT, "terminated"],
+        *loss._leaf_lists()[:4],
+    )[4]
+    for got in (direct, torchrl, fused):
+        torch.testing.assert_close(got.reshape(b, n), expected, rtol=1e-12, atol=1e-12)
