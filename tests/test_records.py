@@ -170,3 +170,19 @@ def test_damaged_bytes_name_the_file_they_are_in(tree):
     assert problems["ma-d/seed1"] == "corrupt: summary.json is not JSON"
     assert problems["ma-d/seed9"].startswith("diverged: ? at episode ?")
     assert problems["ma-s/seed2"] == "corrupt: metrics.csv has a row without its episode count"
+
+
+def test_an_export_that_would_mix_method_options_in_a_label_is_refused(tree, tmp_path):
+    """Records of ``ace-d`` with another ``aw_mode`` already in out: the export would put
+    both under one folder, which a report pools as one method."""
+    out = tmp_path / "records"
+    export_records(tree, out)
+    config = out / "ace-d" / "seed0" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "aw_mode": "one_plus"}))
+    export_records(tree, out, overwrite=True)  # the record it replaces does not count
+    assert json.loads(config.read_text()).get("aw_mode") is None
+    shutil.copytree(out / "ace-d" / "seed0", out / "ace-d" / "seed9")  # a seed it keeps
+    config = out / "ace-d" / "seed9" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "aw_mode": "one_plus"}))
+    with pytest.raises(ConfigError, match=r"the seeds of 'ace-d' .* ran different methods"):
+        export_records(tree, out, overwrite=True)

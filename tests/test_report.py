@@ -702,3 +702,26 @@ def test_a_ratio_to_a_baseline_near_0_cannot_be_judged(tmp_path):
     )
     assert clear["baseline"]["low"] > 0 and clear["low"] > 0
     assert "baseline" not in paired_difference({0: 1.0, 1: 2.0}, {0: 0.5, 1: 1.0})
+
+
+def test_a_folder_named_after_a_method_holding_another_methods_runs_is_refused(tree):
+    """A report reads ``ma-s/`` as MA-S (the speed claim's baseline): MA-D's runs copied
+    there by hand were judged as MA-S's, sigma of MA-D against itself."""
+    config = tree / "ma-s" / "seed2" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "method": "ma-d"}))
+    with pytest.raises(ConfigError, match=r"ma-s/seed2 in .* is a run of method 'ma-d'"):
+        build_report(tree)
+
+
+def test_a_label_whose_seeds_ran_other_method_options_is_refused(tree):
+    """A merged tree put an ``aw_mode=one_plus`` seed among ``ace-d``'s robust ones: pooled
+    and judged as one method before. ``None`` and the default it stands for are one run."""
+    config = tree / "ace-d" / "seed0" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "aw_mode": "robust"}))
+    build_report(tree)  # aw_mode null elsewhere: the same run
+    config = tree / "ace-d" / "seed1" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "aw_mode": "one_plus"}))
+    with pytest.raises(
+        ConfigError, match=r"the seeds of 'ace-d' .* \(aw_mode differ; aw_mode='robust': seed0"
+    ):
+        build_report(tree)

@@ -89,7 +89,7 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
         >>> export_records(tree, tree.parent / "records").unchanged
         ['ma-d/seed0']
     """
-    from ace_torchrl.experiments.report.runs import _check_protocol, load_runs
+    from ace_torchrl.experiments.report.runs import _check_labels, _check_protocol, load_runs
 
     src, dst = Path(runs_dir), Path(out)
     check_writable_dir(dst, "out")
@@ -99,13 +99,29 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
         raise ConfigError(
             f"out: {str(dst)!r} and runs_dir {str(src)!r} must lie outside each other"
         )
+    kept = [r for r in records if r.usable or r.diverged is not None]
+    for r in kept:  # refused before anything is written (or read there)
+        name = f"{r.label}/{r.path.name}"
+        target = dst / r.label / r.path.name
+        for place in (target.parent, target):
+            if place.exists() and not place.is_dir():
+                raise ConfigError(f"out: {str(place)!r} is a file where {name}'s folder goes")
+            real = place.resolve()
+            if place.is_symlink() or real == a or a in real.parents:
+                raise ConfigError(  # with overwrite, it wrote into runs_dir's own records
+                    f"out: {str(place)!r} is a link, or leads into runs_dir: an export writes "
+                    "into folders of its own"
+                )
     if dst.is_dir() and any(p.is_dir() for p in dst.iterdir()):
         try:
-            _, existing = load_runs(dst)
+            _, existing = load_runs(dst, check_labels=False)  # checked with the export below
         except ConfigError as err:  # it names dst as a runs directory: it is the out one
             raise ConfigError(f"out: {err} (it holds folders, but no records)") from None
         _check_protocol([*existing, *records], dst)
-    kept = [r for r in records if r.usable or r.diverged is not None]
+        # a label's seeds, once exported: one method, one option set (a record this export
+        # replaces does not count)
+        new = {(r.label, r.path.name) for r in kept}
+        _check_labels([*(e for e in existing if (e.label, e.path.name) not in new), *kept], dst)
     done = Exported(out=dst)
     done.unfinished = [
         f"{r.label}/{r.path.name} ({r.problem})"
@@ -117,15 +133,6 @@ def export_records(runs_dir: str | Path, out: str | Path, *, overwrite: bool = F
     for r in kept:
         name = f"{r.label}/{r.path.name}"
         target = dst / r.label / r.path.name
-        for place in (target.parent, target):  # refused before anything is written
-            if place.exists() and not place.is_dir():
-                raise ConfigError(f"out: {str(place)!r} is a file where {name}'s folder goes")
-            real = place.resolve()
-            if place.is_symlink() or real == a or a in real.parents:
-                raise ConfigError(  # with overwrite, it wrote into runs_dir's own records
-                    f"out: {str(place)!r} is a link, or leads into runs_dir: an export writes "
-                    "into folders of its own"
-                )
         files = RECORD_FILES if r.usable else (*RECORD_FILES[:-1], DIVERGED_FILE)
         data = {f: (r.path / f).read_bytes() for f in files}
         old = {

@@ -8,11 +8,17 @@ import itertools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from ace_torchrl.experiments.config import ConfigError
+from ace_torchrl.experiments.config import (
+    BOOKKEEPING_FIELDS,
+    ConfigError,
+    aw_settings,
+    buffer_settings,
+)
 from ace_torchrl.experiments.records import read_diverged
 
 __all__ = ["PROTOCOL_FIELDS", "TEAMS", "RunRecord", "load_runs"]
@@ -228,6 +234,66 @@ def _check_protocol(records: list[RunRecord], root: Path) -> None:
             )
 
 
+#: Config fields the seeds of one label may differ in: the seed, where and how each ran
+#: (bookkeeping; ``compile`` and ``device`` are reported as platforms), the code's schema.
+_PER_SEED = BOOKKEEPING_FIELDS | {
+    "seed",
+    "checkpoint_every",
+    "compile",
+    "device",
+    "schema",
+    "resolved_schedule",
+}
+
+#: The method options ``aw_settings`` and ``buffer_settings`` resolve (``None``: a default).
+_RESOLVED = ("aw_mode", "aw_reward", "aw_m", "aw_stop", "es_min_window", "per_alpha", "per_beta")
+
+
+def _method_fields(config: dict[str, Any]) -> dict[str, Any]:
+    """What a run's method computes beyond the protocol, ``None`` read as ``Run`` reads it."""
+    out = {k: v for k, v in config.items() if k not in _PER_SEED and k not in PROTOCOL_FIELDS}
+    view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
+    return {**out, **aw_settings(view), **buffer_settings(view)}  # type: ignore[arg-type]
+
+
+def _check_labels(records: list[RunRecord], root: Path) -> None:
+    """Refuse a label whose seeds ran different methods or method options (merged trees,
+    records moved by hand), and a folder named after a method that holds another one's runs:
+    a report pairs and judges each folder as one method, the bare names as those methods."""
+    from ace_torchrl.experiments.methods import METHODS
+
+    by_label: dict[str, list[RunRecord]] = {}
+    for r in records:
+        if r.config:
+            by_label.setdefault(r.label, []).append(r)
+    for label, runs in by_label.items():
+        for r in runs:
+            method = r.config.get("method")
+            if label in METHODS and method != label:
+                raise ConfigError(
+                    f"{label}/{r.path.name} in {str(root)!r} is a run of method {method!r}: "
+                    f"a report reads the folder {label!r} as method {label!r}; move the run "
+                    "under a folder of its own"
+                )
+        fields = [_method_fields(r.config) for r in runs]
+        differ = sorted(
+            k
+            for k in set().union(*fields)
+            if len({json.dumps(f.get(k, _ABSENT), sort_keys=True) for f in fields}) > 1
+        )
+        if differ:
+            key = differ[0]
+            values: dict[str, list[str]] = {}
+            for r, f in zip(runs, fields, strict=True):
+                values.setdefault(repr(f.get(key, _ABSENT)), []).append(r.path.name)
+            detail = "; ".join(f"{key}={v}: {', '.join(names)}" for v, names in values.items())
+            raise ConfigError(
+                f"the seeds of {label!r} in {str(root)!r} ran different methods or options "
+                f"({', '.join(differ)} differ; {detail}): a folder holds one method's seeds, "
+                "so move the others under a folder of their own"
+            )
+
+
 def _seed_order(seed_dir: Path) -> tuple[int, int | str]:
     """seed2 before seed10: runs in their seeds' order, so that a bootstrap over a method's
     runs resamples them in the order the report lists its seeds."""
@@ -235,11 +301,14 @@ def _seed_order(seed_dir: Path) -> tuple[int, int | str]:
     return (0, int(tail)) if tail.isdigit() else (1, tail)
 
 
-def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
+def load_runs(runs_dir: str | Path, *, check_labels: bool = True) -> tuple[str, list[RunRecord]]:
     """The preset and every run under ``runs_dir`` (``<label>/seed<k>``).
 
-    Raises ``ConfigError`` when there is no run, or when the runs' protocols differ
-    (:data:`PROTOCOL_FIELDS`: preset, backend, reward, evaluation, MADDPG settings).
+    Raises ``ConfigError`` when there is no run, when the runs' protocols differ
+    (:data:`PROTOCOL_FIELDS`: preset, backend, reward, evaluation, MADDPG settings), or
+    when one label's seeds ran different methods or method options (a folder named after a
+    method must hold that method's runs; ``check_labels=False`` leaves that to the caller:
+    ``export_records`` checks the tree its export would leave).
     """
     root = Path(runs_dir)
     if not root.is_dir():
@@ -258,6 +327,8 @@ def load_runs(runs_dir: str | Path) -> tuple[str, list[RunRecord]]:
             f"runs directory {str(root)!r} holds no runs (expected <method>/seed<k>/)"
         )
     _check_protocol(records, root)
+    if check_labels:
+        _check_labels(records, root)
     _refuse_duplicate_seeds(records)
     presets = {r.config.get("preset") for r in records if r.config}
     if not presets:
