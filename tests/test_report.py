@@ -725,3 +725,16 @@ def test_a_label_whose_seeds_ran_other_method_options_is_refused(tree):
         ConfigError, match=r"the seeds of 'ace-d' .* \(aw_mode differ; aw_mode='robust': seed0"
     ):
         build_report(tree)
+
+
+def test_the_k_rel_column_names_its_censored_seeds(tree_report):
+    """A seed that never settled has k censored at its segment's length, a lower bound: the
+    column counted it as observed, unmarked (only the Kaplan-Meier column said so)."""
+    import copy
+
+    report = copy.deepcopy(tree_report)
+    row = report["tables"][0]["teams"]["hunters"]["ace-d"]
+    assert "(censored:" not in markdown(report, [])  # every seed settled
+    row["vs_ma-s"]["k_rel"]["censored"] = {"ace-d": [2], "ma-s": [1, 3]}
+    line = next(x for x in markdown(report, []).splitlines() if x.startswith("| ace-d |"))
+    assert line.endswith("(censored: ace-d 2; ma-s 1, 3) |")

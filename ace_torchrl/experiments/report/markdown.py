@@ -35,6 +35,16 @@ def _km(stat: dict[str, Any]) -> str:
     return f"{med} [{lo}, {hi}] ({stat['censored']}/{stat['n']} censored)"
 
 
+def _k_rel(stat: dict[str, Any] | None) -> str:
+    """``vs MA-S: k rel.``, with the seeds whose k is censored (a lower bound: never settled)."""
+    text = cell(stat, pct=True)
+    censored = {k: v for k, v in ((stat or {}).get("censored") or {}).items() if v}
+    if censored:
+        seeds = "; ".join(f"{k} {', '.join(map(str, v))}" for k, v in censored.items())
+        text += f" (censored: {seeds})"
+    return text
+
+
 def _table(rows: dict[str, Any]) -> list[str]:
     lines = [
         "| method | n | final level | IQM | R (settled seeds) | settled | k: KM median [95%] | "
@@ -50,7 +60,7 @@ def _table(rows: dict[str, Any]) -> list[str]:
             f"{row['settled']} | {_km(row['k_km'])} | {cell(d.get('final_level_diff'))} | "
             f"{cell(d.get('final_level_rel'), pct=True)} | "
             f"{cell(d.get('prob_of_improvement'), key='p')} | "
-            f"{cell(s.get('final_level_rel'), 3)} | {cell(s.get('k_rel'), pct=True)} |"
+            f"{cell(s.get('final_level_rel'), 3)} | {_k_rel(s.get('k_rel'))} |"
         )
     return lines
 
@@ -180,7 +190,8 @@ def markdown(report: dict[str, Any], figures: list[Path]) -> str:
         "level_MA-D) / |level_MA-D|, **vs MA-S: rel. (sigma)** (level - level_MA-S) / "
         "|level_MA-S|, **vs MA-S: k rel.** (k - k_MA-S) / k_MA-S, negative when the method "
         "settles sooner (the speed claim's (k_MA-S - k_ACE-D) / k_MA-S is ACE-D's cell "
-        "negated).",
+        "negated); *censored* names the seeds, of the method or MA-S, whose k is a lower bound "
+        "(they never settled).",
         "- Comparisons are **paired by seed**: seed s starts every method from the same networks "
         "and environment seeds, and is the same run up to the change for the methods that train "
         "alike until then (checked below; not `per`, whose sampler differs from the start); "
