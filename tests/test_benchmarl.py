@@ -523,7 +523,7 @@ class TestBenchmark:
             algorithm_configs=[MaddpgConfig.get_from_yaml(), MaddpgAceConfig.get_from_yaml()],
             model_config=MlpConfig.get_from_yaml(),
             tasks=[experiment.task, *more_tasks],
-            seeds={0},
+            seeds=kwargs.pop("seeds", {0}),
             experiment_config=experiment.config,
             **kwargs,
         )
@@ -614,3 +614,8 @@ class TestBenchmark:
         with pytest.raises(ValueError, match="cannot be combined"):
             benchmark(MaddpgAceConfig.get_from_yaml())
         assert built == []
+
+    def test_seeds_10000_apart_are_refused(self, tmp_path):
+        """An ace/ task's evaluation env is seeded 10000 above the experiment's seed."""
+        with pytest.raises(ValueError, match=r"AceBenchmark: seeds 3 and 10003 both given"):
+            self._benchmark(tmp_path, seeds={3, 10003})

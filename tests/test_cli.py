@@ -31,7 +31,15 @@ def test_console_script_is_installed():
     assert scripts["ace-torchrl"] == "ace_torchrl._launch:main"
 
 
-def test_ctrl_c_while_the_cli_is_imported_is_one_line(tmp_path):
+@pytest.mark.parametrize(
+    ("interrupt", "code", "name"),
+    [
+        ("raise KeyboardInterrupt", 130, ""),
+        # SIGTERM there killed the process silently (the CLI's handler was not yet set)
+        ("os.kill(os.getpid(), signal.SIGTERM); time.sleep(30)", 143, " (SIGTERM)"),
+    ],
+)
+def test_ctrl_c_while_the_cli_is_imported_is_one_line(tmp_path, interrupt, code, name):
     """The console script imported the CLI (torch, torchrl, the simulators: seconds) before
     any handler: a Ctrl-C then was a traceback. (A Ctrl-C stands in as the import raising
     KeyboardInterrupt, in a fresh process that has not imported it yet.)"""
@@ -39,25 +47,27 @@ def test_ctrl_c_while_the_cli_is_imported_is_one_line(tmp_path):
     import sys
     import textwrap
 
-    code = textwrap.dedent(
-        """
-        import sys
+    script = textwrap.dedent(
+        f"""
+        import os, signal, sys, time
 
         class CtrlC:  # the import of the CLI's package, interrupted
             def find_spec(self, name, path=None, target=None):
                 if name == "ace_torchrl.experiments":
-                    raise KeyboardInterrupt
+                    {interrupt}
 
         sys.meta_path.insert(0, CtrlC())
         from ace_torchrl._launch import main
         sys.exit(main(["train", "--preset", "ablation"]))
         """
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 130, out.stderr
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == code, out.stderr
     assert out.stderr.strip() == (
-        "ace-torchrl: interrupted while starting, before anything was done; run the same "
-        "command again"
+        f"ace-torchrl: interrupted{name} while starting, before anything was done; run the "
+        "same command again"
     )
 
 
@@ -249,20 +259,28 @@ def test_sigterm_while_a_run_is_built_is_one_line_and_exit_143(tmp_path, capsys,
     assert main(_train_argv(run_dir)) == 0 and (run_dir / "summary.json").exists()
 
 
-def test_ctrl_c_after_a_run_finished_says_so(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("sigterm", [False, True])
+def test_ctrl_c_after_a_run_finished_says_so(tmp_path, capsys, monkeypatch, sigterm):
+    import os
+    import signal
+
     from ace_torchrl.experiments.runner import Run
 
     finish = Run.run
 
     def then_ctrl_c(self):  # e.g. while wandb uploads in logger.finish()
         finish(self)
+        if sigterm:  # the CLI's handler is back once the run's are restored
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(Run, "run", then_ctrl_c)
     run_dir = tmp_path / "run"
-    assert main(_train_argv(run_dir)) == 130
+    assert main(_train_argv(run_dir)) == (143 if sigterm else 130)
     err = capsys.readouterr().err
-    assert f"interrupted after the run finished; its records are in {run_dir}" in err
+    named = " (SIGTERM)" if sigterm else ""
+    assert f"interrupted{named} after the run finished; its records are in {run_dir}" in err
     assert (run_dir / "summary.json").exists()
 
 

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import SerialEnv
 from torchrl.trainers import Trainer
 
 from ace_torchrl.envs import ChangeSchedule, make_tag_env
@@ -154,6 +155,10 @@ def test_a_collector_that_plays_another_env_is_refused():
     with pytest.raises(ValueError, match=r"give the hook collector\.env"):
         EnvChangeHook(schedule, env, collector=collector)
     hook = EnvChangeHook(schedule, collector.env, collector=collector)  # its own env: taken
+    serial = SerialEnv(1, factory)  # a batched env answers any attribute: not asked (it
+    with pytest.raises(ValueError, match=r"give the hook collector\.env"):  # recursed)
+        EnvChangeHook(schedule, serial, collector=collector)
+    assert serial.is_closed
     ops = []
     trainer = SimpleNamespace(  # what register uses of TorchRL's Trainer
         collector=collector,

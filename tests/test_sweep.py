@@ -215,6 +215,29 @@ class TestPlan:
         assert jobs[0].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed0")
         assert jobs[1].config.run_dir == str(tmp_path / "ablation" / "ma-d-0.001" / "seed1")
 
+    def test_a_new_seed_with_other_method_options_than_its_folder_is_refused(self, tmp_path):
+        """A sweep's own options are not in its labels: a later sweep with aw_m=50 put its
+        seeds in ace-d/ beside the default's, which a report then refused (runs spent)."""
+        for method in ("ace-d", "ma-d"):
+            (job,) = plan("ablation", method, "0", tmp_path, **TINY)
+            job.run_dir.mkdir(parents=True)
+            (job.run_dir / "config.json").write_text(job.config.to_json())
+        with pytest.raises(
+            ConfigError, match=r"ace-d/seed1 would run aw_m=50 beside seed0, which ran aw_m=100"
+        ):
+            plan("ablation", "ace-d", "1", tmp_path, aw_m=50, **TINY)
+        plan("ablation", "ace-d", "1", tmp_path, aw_m=100, **TINY)  # the default spelt out
+        (job,) = plan("ablation", "ace-d:aw_m=50", "1", tmp_path, **TINY)  # a folder of its own
+        assert job.label == "ace-d-50"
+
+    def test_a_seed_10000_from_one_in_the_tree_is_refused(self, tmp_path):
+        (job,) = plan("ablation", "ma-d", "10003", tmp_path, **TINY)
+        job.run_dir.mkdir(parents=True)
+        (job.run_dir / "config.json").write_text(job.config.to_json())
+        with pytest.raises(ConfigError, match=r"es/seed3: seed 10003 runs in this tree"):
+            plan("ablation", "es", "3", tmp_path, **TINY)
+        plan("ablation", "es", "4", tmp_path, **TINY)
+
     def test_a_run_of_the_defaults_is_the_run_of_their_values(self, tmp_path):
         """ace-d's folder (aw_mode None) is ace-d:aw_mode=robust's run: it was picked, then
         refused as 'started with other options (aw_mode: None -> 'robust')'."""

@@ -183,7 +183,6 @@ def test_bookkeeping_keys(backend):
         (lambda: _vmas(seed=2**32), "seed must be below 2\\*\\*32"),
         (lambda: _mpe(seed=1.5), "seed must be an int >= 0"),
         (lambda: _mpe(seed=True), "seed must be an int >= 0"),
-        (lambda: _mpe(vectorized="yes"), "vectorized must be a bool"),
     ],
 )
 def test_the_env_classes_refuse_what_make_tag_env_refuses(build, words):

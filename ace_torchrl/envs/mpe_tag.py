@@ -258,7 +258,6 @@ class MPETagEnv(PhasedTagEnvMixin, EnvBase):
         check_int(max_steps, "max_steps", minimum=1)
         if seed is not None:
             check_int(seed, "seed", minimum=0)
-        check_bool(vectorized, "vectorized")
         check_int(num_hunters, "num_hunters", minimum=1)
         check_int(num_prey, "num_prey", minimum=1)
         check_int(num_obstacles, "num_obstacles", minimum=0)

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ace_torchrl._launch import raise_terminated, signum_of
 from ace_torchrl.experiments.config import ConfigError, TrainConfig
 from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
@@ -313,39 +314,30 @@ def _export_records(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM outside a run's or a sweep's own handler (which replace this one while they
-    run): handled as Ctrl-C is there, with exit status 143, not a silent kill."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = int(signum)
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise _Terminated(signum)
-
-
-def _signum(err: KeyboardInterrupt) -> int:
-    return getattr(err, "signum", signal.SIGINT)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = None
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    installed = threading.current_thread() is threading.main_thread()
+    if installed:  # (None: a handler set from C, which cannot be put back; the default is)
+        previous = signal.signal(signal.SIGTERM, raise_terminated)
     try:
         args = _parse(_parser(), argv)  # (the parser imports the envs: seconds)
         return _main(args)
     except KeyboardInterrupt as err:  # outside a run's own handler: building it, a plan, a report
         where = f"{args.command} stopped {_STOPPED[args.command]}; " if args else ""
-        name = "" if _signum(err) == signal.SIGINT else f" ({signal.Signals(_signum(err)).name})"
-        print(f"ace-torchrl: interrupted{name}: {where}run the same command again", file=sys.stderr)
-        return 128 + _signum(err)
+        print(
+            f"ace-torchrl: interrupted{_named(err)}: {where}run the same command again",
+            file=sys.stderr,
+        )
+        return 128 + signum_of(err)
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        if installed:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def _named(err: KeyboardInterrupt) -> str:
+    """`` (SIGTERM)`` for a signal other than Ctrl-C's, to follow ``interrupted``."""
+    signum = signum_of(err)
+    return "" if signum == signal.SIGINT else f" ({signal.Signals(signum).name})"
 
 
 _STOPPED = {  # where Ctrl-C outside a run's training loop leaves each command
@@ -389,8 +381,8 @@ def _main(args: argparse.Namespace) -> int:
             said = f"; resume with: ace-torchrl resume {run.run_dir}"
         else:
             raise
-        print(f"ace-torchrl: interrupted{said}", file=sys.stderr)
-        return 128 + _signum(err)
+        print(f"ace-torchrl: interrupted{_named(err)}{said}", file=sys.stderr)
+        return 128 + signum_of(err)
     except TrainingError as err:
         print(f"ace-torchrl: stopped: {err}", file=sys.stderr)
         return 1

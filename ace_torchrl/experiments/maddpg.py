@@ -154,11 +154,18 @@ class MADDPG:
             )
             self.aw = AdaptiveWeightingLoss(self.ddpg, benchmark=benchmark, **options)
             self.loss = self.aw
-        if compile and (adaptive_weighting is not None or prioritized):
+        weighted = [
+            n
+            for n, on in (
+                ("adaptive_weighting", adaptive_weighting is not None),
+                ("prioritized", prioritized),
+            )
+            if on
+        ]
+        if compile and weighted:
             warnings.warn(  # JointDDPGLoss takes the compiled path only without weights
                 "MADDPG(compile=True): the compiled update has no per-sample weights, so "
-                f"with {'adaptive_weighting' if adaptive_weighting is not None else 'prioritized'}"
-                " every update runs eager (the same losses)",
+                f"with {' and '.join(weighted)} every update runs eager (the same losses)",
                 stacklevel=2,
             )
         self.policy = JointPolicy(self.actor)

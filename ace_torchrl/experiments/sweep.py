@@ -89,7 +89,10 @@ def plan(
     jobs = []
     computes: dict[str, str] = {}  # what a run computes -> the label that runs it
     group = options.pop("wandb_group", None) or preset
+    from ace_torchrl.experiments.report.runs import check_fits_tree, read_tree_configs
+
     root = Path(runs_dir) / preset
+    tree = read_tree_configs(root)
     for label, method, overrides in parse_methods(methods):
         _refuse_sweep_fields(overrides, f"an option of method {label!r}")
         planned = []  # each seed's config, and the label its run is already under (or None)
@@ -125,6 +128,9 @@ def plan(
             if action != "skip":  # a finished run is only read: a read-only archive reruns
                 check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
+            if action == "train":  # beside the tree's runs, as a report will read them
+                check_fits_tree(tree, run_dir, _recorded(config))
+                tree[run_dir] = _recorded(config)  # the sweep's own runs too
             jobs.append(Job(run_dir, config, action, where))
     # an env_options value make_tag_env refuses: here, not in every run's worker (exit 2)
     check_envs((j.config for j in jobs if j.action != "skip"), memory=False)
@@ -204,6 +210,16 @@ def skipped(run_dir: Path) -> dict[str, Any]:
     return {"ok": True, "skipped": True}
 
 
+def _recorded(config: TrainConfig) -> dict[str, Any]:
+    """``config`` as its run's ``config.json`` will record it (``episodes`` resolved)."""
+    out = json.loads(json.dumps(config.to_dict()))
+    if out.get("episodes") is None:
+        from ace_torchrl.envs import get_preset
+
+        out["episodes"] = get_preset(config.preset).schedule.num_episodes
+    return out
+
+
 def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
     """Refuse to skip or resume a run that was started with other options (a rerun of the
     sweep with another ``--episodes``, say): its results would silently not be this sweep's."""
@@ -214,11 +230,7 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
         saved = json.loads(path.read_text())
     except ValueError:
         return  # not a whole config: the run is restarted or its resume refuses it
-    planned = json.loads(json.dumps(config.to_dict()))
-    if planned.get("episodes") is None:  # a run records the preset's count it resolved to
-        from ace_torchrl.envs import get_preset
-
-        planned["episodes"] = get_preset(config.preset).schedule.num_episodes
+    planned = _recorded(config)  # a run records the preset's count it resolved to
     changed = sorted(
         k
         for k, v in saved.items()

@@ -15,7 +15,7 @@ from typing import Any
 
 from tensordict import TensorDictBase
 from torchrl.collectors import MultiCollector
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.trainers import TrainerHookBase
 
@@ -65,6 +65,8 @@ def _drives(env: Any, target: Any) -> bool:
     in transforms), or an object that switches several envs (its ``envs``) reaches it."""
     if _base(env) is _base(target):
         return True
+    if isinstance(_base(env), EnvBase):  # a batched env answers any getattr from its workers
+        return False
     return any(_drives(e, target) for e in getattr(env, "envs", ()) or ())
 
 

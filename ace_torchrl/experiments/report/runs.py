@@ -3,6 +3,7 @@ that every run followed the same protocol."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
@@ -21,7 +22,14 @@ from ace_torchrl.experiments.config import (
 )
 from ace_torchrl.experiments.records import read_diverged
 
-__all__ = ["PROTOCOL_FIELDS", "TEAMS", "RunRecord", "load_runs"]
+__all__ = [
+    "PROTOCOL_FIELDS",
+    "TEAMS",
+    "RunRecord",
+    "load_runs",
+    "method_differences",
+    "method_fields",
+]
 
 TEAMS = ("hunters", "prey")
 #: The config fields every run of one report must share (a method's own options aside):
@@ -249,11 +257,36 @@ _PER_SEED = BOOKKEEPING_FIELDS | {
 _RESOLVED = ("aw_mode", "aw_reward", "aw_m", "aw_stop", "es_min_window", "per_alpha", "per_beta")
 
 
-def _method_fields(config: dict[str, Any]) -> dict[str, Any]:
-    """What a run's method computes beyond the protocol, ``None`` read as ``Run`` reads it."""
+def method_fields(config: dict[str, Any]) -> dict[str, Any]:
+    """What a run's method computes beyond the protocol (a ``config.json``), ``None`` read as
+    ``Run`` reads it, without the options its method does not read (AW's without AW, ES's
+    window without screening, PER's exponents without PER)."""
+    from ace_torchrl.experiments.methods import METHODS
+
     out = {k: v for k, v in config.items() if k not in _PER_SEED and k not in PROTOCOL_FIELDS}
     view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
-    return {**out, **aw_settings(view), **buffer_settings(view)}  # type: ignore[arg-type]
+    out.update({**aw_settings(view), **buffer_settings(view)})  # type: ignore[arg-type]
+    method = METHODS.get(config.get("method"))
+    if method is not None:
+        unread = set()
+        if not method.adaptive_weighting:
+            unread |= {k for k in out if k.startswith("aw_")}
+        if method.sampler != "screened":
+            unread.add("es_min_window")
+        if method.sampler != "per":
+            unread |= {"per_alpha", "per_beta"}
+        out = {k: v for k, v in out.items() if k not in unread}
+    return out
+
+
+def method_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The fields in which two :func:`method_fields` differ, sorted."""
+    return sorted(
+        k
+        for k in set(a) | set(b)
+        if json.dumps(a.get(k, _ABSENT), sort_keys=True)
+        != json.dumps(b.get(k, _ABSENT), sort_keys=True)
+    )
 
 
 def _check_labels(records: list[RunRecord], root: Path) -> None:
@@ -275,12 +308,8 @@ def _check_labels(records: list[RunRecord], root: Path) -> None:
                     f"a report reads the folder {label!r} as method {label!r}; move the run "
                     "under a folder of its own"
                 )
-        fields = [_method_fields(r.config) for r in runs]
-        differ = sorted(
-            k
-            for k in set().union(*fields)
-            if len({json.dumps(f.get(k, _ABSENT), sort_keys=True) for f in fields}) > 1
-        )
+        fields = [method_fields(r.config) for r in runs]
+        differ = sorted({k for f in fields[1:] for k in method_differences(fields[0], f)})
         if differ:
             key = differ[0]
             values: dict[str, list[str]] = {}
@@ -291,6 +320,57 @@ def _check_labels(records: list[RunRecord], root: Path) -> None:
                 f"the seeds of {label!r} in {str(root)!r} ran different methods or options "
                 f"({', '.join(differ)} differ; {detail}): a folder holds one method's seeds, "
                 "so move the others under a folder of their own"
+            )
+
+
+def read_tree_configs(root: Path) -> dict[Path, dict[str, Any]]:
+    """The readable ``config.json`` of every run under ``root`` (``<label>/seed<k>/``)."""
+    out = {}
+    for path in sorted(root.glob("*/seed*/config.json")):
+        with contextlib.suppress(OSError, ValueError):  # a partial run: its own resume or
+            config = json.loads(path.read_text())  # restart deals with it
+            if isinstance(config, dict) and {"preset", "method", "seed"} <= set(config):
+                out[path.parent] = config
+    return out
+
+
+def check_fits_tree(
+    tree: dict[Path, dict[str, Any]], run_dir: Path, planned: dict[str, Any]
+) -> None:
+    """Refuse (``ConfigError``) a new run that a report of the tree would refuse beside the
+    runs already there (``tree``: :func:`read_tree_configs`): other method options than its
+    folder's seeds' (a sweep's options are not in its labels), or a seed ``s`` whose
+    ``s +/- 10000`` runs there (one's evaluation env is seeded as the other's training env).
+    ``planned`` is the run's config as ``config.json`` records it. Another protocol is left
+    to the report, which names it: a sweep over a protocol field (``ma-d:lr_actor=1e-3``)
+    is a sweep of its own."""
+    from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
+
+    others = {d: c for d, c in tree.items() if d != run_dir}
+    name = f"{run_dir.parent.name}/{run_dir.name}"
+    beside = [(d, c) for d, c in others.items() if d.parent == run_dir.parent]
+    if beside:
+        d, saved = beside[0]
+        ours, theirs = method_fields(planned), method_fields(saved)
+        differ = method_differences(theirs, ours)
+        if differ:
+            key = differ[0]
+            raise ConfigError(
+                f"{name} would run {key}={ours.get(key)!r} beside {d.name}, which ran "
+                f"{key}={theirs.get(key)!r} ({', '.join(differ)} differ): a report judges a "
+                "folder as one method; give the run a label of its own "
+                f"(--methods {planned.get('method')}:{key}=...)"
+            )
+    seed = planned.get("seed")
+    for d, saved in others.items():
+        if isinstance(seed, int) and saved.get("seed") in (
+            seed + EVAL_SEED_OFFSET,
+            seed - EVAL_SEED_OFFSET,
+        ):
+            raise ConfigError(
+                f"{name}: seed {saved['seed']} runs in this tree ({d.parent.name}/{d.name}), "
+                f"and seeds {EVAL_SEED_OFFSET} apart share worlds (one's evaluation env is "
+                "seeded as the other's training env); leave this seed out"
             )
 
 

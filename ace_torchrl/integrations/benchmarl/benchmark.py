@@ -17,6 +17,7 @@ from benchmarl.environments import Task, TaskClass
 from benchmarl.experiment import Callback, Experiment, ExperimentConfig
 from benchmarl.models.common import ModelConfig
 
+from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
 from ace_torchrl.integrations.benchmarl.algorithm import MaddpgAceConfig, check_screening
 from ace_torchrl.integrations.benchmarl.callback import EnvChangeCallback, check_experiment
 from ace_torchrl.integrations.benchmarl.task import AceTagClass, AceTagTask
@@ -110,6 +111,14 @@ class AceBenchmark(Benchmark):
             built = task.get_task() if isinstance(task, Task) else task
             if not isinstance(built, AceTagClass):
                 continue
+            clash = next((s for s in self.seeds if s + EVAL_SEED_OFFSET in self.seeds), None)
+            if clash is not None and not experiment_config.evaluation_static:
+                raise ValueError(
+                    f"AceBenchmark: seeds {clash} and {clash + EVAL_SEED_OFFSET} both given: "
+                    f"an ace/ task's evaluation env is seeded {EVAL_SEED_OFFSET} above its "
+                    "experiment's seed, so one experiment would be evaluated on the other's "
+                    "training worlds; leave one of them out"
+                )
             for algorithm_config in self.algorithm_configs:
                 check_experiment(
                     built.schedule(),
