@@ -302,7 +302,7 @@ def _check_labels(records: list[RunRecord], root: Path) -> None:
     for label, runs in by_label.items():
         for r in runs:
             method = r.config.get("method")
-            if label in METHODS and method != label:
+            if label in METHODS and method is not None and method != label:
                 raise ConfigError(
                     f"{label}/{r.path.name} in {str(root)!r} is a run of method {method!r}: "
                     f"a report reads the folder {label!r} as method {label!r}; move the run "
