@@ -17,8 +17,25 @@ class Terminated(KeyboardInterrupt):
     handled as Ctrl-C is there, with exit status 128 + ``signum``, not a silent kill."""
 
     def __init__(self, signum: int) -> None:
-        super().__init__(signum)
+        super().__init__(signum)  # (args: what unpickling calls it with)
         self.signum = int(signum)
+
+    def __str__(self) -> str:
+        return signal_name(self.signum)
+
+
+def signal_name(signum: int) -> str:
+    """``SIGTERM`` for 15; a real-time signal, which has no name, as ``signal N``."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+def named(err: KeyboardInterrupt) -> str:
+    """`` (SIGTERM)`` for a signal other than Ctrl-C's, to follow ``interrupted``."""
+    signum = signum_of(err)
+    return "" if signum == signal.SIGINT else f" ({signal_name(signum)})"
 
 
 def raise_terminated(signum: int, frame: object) -> None:
@@ -37,11 +54,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         from ace_torchrl.experiments.cli import main as cli_main
     except KeyboardInterrupt as err:
-        name = (
-            "" if signum_of(err) == signal.SIGINT else f" ({signal.Signals(signum_of(err)).name})"
-        )
         print(
-            f"ace-torchrl: interrupted{name} while starting, before anything was done; run the "
+            f"ace-torchrl: interrupted{named(err)} while starting, before anything was done; run the "
             "same command again",
             file=sys.stderr,
         )

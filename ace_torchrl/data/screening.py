@@ -282,9 +282,8 @@ class ChangePointSampler(WindowState, Sampler):
     def _extend_window(self, index: torch.Tensor | tuple) -> None:
         self._check_process()
         if isinstance(index, tuple) or (isinstance(index, torch.Tensor) and index.ndim > 1):
-            # a change marked before this sampler saw its storage: the rows are written, and a
-            # window that could never grow would refuse every draw; screening ends (draws are
-            # uniform again), and the next mark_change() refuses the storage
+            # a change marked before the storage was seen: a window that can never grow would
+            # refuse every draw; screening ends, and the next mark_change() refuses the storage
             self._end_screening()
             raise ValueError(
                 "ChangePointSampler supports storages with ndim=1 (one transition per slot); "

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ace_torchrl._launch import raise_terminated, signum_of
+from ace_torchrl._launch import named, raise_terminated, signum_of
 from ace_torchrl.experiments.config import ConfigError, TrainConfig
 from ace_torchrl.experiments.overrides import parse_overrides
 from ace_torchrl.experiments.recording import quiet_torchrl_info
@@ -215,7 +215,7 @@ def _sweep(args: argparse.Namespace) -> int:
     try:
         run_sweep(jobs, executor=args.executor, workers=workers, ray_address=args.ray_address)
     except KeyboardInterrupt as err:  # the runs say how far they got; a rerun goes on from
-        interrupted = getattr(err, "signum", signal.SIGINT)  # there (SIGTERM: SweepInterrupted)
+        interrupted = signum_of(err)  # there (SIGTERM: SweepInterrupted)
     failed = [j for j in jobs if not j.result.get("ok")]
     for j in jobs:
         state = (
@@ -325,19 +325,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as err:  # outside a run's own handler: building it, a plan, a report
         where = f"{args.command} stopped {_STOPPED[args.command]}; " if args else ""
         print(
-            f"ace-torchrl: interrupted{_named(err)}: {where}run the same command again",
+            f"ace-torchrl: interrupted{named(err)}: {where}run the same command again",
             file=sys.stderr,
         )
         return 128 + signum_of(err)
     finally:
         if installed:
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
-
-
-def _named(err: KeyboardInterrupt) -> str:
-    """`` (SIGTERM)`` for a signal other than Ctrl-C's, to follow ``interrupted``."""
-    signum = signum_of(err)
-    return "" if signum == signal.SIGINT else f" ({signal.Signals(signum).name})"
 
 
 _STOPPED = {  # where Ctrl-C outside a run's training loop leaves each command
@@ -381,7 +375,7 @@ def _main(args: argparse.Namespace) -> int:
             said = f"; resume with: ace-torchrl resume {run.run_dir}"
         else:
             raise
-        print(f"ace-torchrl: interrupted{_named(err)}{said}", file=sys.stderr)
+        print(f"ace-torchrl: interrupted{named(err)}{said}", file=sys.stderr)
         return 128 + signum_of(err)
     except TrainingError as err:
         print(f"ace-torchrl: stopped: {err}", file=sys.stderr)

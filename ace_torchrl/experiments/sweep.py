@@ -129,8 +129,9 @@ def plan(
                 check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
             _check_same_run(run_dir, config)
             if action == "train":  # beside the tree's runs, as a report will read them
-                check_fits_tree(tree, run_dir, _recorded(config))
-                tree[run_dir] = _recorded(config)  # the sweep's own runs too
+                recorded = _recorded(config)
+                check_fits_tree(tree, run_dir, recorded)
+                tree[run_dir] = recorded  # the sweep's own runs too
             jobs.append(Job(run_dir, config, action, where))
     # an env_options value make_tag_env refuses: here, not in every run's worker (exit 2)
     check_envs((j.config for j in jobs if j.action != "skip"), memory=False)

@@ -14,6 +14,8 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ace_torchrl._launch import Terminated, signal_name, signum_of
+
 if TYPE_CHECKING:
     from ace_torchrl.experiments.sweep import Job
 
@@ -23,22 +25,8 @@ __all__ = ["SweepInterrupted", "run_local"]
 EXIT_GRACE_S = 60.0
 
 
-class SweepInterrupted(KeyboardInterrupt):
+class SweepInterrupted(Terminated):
     """A local sweep stopped by SIGINT or SIGTERM (``signum``); every job has its result."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)  # (args: what unpickling calls it with)
-        self.signum = int(signum)
-
-    def __str__(self) -> str:
-        return _signal_name(self.signum)
-
-
-def _signal_name(signum: int) -> str:
-    try:
-        return signal.Signals(signum).name
-    except ValueError:  # a real-time signal has no name
-        return f"signal {signum}"
 
 
 def _raise_interrupted(signum: int, frame: Any) -> None:
@@ -75,7 +63,7 @@ def _died(exitcode: int | None, interrupted: int | None) -> dict[str, Any]:
     """The result of a job whose process ended without sending one (``exitcode``: the
     process's, negative for the signal that killed it)."""
     how = (
-        f"killed by {_signal_name(-exitcode)}"
+        f"killed by {signal_name(-exitcode)}"
         if exitcode is not None and exitcode < 0
         else f"exit code {exitcode}"
     )
@@ -133,7 +121,7 @@ def _stop_all(running: dict[Connection, _Slot], signum: int) -> None:
             running[conn].finish(interrupted=signum)
         except KeyboardInterrupt as again:
             for slot in running.values():
-                slot.signal(getattr(again, "signum", signal.SIGINT))
+                slot.signal(signum_of(again))
             continue
         del running[conn]
 
@@ -172,7 +160,7 @@ def run_local(todo: list[Job], workers: int, threads: int, execute: Callable) ->
                     running[conn].finish()
                     del running[conn]  # only once finished: an interrupt finds it too
         except KeyboardInterrupt as err:
-            signum = getattr(err, "signum", signal.SIGINT)
+            signum = signum_of(err)
             for job in queue:
                 job.result = {"ok": False, "error": "not started: the sweep was interrupted"}
             _stop_all(running, signum)

@@ -26,9 +26,11 @@ __all__ = [
     "PROTOCOL_FIELDS",
     "TEAMS",
     "RunRecord",
+    "check_fits_tree",
     "load_runs",
     "method_differences",
     "method_fields",
+    "read_tree_configs",
 ]
 
 TEAMS = ("hunters", "prey")

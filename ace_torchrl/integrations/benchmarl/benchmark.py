@@ -107,11 +107,11 @@ class AceBenchmark(Benchmark):
                     experiment_config,
                     has_rnn=bool(model_config.is_rnn or critic.is_rnn),
                 )
+        clash = next((s for s in self.seeds if s + EVAL_SEED_OFFSET in self.seeds), None)
         for task in self.tasks:
             built = task.get_task() if isinstance(task, Task) else task
             if not isinstance(built, AceTagClass):
                 continue
-            clash = next((s for s in self.seeds if s + EVAL_SEED_OFFSET in self.seeds), None)
             if clash is not None and not experiment_config.evaluation_static:
                 raise ValueError(
                     f"AceBenchmark: seeds {clash} and {clash + EVAL_SEED_OFFSET} both given: "
