@@ -8,6 +8,7 @@ import logging
 import time
 
 import pytest
+import torch
 
 from ace_torchrl.experiments.cli import main
 
@@ -325,7 +326,7 @@ def test_ctrl_c_in_a_report_or_a_sweeps_plan_is_one_line(
     assert "Traceback" not in err and err.count("\n") == 1
 
 
-def test_ctrl_c_after_a_checkpoint_says_resume(tmp_path, capsys, monkeypatch):
+def test_ctrl_c_after_a_checkpoint_says_resume(tmp_path, capsys, monkeypatch, recwarn):
     """A second Ctrl-C while a stopped run cleans up (or any KeyboardInterrupt out of the loop
     once a checkpoint exists) said "before training began; run the same command again",
     which a rerun then refused: the directory holds a run to resume."""
@@ -336,11 +337,49 @@ def test_ctrl_c_after_a_checkpoint_says_resume(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(Run, "_summary", interrupted)  # after the loop's checkpoints
     run_dir = tmp_path / "run"
-    assert main([*_train_argv(run_dir), "--checkpoint-every", "20"]) == 130
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:
+        assert main([*_train_argv(run_dir), "--checkpoint-every", "20"]) == 130
+    finally:
+        torch.set_num_threads(threads)
     err = capsys.readouterr().err
     assert err.strip() == f"ace-torchrl: interrupted; resume with: ace-torchrl resume {run_dir}"
     monkeypatch.undo()
-    assert main(["resume", str(run_dir)]) == 0 and (run_dir / "summary.json").exists()
+    try:
+        assert main(["resume", str(run_dir)]) == 0 and (run_dir / "summary.json").exists()
+        # at the count the run ran at, not this process's: the floats of an uninterrupted run
+        assert torch.get_num_threads() == threads + 1
+    finally:
+        torch.set_num_threads(threads)
+    assert f"ace-torchrl: resuming at {threads + 1} torch thread(s), the count the run ran at " in (
+        capsys.readouterr().err
+    )
+    stretches = json.loads((run_dir / "summary.json").read_text())["platforms"]
+    assert [(p["from_episode"], p["torch_threads"]) for p in stretches] == [(0, threads + 1)]
+    assert not [w for w in recwarn if "another platform" in str(w.message)]
+
+
+def test_resume_threads_chooses_another_count_and_says_what_it_costs(tmp_path, capsys, monkeypatch):
+    from ace_torchrl.experiments.runner import Run
+
+    def interrupted(self, elapsed):
+        raise KeyboardInterrupt
+
+    run_dir = tmp_path / "run"
+    assert main(["resume", str(run_dir), "--threads", "0"]) == 2
+    assert capsys.readouterr().err == "ace-torchrl: error: --threads must be at least 1 (got 0)\n"
+    monkeypatch.setattr(Run, "_summary", interrupted)
+    assert main([*_train_argv(run_dir), "--checkpoint-every", "20"]) == 130
+    monkeypatch.undo()
+    threads = torch.get_num_threads()
+    try:
+        with pytest.warns(UserWarning, match=rf"torch_threads: {threads} -> {threads + 1}"):
+            assert main(["resume", str(run_dir), "--threads", str(threads + 1)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    stretches = json.loads((run_dir / "summary.json").read_text())["platforms"]
+    assert [p["torch_threads"] for p in stretches] == [threads, threads + 1]
 
 
 def test_a_signal_while_the_records_are_opened_stops_after_a_checkpoint(

@@ -426,13 +426,47 @@ def test_runs_say_their_platform_and_a_seed_split_across_platforms_is_flagged(tr
     report = build_report(tree)
     seen = {p["platform"]: p["runs"] for p in report["platforms"]["seen"]}
     assert seen == {
-        "EPYC (AVX2), torch 2.14.1, 1 thread(s)": 11,
-        "EPYC (AVX2), torch 2.14.1, 2 thread(s)": 1,
+        "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 1 thread(s)": 11,
+        "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 2 thread(s)": 1,
     }
     assert report["platforms"]["mixed_seeds"] == [2]
     text = markdown(report, [])
     assert "**Not paired by platform:** seed(s) 2 ran on more than one platform" in text
     assert "Not paired" not in markdown(tree_report, [])
+
+
+def test_a_run_resumed_on_another_platform_is_flagged_by_its_stretches(tree):
+    """summary.json's platform is the one a run ended on: a seed resumed at another thread
+    count looked paired with its siblings. Its stretches (``platforms``) make it another
+    platform."""
+    for path in tree.glob("*/seed*/summary.json"):
+        summary = json.loads(path.read_text())
+        summary["platform"] = _platform("EPYC", threads=1)
+        stretches = [{"from_episode": 0, **summary["platform"]}]
+        if path.parent.name == "seed3" and path.parent.parent.name == "ace-d":
+            stretches[0] = {"from_episode": 0, **_platform("EPYC", threads=2)}
+            stretches.append({"from_episode": 20, **summary["platform"]})
+        summary["platforms"] = stretches
+        path.write_text(json.dumps(summary))
+    report = build_report(tree)
+    seen = {p["platform"]: p["runs"] for p in report["platforms"]["seen"]}
+    one = "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 1 thread(s)"
+    assert seen == {
+        one: 11,
+        f"EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 2 thread(s); from episode 20: {one}": 1,
+    }
+    assert report["platforms"]["mixed_seeds"] == [3]
+    # resumed from a checkpoint made before the stretches were kept (so they start at its
+    # resume): paired by the platform it resumed on, as by the one it ended on before
+    path = tree / "ma-d" / "seed1" / "summary.json"
+    summary = json.loads(path.read_text())
+    summary["platforms"][0]["from_episode"] = 40
+    path.write_text(json.dumps(summary))
+    assert build_report(tree)["platforms"]["mixed_seeds"] == [3]
+    # TorchRL is part of a platform too
+    summary["platforms"][0]["torchrl"] = "0.16.0"
+    path.write_text(json.dumps(summary))
+    assert build_report(tree)["platforms"]["mixed_seeds"] == [1, 3]
 
 
 def test_a_seed_run_compiled_or_on_another_device_is_flagged_as_another_platform(tree):
@@ -448,9 +482,9 @@ def test_a_seed_run_compiled_or_on_another_device_is_flagged_as_another_platform
     report = build_report(tree)
     seen = {p["platform"]: p["runs"] for p in report["platforms"]["seen"]}
     assert seen == {
-        "EPYC (AVX2), torch 2.14.1, 1 thread(s)": 10,
-        "EPYC (AVX2), torch 2.14.1, 1 thread(s), compiled": 1,
-        "EPYC (AVX2), torch 2.14.1, 1 thread(s), device cuda": 1,
+        "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 1 thread(s)": 10,
+        "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 1 thread(s), compiled": 1,
+        "EPYC (AVX2), torch 2.14.1, TorchRL 0.15.0, 1 thread(s), device cuda": 1,
     }
     assert report["platforms"]["mixed_seeds"] == [1, 3]
 

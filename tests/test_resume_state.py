@@ -238,3 +238,74 @@ def test_a_resume_that_cannot_write_its_new_bookkeeping_is_refused_and_lets_go(
     monkeypatch.undo()
     assert (run_dir / "config.json").read_bytes() == before
     assert Run.resume(run_dir).run().summary["episodes"] > 20  # the lock was let go
+
+
+@pytest.fixture
+def threads():
+    """torch's thread count now, set back after the test."""
+    before = torch.get_num_threads()
+    yield before
+    torch.set_num_threads(before)
+
+
+def test_a_resume_at_another_thread_count_warns_and_records_each_stretch(tmp_path, threads):
+    """Another thread count computes other floats (a sweep picks its count by the free
+    memory): a resume at another one warned nowhere, and summary.json named only the count
+    the run ended at, so a report paired the seed as if it had run on one platform."""
+    run_dir = tmp_path / "run"
+    _stopped_at_20(run_dir)
+    torch.set_num_threads(threads + 1)
+    with pytest.warns(
+        UserWarning,
+        match=rf"another platform \(torch_threads: {threads} -> {threads + 1}\).*"
+        rf"torch.set_num_threads\({threads}\) first",
+    ):
+        run = Run.resume(run_dir)
+    summary = run.run().summary
+    assert [(p["from_episode"], p["torch_threads"]) for p in summary["platforms"]] == [
+        (0, threads),
+        (20, threads + 1),
+    ]
+    assert summary["platform"]["torch_threads"] == threads + 1
+
+
+def test_a_resume_matching_threads_runs_at_the_runs_count_as_if_uninterrupted(
+    tmp_path, threads, recwarn
+):
+    """The CLI's resume and a sweep's rerun own their process: they set the run's count."""
+    whole = Run(config(tmp_path / "whole")).run().summary
+    run_dir = tmp_path / "run"
+    _stopped_at_20(run_dir)
+    torch.set_num_threads(threads + 1)
+    run = Run.resume(run_dir, match_threads=True)
+    assert torch.get_num_threads() == threads
+    assert not [w for w in recwarn if "platform" in str(w.message)]
+    summary = run.run().summary
+    assert (
+        summary["platforms"] == whole["platforms"] == [{"from_episode": 0, **summary["platform"]}]
+    )
+    assert summary["final_eval"] == whole["final_eval"]
+
+
+def test_a_refused_resume_keeps_the_thread_count_and_a_finished_one_checks_nothing(
+    tmp_path, threads, recwarn
+):
+    """A refused resume neither warned of the platform nor left the process at the run's
+    count; a finished run's resume (it hands back its summary) warned that its floats would
+    differ, and set the count, though it computes nothing."""
+    run_dir = tmp_path / "run"
+    _stopped_at_20(run_dir)
+    torch.set_num_threads(threads + 1)
+    with pytest.raises(ConfigError, match="logger"):
+        Run.resume(run_dir, bookkeeping={"logger": "bogus"}, match_threads=True)
+    with pytest.raises(ConfigError, match="logger"):
+        Run.resume(run_dir, bookkeeping={"logger": "bogus"})
+    assert torch.get_num_threads() == threads + 1
+    assert not [w for w in recwarn if "platform" in str(w.message)]
+    torch.set_num_threads(threads)
+    summary = Run.resume(run_dir).run().summary  # finished at this count, its checkpoint kept
+    torch.set_num_threads(threads + 1)
+    again = Run.resume(run_dir, match_threads=True)
+    assert torch.get_num_threads() == threads + 1
+    assert again.run().summary == summary
+    assert not [w for w in recwarn if "platform" in str(w.message)]

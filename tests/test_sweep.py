@@ -299,7 +299,12 @@ def _episodes(run_dir) -> list[int]:
 
 def test_local_sweep_runs_skips_and_resumes(tmp_path):
     jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
-    _interrupt_at(jobs[1], 40)  # es/seed0 stopped at episode 40
+    before, ran_at = torch.get_num_threads(), sweep_module.usable_cores() + 1
+    torch.set_num_threads(ran_at)  # not the count the sweep gives its worker
+    try:
+        _interrupt_at(jobs[1], 40)  # es/seed0 stopped at episode 40
+    finally:
+        torch.set_num_threads(before)
     jobs = plan("ablation", "ma-d,es", "0", tmp_path, **TINY)
     assert [j.action for j in jobs] == ["train", "resume"]
     done = run_sweep(jobs, executor="local", workers=1)
@@ -309,9 +314,12 @@ def test_local_sweep_runs_skips_and_resumes(tmp_path):
         assert summary["episodes"] == 60 and summary["changes"] == [{"phase": 1, "episode": 20}]
         assert _episodes(j.run_dir) == [10, 20, 30, 40, 50, 60]  # the resume continued the rows
         assert summary["peak_rss_mb"] > 100
-        # what set its floating-point order: one worker gets every core this process may use
+        # what set its floating-point order: one worker gets every core this process may use,
+        # and the resumed run goes on at the count it ran at (its floats an uninterrupted run's)
         platform = summary["platform"]
-        assert platform["torch_threads"] == sweep_module.usable_cores()
+        threads = sweep_module.usable_cores() if j.action == "train" else ran_at
+        assert platform["torch_threads"] == threads
+        assert summary["platforms"] == [{"from_episode": 0, **platform}]
         assert platform["torch"] == torch.__version__ and platform["cpu_capability"]
     # one worker, yet each run had a process of its own (its memory returned when it ended)
     assert done[0].result["pid"] != done[1].result["pid"]

@@ -3,7 +3,7 @@
     ace-torchrl train --preset ablation --method ace-d --seed 0 --backend vmas \\
         [--episodes N] [--num-envs N] [--logger csv|wandb|tensorboard] [--device cpu|cuda] \\
         [--run-dir DIR] [--checkpoint-every N] [key=value ...]
-    ace-torchrl resume RUN_DIR
+    ace-torchrl resume RUN_DIR [--threads N]
     ace-torchrl sweep --preset P --methods ma-s,ma-d,es,aw,ace-d --seeds 0-4 \\
         [--executor local|ray] [--workers N] [--runs-dir DIR] [--backend vmas|mpe] \\
         [--episodes N] [--logger csv|wandb|tensorboard] [key=value ...]
@@ -69,6 +69,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     resume = sub.add_parser("resume", help="continue a run from its newest complete checkpoint")
     resume.add_argument("run_dir")
+    resume.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: the count the run ran at, so that it computes the "
+        "floats of the uninterrupted run; another count re-draws what follows)",
+    )
     sweep = sub.add_parser(
         "sweep", help="many methods x seeds of one preset, skipping finished runs"
     )
@@ -344,6 +351,28 @@ _STOPPED = {  # where Ctrl-C outside a run's training loop leaves each command
 }
 
 
+def _resume(args: argparse.Namespace):
+    """``ace-torchrl resume``: at the thread count the run ran at, unless ``--threads``."""
+    import torch
+
+    from ace_torchrl.experiments.runner import Run
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ConfigError(f"--threads must be at least 1 (got {args.threads})")
+        torch.set_num_threads(args.threads)
+        return Run.resume(args.run_dir)  # warns where the run ran at another count
+    before = torch.get_num_threads()
+    run = Run.resume(args.run_dir, match_threads=True)
+    if torch.get_num_threads() != before:
+        print(
+            f"ace-torchrl: resuming at {torch.get_num_threads()} torch thread(s), the count the "
+            f"run ran at (not {before}; --threads N for another, which re-draws what follows)",
+            file=sys.stderr,
+        )
+    return run
+
+
 def _main(args: argparse.Namespace) -> int:
     from ace_torchrl.experiments.checkpoint import latest_checkpoint
     from ace_torchrl.experiments.runner import Interrupted, Run, TrainingError
@@ -359,7 +388,7 @@ def _main(args: argparse.Namespace) -> int:
             return _report_index(args)
         if args.command == "export-records":
             return _export_records(args)
-        run = Run(_config(args)) if args.command == "train" else Run.resume(args.run_dir)
+        run = Run(_config(args)) if args.command == "train" else _resume(args)
     except ConfigError as err:
         print(f"ace-torchrl: error: {err}", file=sys.stderr)
         return 2

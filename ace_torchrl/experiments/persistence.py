@@ -17,6 +17,7 @@ import os
 import random
 import signal
 import threading
+import warnings
 from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
@@ -47,6 +48,7 @@ from ace_torchrl.experiments.config import (
 )
 from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
+from ace_torchrl.experiments.run_records import platform_change, platform_info
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -203,6 +205,7 @@ class Persistence:
                 p: {t: list(v) for t, v in teams.items()} for p, teams in self._returns.items()
             },
             "phase_wall": dict(self._phase_wall),
+            "platforms": [dict(p) for p in self._platforms],
             "rng": {
                 "torch": torch.get_rng_state(),
                 "numpy": np.random.get_state(),
@@ -247,7 +250,11 @@ class Persistence:
 
     @classmethod
     def resume(
-        cls, run_dir: str | Path, *, bookkeeping: Mapping[str, Any] | None = None
+        cls,
+        run_dir: str | Path,
+        *,
+        bookkeeping: Mapping[str, Any] | None = None,
+        match_threads: bool = False,
     ) -> Persistence:
         """A run rebuilt from ``run_dir``'s newest complete checkpoint, ready to :meth:`run`.
 
@@ -259,6 +266,14 @@ class Persistence:
         Refuses (``ConfigError``) when there is no complete checkpoint, when this code's
         config schema differs from the one the run was started with, or when
         ``config.json`` no longer matches the config the checkpoint was taken with.
+
+        ``match_threads``: set torch's thread count (``torch.set_num_threads``, for the whole
+        process) to the one the run last ran at, so that the resume computes the floats the
+        uninterrupted run would have. The CLI's ``resume`` and a sweep's rerun do, as they
+        own their process. Otherwise, and for what no setting mends (another CPU, torch or
+        TorchRL), a resume on another platform warns before any work, naming what differs;
+        ``summary.json``'s ``platforms`` then records each stretch's, and a report flags the
+        seed as not paired by platform.
         """
         extra = dict(bookkeeping or {})
         other = sorted(set(extra) - RESUME_BOOKKEEPING)
@@ -291,7 +306,7 @@ class Persistence:
         config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
         lock = _lock(run_dir)  # held until run() ends: nothing below races a live run
         try:
-            run = cls._resume_locked(run_dir, config, extra)
+            run = cls._resume_locked(run_dir, config, extra, match_threads)
         except BaseException:
             unlock_run_dir(lock)
             raise
@@ -300,7 +315,7 @@ class Persistence:
 
     @classmethod
     def _resume_locked(
-        cls, run_dir: Path, config: TrainConfig, bookkeeping: dict[str, Any]
+        cls, run_dir: Path, config: TrainConfig, bookkeeping: dict[str, Any], match_threads: bool
     ) -> Persistence:
         clean_temporary(run_dir)
         ckpt = latest_checkpoint(run_dir)
@@ -349,7 +364,16 @@ class Persistence:
             config = config.replace(**bookkeeping)
             validate(config)
         run = cls(config, _resuming=True)
+        threads = torch.get_num_threads()  # set back if the resume is refused
+        # a finished run's resume computes nothing: it hands back its summary
+        finished = (
+            state["counters"]["episodes"] >= run.schedule.num_episodes
+            and (run_dir / "summary.json").exists()
+        )
+        stretches = [] if finished else list(state.get("platforms") or [])
         try:  # a refused resume lets go what was built (the lock is resume()'s to let go)
+            if match_threads and stretches:  # before _restore, which may evaluate
+                _match_threads(stretches[-1])
             run._restore(ckpt, state)
             if rewrite:  # config.json says what the run now does, once it is resumed (a
                 # refused resume leaves it as it was)
@@ -365,9 +389,12 @@ class Persistence:
                         f"bookkeeping ({io_reason(err)}); nothing was resumed"
                     ) from err
         except BaseException:
+            torch.set_num_threads(threads)
             run._release(1)
             raise
         (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
+        if stretches:
+            _warn_of_another_platform(run_dir, stretches[-1], match_threads)
         return run
 
     def _restore(self, ckpt: Path, state: dict[str, Any]) -> None:
@@ -400,6 +427,8 @@ class Persistence:
             for team, values in teams.items():
                 self._returns[int(p)][team] = list(values)
         self._phase_wall = defaultdict(float, {int(k): v for k, v in state["phase_wall"].items()})
+        # absent from checkpoints made before it was kept: run() notes the platform from here
+        self._platforms = [dict(p) for p in state.get("platforms", ())]
         self._metrics_keep_rows = c["metrics_rows"]  # run() drops the rows after this checkpoint
         rng = state["rng"]
         if rng["eval_env"] is not None:
@@ -424,6 +453,33 @@ class Persistence:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, stop)
         return previous
+
+
+def _match_threads(last: dict[str, Any]) -> None:
+    """Set torch's thread count to the one of the run's last stretch."""
+    threads = last.get("torch_threads")
+    if isinstance(threads, int) and threads > 0 and threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
+
+
+def _warn_of_another_platform(run_dir: Path, last: dict[str, Any], match_threads: bool) -> None:
+    """Warn where the run goes on on another platform than its last stretch's (checkpoints
+    made before the stretches were kept name none: they resume unchecked)."""
+    change = platform_change(last, platform_info())
+    if not change:
+        return
+    hint = (
+        ""
+        if match_threads or "torch_threads" not in change
+        else f"; torch.set_num_threads({last.get('torch_threads')}) first, or `ace-torchrl "
+        "resume`, resumes it at its count"
+    )
+    warnings.warn(
+        f"{str(run_dir)!r} last ran on another platform ({change}): from here its floats "
+        "are not those the uninterrupted run would have computed, and a report will not "
+        f"pair its seed by platform{hint}",
+        stacklevel=4,
+    )
 
 
 def _cuda_rng_state() -> list[torch.Tensor] | None:

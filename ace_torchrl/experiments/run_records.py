@@ -19,7 +19,7 @@ from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
 from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
 
-__all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records", "platform_info"]
+__all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records", "platform_change", "platform_info"]
 
 
 AW_STAT_KEYS: tuple[str, ...] = ("q05", "q50", "q95", "low_frac", "high_frac")
@@ -130,6 +130,14 @@ class Records:
         phase = self.hook.phase if phase is None else phase
         return evaluate(self._eval_env, self.agent, phase=phase, trained=trained)
 
+    def _note_platform(self) -> None:
+        """Record the platform the run plays on from here, where it is not the last one's
+        (a resume on another CPU, torch or thread count): ``summary.json``'s ``platforms``."""
+        now = platform_info()
+        last = self._platforms[-1] if self._platforms else None
+        if last is None or {k: last.get(k) for k in now} != now:
+            self._platforms.append({"from_episode": self.episodes, **now})
+
     # ------------------------------------------------------------------- summary
     def _summary(self, wall: float) -> dict[str, Any]:
         phases = []
@@ -157,6 +165,8 @@ class Records:
             # process, so there it is the run's)
             "peak_rss_mb": peak_rss_mb(),
             "platform": platform_info(),
+            # every stretch of the run, where a resume ran it on another platform
+            "platforms": [dict(p) for p in self._platforms],
             "changes": [{"phase": p, "episode": e} for p, e in self.hook.fired],
             "detections": list(self.detections),
             "scheduled_changes": list(self.schedule.change_episodes),
@@ -193,6 +203,14 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def platform_change(before: dict[str, Any], after: dict[str, Any]) -> str:
+    """What differs between two :func:`platform_info` records, as ``field: old -> new``
+    (empty where nothing does)."""
+    return ", ".join(
+        f"{k}: {before.get(k)!r} -> {v!r}" for k, v in after.items() if before.get(k) != v
+    )
 
 
 def _finite(v: Any) -> bool:

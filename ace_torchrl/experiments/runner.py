@@ -280,6 +280,7 @@ class Run(Persistence, ChangeActions, Records):
         self._next_eval = cfg.eval_every if cfg.eval_every else None
         self._noise_frames = 0
         self._elapsed = 0.0
+        self._platforms: list[dict[str, Any]] = []  # each stretch's platform (run() notes it)
 
     # --------------------------------------------------------------------- set-up
     def _make_env(self, *, num_envs: int, seed: int):
@@ -343,6 +344,7 @@ class Run(Persistence, ChangeActions, Records):
                 result = RunResult(self.run_dir, json.loads(summary_path.read_text()))
                 exit_code = 0  # (a summary that cannot be read is a failure)
                 return result
+            self._note_platform()
             # resumed at its end without its summary.json (deleted): no batch is played past
             # the schedule; the summary is written again (the final cross-play evaluated again)
             for batch in self.collector if self.episodes < total else ():

@@ -293,7 +293,9 @@ def _execute(action: str, config: dict[str, Any], threads: int) -> dict[str, Any
             finally:
                 unlock_run_dir(lock)
         if action == "resume":  # with this sweep's bookkeeping, which may differ
-            run = Run.resume(run_dir, bookkeeping={k: config[k] for k in RESUME_BOOKKEEPING})
+            run = Run.resume(  # at the thread count it ran at, whatever this sweep's is
+                run_dir, bookkeeping={k: config[k] for k in RESUME_BOOKKEEPING}, match_threads=True
+            )
         else:
             run = Run(TrainConfig.from_dict(config))
         return {"ok": True, "summary": run.run().summary, "pid": os.getpid()}

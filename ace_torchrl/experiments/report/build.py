@@ -327,19 +327,28 @@ def _aw_variants(
 
 
 def _platforms(records: list[RunRecord]) -> dict[str, Any]:
-    """Which platforms (``summary.json``'s ``platform``, and the config's ``device`` and
-    ``compile`` where not the defaults) the runs ran on, and the seeds whose methods ran on
-    more than one: there a seed is not the same run up to the change."""
+    """Which platforms (``summary.json``'s ``platforms``, each stretch of a run that a resume
+    put on another, and the config's ``device`` and ``compile`` where not the defaults) the
+    runs ran on, and the seeds whose methods ran on more than one: there a seed is not the
+    same run up to the change."""
     seen: dict[str, dict[str, Any]] = {}
     by_seed: dict[int, set[str]] = defaultdict(set)
     for r in records:
-        platform = (r.summary or {}).get("platform")
-        key = (
-            "not recorded"
-            if platform is None
-            else f"{platform['cpu']} ({platform['cpu_capability']}), torch "
-            f"{platform['torch']}, {platform['torch_threads']} thread(s)"
+        summary = r.summary or {}
+        # each stretch of a run a resume put on another platform (summaries from before the
+        # field give the one it ended on)
+        stretches = summary.get("platforms") or (
+            [summary["platform"]] if summary.get("platform") else []
         )
+        # a run resumed from a checkpoint made before the stretches were kept has only those
+        # from its resume on: the first is taken for the whole run, as the end's was before
+        key = "; ".join(
+            (f"from episode {p['from_episode']}: " if i else "")
+            + f"{p['cpu']} ({p['cpu_capability']}), torch {p['torch']}, TorchRL "
+            f"{p.get('torchrl', '?')}, {p['torch_threads']} thread(s)"
+            for i, p in enumerate(stretches)
+        )
+        key = key or "not recorded"
         # another device or a compiled update changes the floats as another CPU does
         device = (r.config or {}).get("device", "cpu")
         key += (f", device {device}" if device != "cpu" else "") + (
