@@ -47,6 +47,12 @@ def test_every_method_runs_on_both_backends(tmp_path, backend, method):
     config = json.loads((result.run_dir / "config.json").read_text())
     assert config["method"] == method and config["episodes"] == 60
     assert config["resolved_schedule"] == {"num_episodes": 60, "change_episodes": [20]}
+    read = METHODS[method]  # the options the method read, resolved (none of them None)
+    settings = config["resolved_settings"]
+    assert ("aw_mode" in settings) == read.adaptive_weighting
+    assert ("es_min_window" in settings) == (read.sampler == "screened")
+    assert ("per_beta" in settings) == (read.sampler == "per")
+    assert None not in settings.values()
 
 
 def test_method_actions_are_visible_in_the_metrics(tmp_path):

@@ -23,9 +23,19 @@ when the schedule changes the environment (``ace-d-auto``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
-__all__ = ["CHANGE_ACTIONS", "METHODS", "Method", "get_method", "register"]
+__all__ = [
+    "CHANGE_ACTIONS",
+    "METHODS",
+    "RESOLVED_RECORDS",
+    "Method",
+    "get_method",
+    "method_settings",
+    "register",
+    "settings_moved",
+    "unread_options",
+]
 
 CHANGE_ACTIONS: tuple[str, ...] = (
     "mark_change",
@@ -92,6 +102,61 @@ def get_method(name: str) -> Method:
         return METHODS[name]
     except (KeyError, TypeError):
         raise ValueError(f"method must be one of {sorted(METHODS)}, got {name!r}") from None
+
+
+def unread_options(method: Method | None, fields: Any) -> set[str]:
+    """Which of ``fields`` (option names) ``method`` does not read: AW's without AW, ES's
+    window without screening, PER's exponents without PER (none for an unknown method)."""
+    if method is None:
+        return set()
+    unread = set()
+    if not method.adaptive_weighting:
+        unread |= {k for k in fields if k.startswith("aw_")}
+    if method.sampler != "screened":
+        unread.add("es_min_window")
+    if method.sampler != "per":
+        unread |= {"per_alpha", "per_beta"}
+    return unread & set(fields)
+
+
+def method_settings(cfg: Any) -> dict[str, Any]:
+    """The options ``cfg``'s method reads, each ``None`` resolved as ``Run`` reads it (by
+    ``aw_settings`` and ``buffer_settings``): what a run's ``config.json`` records as
+    ``resolved_settings``, so that its record says what ran whatever a later default is.
+
+    Examples:
+        >>> from ace_torchrl.experiments import TrainConfig
+        >>> method_settings(TrainConfig(method="es", batch_size=256))
+        {'es_min_window': 256}
+        >>> method_settings(TrainConfig(method="ma-d"))
+        {}
+    """
+    from ace_torchrl.experiments.config import aw_settings, buffer_settings
+
+    out = {**aw_settings(cfg), **buffer_settings(cfg)}
+    unread = unread_options(METHODS.get(cfg.method), out)
+    return {k: v for k, v in out.items() if k not in unread}
+
+
+#: What a run's ``config.json`` holds besides its config's fields: the config schema, and
+#: what the run resolved (its schedule, the options its method read).
+RESOLVED_RECORDS: tuple[str, ...] = ("schema", "resolved_schedule", "resolved_settings")
+
+
+def settings_moved(saved: dict[str, Any], cfg: Any, skip: Any = ()) -> str:
+    """Where ``cfg`` resolves an option otherwise than the run of ``saved`` (its
+    ``config.json``) recorded reading it, a default changed since, as ``field: ran X, now
+    read as Y`` (empty where none, or for a record from before ``resolved_settings``);
+    fields in ``skip`` are left out."""
+    recorded = saved.get("resolved_settings")
+    if not isinstance(recorded, dict):
+        return ""
+    now = method_settings(cfg)
+    return ", ".join(
+        f"{k}: ran {v!r}, now read as {now[k]!r}"
+        for k, v in sorted(recorded.items())
+        if k in now and now[k] != v and k not in skip
+    )
 
 
 for _m in (

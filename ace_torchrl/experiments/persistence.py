@@ -17,7 +17,6 @@ import os
 import random
 import signal
 import threading
-import warnings
 from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
@@ -46,9 +45,10 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
+from ace_torchrl.experiments.methods import RESOLVED_RECORDS, method_settings, settings_moved
 from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
-from ace_torchrl.experiments.run_records import platform_change, platform_info
+from ace_torchrl.experiments.run_records import match_threads_of, warn_of_another_platform
 
 __all__ = ["Interrupted", "Persistence", "TrainingError", "restore_signal_handlers"]
 
@@ -130,6 +130,7 @@ class Persistence:
         self.config = cfg = cfg.replace(run_dir=str(run_dir), episodes=self.schedule.num_episodes)
         resolved = cfg.to_dict()
         resolved["resolved_schedule"] = self.schedule.to_dict()
+        resolved["resolved_settings"] = method_settings(cfg)  # what it reads, for its record
         resolved["schema"] = schema()
         write_atomic(run_dir / "config.json", json.dumps(resolved, indent=2, sort_keys=True))
         return run_dir
@@ -302,8 +303,15 @@ class Persistence:
                 f"the run in {str(run_dir)!r} was made by another version of the config schema: "
                 + "; ".join(diff)
             )
-        saved.pop("resolved_schedule", None)
+        records = {k: saved.pop(k, None) for k in RESOLVED_RECORDS if k != "schema"}
         config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
+        moved = settings_moved(records, config)
+        if moved:  # resumed, the run would go on computing another method than it began
+            raise ConfigError(
+                f"the run in {str(run_dir)!r} read its options otherwise than this version "
+                f"reads its config.json ({moved}): a default changed since it started; resume "
+                "it with the version that started it, or train it again"
+            )
         lock = _lock(run_dir)  # held until run() ends: nothing below races a live run
         try:
             run = cls._resume_locked(run_dir, config, extra, match_threads)
@@ -373,7 +381,7 @@ class Persistence:
         stretches = [] if finished else list(state.get("platforms") or [])
         try:  # a refused resume lets go what was built (the lock is resume()'s to let go)
             if match_threads and stretches:  # before _restore, which may evaluate
-                _match_threads(stretches[-1])
+                match_threads_of(stretches[-1])
             run._restore(ckpt, state)
             if rewrite:  # config.json says what the run now does, once it is resumed (a
                 # refused resume leaves it as it was)
@@ -394,7 +402,7 @@ class Persistence:
             raise
         (run_dir / DIVERGED_FILE).unlink(missing_ok=True)  # going on: no longer a stopped run
         if stretches:
-            _warn_of_another_platform(run_dir, stretches[-1], match_threads)
+            warn_of_another_platform(run_dir, stretches[-1], match_threads)
         return run
 
     def _restore(self, ckpt: Path, state: dict[str, Any]) -> None:
@@ -453,33 +461,6 @@ class Persistence:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, stop)
         return previous
-
-
-def _match_threads(last: dict[str, Any]) -> None:
-    """Set torch's thread count to the one of the run's last stretch."""
-    threads = last.get("torch_threads")
-    if isinstance(threads, int) and threads > 0 and threads != torch.get_num_threads():
-        torch.set_num_threads(threads)
-
-
-def _warn_of_another_platform(run_dir: Path, last: dict[str, Any], match_threads: bool) -> None:
-    """Warn where the run goes on on another platform than its last stretch's (checkpoints
-    made before the stretches were kept name none: they resume unchecked)."""
-    change = platform_change(last, platform_info())
-    if not change:
-        return
-    hint = (
-        ""
-        if match_threads or "torch_threads" not in change
-        else f"; torch.set_num_threads({last.get('torch_threads')}) first, or `ace-torchrl "
-        "resume`, resumes it at its count"
-    )
-    warnings.warn(
-        f"{str(run_dir)!r} last ran on another platform ({change}): from here its floats "
-        "are not those the uninterrupted run would have computed, and a report will not "
-        f"pair its seed by platform{hint}",
-        stacklevel=4,
-    )
 
 
 def _cuda_rng_state() -> list[torch.Tensor] | None:

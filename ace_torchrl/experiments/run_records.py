@@ -6,10 +6,12 @@ Mixed into :class:`~ace_torchrl.experiments.runner.Run`; it reads the run's attr
 from __future__ import annotations
 
 import math
+import os
 import platform
 import resource
 import sys
 import time
+import warnings
 from functools import cache
 from typing import Any
 
@@ -19,7 +21,15 @@ from ace_torchrl.data import ScreenedReplayBuffer
 from ace_torchrl.experiments.config import EVAL_SEED_OFFSET
 from ace_torchrl.experiments.evaluation import PAIRINGS, TEAMS, evaluate
 
-__all__ = ["AW_STAT_KEYS", "METRIC_COLUMNS", "Records", "platform_change", "platform_info"]
+__all__ = [
+    "AW_STAT_KEYS",
+    "METRIC_COLUMNS",
+    "Records",
+    "match_threads_of",
+    "platform_change",
+    "platform_info",
+    "warn_of_another_platform",
+]
 
 
 AW_STAT_KEYS: tuple[str, ...] = ("q05", "q50", "q95", "low_frac", "high_frac")
@@ -210,6 +220,35 @@ def platform_change(before: dict[str, Any], after: dict[str, Any]) -> str:
     (empty where nothing does)."""
     return ", ".join(
         f"{k}: {before.get(k)!r} -> {v!r}" for k, v in after.items() if before.get(k) != v
+    )
+
+
+def match_threads_of(last: dict[str, Any]) -> None:
+    """Set torch's thread count to the one of the run's last stretch."""
+    threads = last.get("torch_threads")
+    if isinstance(threads, int) and threads > 0 and threads != torch.get_num_threads():
+        torch.set_num_threads(threads)
+
+
+def warn_of_another_platform(
+    run_dir: str | os.PathLike, last: dict[str, Any], match_threads: bool
+) -> None:
+    """Warn where the run goes on on another platform than its last stretch's (checkpoints
+    made before the stretches were kept name none: they resume unchecked)."""
+    change = platform_change(last, platform_info())
+    if not change:
+        return
+    hint = (
+        ""
+        if match_threads or "torch_threads" not in change
+        else f"; torch.set_num_threads({last.get('torch_threads')}) first, or `ace-torchrl "
+        "resume`, resumes it at its count"
+    )
+    warnings.warn(
+        f"{str(run_dir)!r} last ran on another platform ({change}): from here its floats "
+        "are not those the uninterrupted run would have computed, and a report will not "
+        f"pair its seed by platform{hint}",
+        stacklevel=4,
     )
 
 

@@ -36,6 +36,7 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
+from ace_torchrl.experiments.methods import RESOLVED_RECORDS, settings_moved
 from ace_torchrl.experiments.records import DIVERGED_FILE, read_diverged
 from ace_torchrl.experiments.run_env import check_envs
 from ace_torchrl.experiments.sweep_local import SweepInterrupted, run_local
@@ -160,11 +161,15 @@ def _label_in_tree(root: Path, seed: int, same: str) -> str | None:
 def _saved_computes(saved: dict[str, Any]) -> str | None:
     """:func:`_what_it_computes` of a run's saved ``config.json`` (``None``: not a config
     this version reads)."""
-    fields = {k: v for k, v in saved.items() if k not in ("schema", "resolved_schedule")}
+    fields = {k: v for k, v in saved.items() if k not in RESOLVED_RECORDS}
     try:
-        return _what_it_computes(TrainConfig.from_dict(fields))
+        computed = json.loads(_what_it_computes(TrainConfig.from_dict(fields)))
     except (ValueError, TypeError, AttributeError, KeyError):
         return None
+    recorded = saved.get("resolved_settings")
+    if isinstance(recorded, dict):  # what the run read, whatever this version's defaults are
+        computed.update(recorded)
+    return json.dumps(computed, sort_keys=True)
 
 
 def _what_it_computes(config: TrainConfig) -> str:
@@ -242,8 +247,11 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
         if resolved is not None:
             resolved, planned_resolved = json.loads(resolved), json.loads(_what_it_computes(config))
             changed = [k for k in changed if resolved.get(k) != planned_resolved.get(k)]
-    if changed:
-        detail = ", ".join(f"{k}: {saved[k]!r} -> {planned[k]!r}" for k in changed)
+    detail = ", ".join(f"{k}: {saved[k]!r} -> {planned[k]!r}" for k in changed)
+    moved = settings_moved(saved, config, skip=changed)  # a None read otherwise than the run
+    if moved:
+        detail = ", ".join(filter(None, (detail, moved)))
+    if detail:
         raise ConfigError(
             f"{run_dir} holds a run started with other options ({detail}): delete it, or "
             "sweep into another --runs-dir"

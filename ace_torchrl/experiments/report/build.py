@@ -305,8 +305,9 @@ def _aw_variants(
     for label, runs in sorted(by_label.items()):
         if not all(r.config.get("method") == "ace-d" for r in runs) or not tables:
             continue
-        mode = runs[0].config.get("aw_mode") or DEFAULT_AW_MODE
-        reward = runs[0].config.get("aw_reward") or DEFAULT_AW_REWARD
+        ran = runs[0].config.get("resolved_settings") or {}  # (absent from older records)
+        mode = runs[0].config.get("aw_mode") or ran.get("aw_mode") or DEFAULT_AW_MODE
+        reward = runs[0].config.get("aw_reward") or ran.get("aw_reward") or DEFAULT_AW_REWARD
         t = tables[0]["teams"]
         ev = final_eval.get(label, {})
         rows[label] = {

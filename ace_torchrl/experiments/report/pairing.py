@@ -37,6 +37,7 @@ _NOT_BEFORE_THE_CHANGE = frozenset(
         "keep_checkpoints",
         "checkpoint_every",
         "resolved_schedule",
+        "resolved_settings",  # the method's own options: AW's, ES's window (PER: its family)
         "schema",
         "es_min_window",
     }

@@ -253,6 +253,7 @@ _PER_SEED = BOOKKEEPING_FIELDS | {
     "device",
     "schema",
     "resolved_schedule",
+    "resolved_settings",  # read by method_fields, as the fields it resolves
 }
 
 #: The method options ``aw_settings`` and ``buffer_settings`` resolve (``None``: a default).
@@ -263,22 +264,17 @@ def method_fields(config: dict[str, Any]) -> dict[str, Any]:
     """What a run's method computes beyond the protocol (a ``config.json``), ``None`` read as
     ``Run`` reads it, without the options its method does not read (AW's without AW, ES's
     window without screening, PER's exponents without PER)."""
-    from ace_torchrl.experiments.methods import METHODS
+    from ace_torchrl.experiments.methods import METHODS, unread_options
 
     out = {k: v for k, v in config.items() if k not in _PER_SEED and k not in PROTOCOL_FIELDS}
-    view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
-    out.update({**aw_settings(view), **buffer_settings(view)})  # type: ignore[arg-type]
-    method = METHODS.get(config.get("method"))
-    if method is not None:
-        unread = set()
-        if not method.adaptive_weighting:
-            unread |= {k for k in out if k.startswith("aw_")}
-        if method.sampler != "screened":
-            unread.add("es_min_window")
-        if method.sampler != "per":
-            unread |= {"per_alpha", "per_beta"}
-        out = {k: v for k, v in out.items() if k not in unread}
-    return out
+    recorded = config.get("resolved_settings")
+    if isinstance(recorded, dict):  # what the run read (a record from before: today's defaults)
+        out.update(recorded)
+    else:
+        view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
+        out.update({**aw_settings(view), **buffer_settings(view)})  # type: ignore[arg-type]
+    unread = unread_options(METHODS.get(config.get("method")), out)
+    return {k: v for k, v in out.items() if k not in unread}
 
 
 def method_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
