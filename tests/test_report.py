@@ -358,6 +358,14 @@ def test_final_cross_play_and_aw_variants(tmp_path):
     assert rows["ace-d-paper_signed"]["RT_vs_default"]["mean"] == pytest.approx(-0.5)
     assert rows["ace-d-paper_signed"]["RT_vs_default"]["n"] == 2
     assert rows["ace-d"]["TR_vs_default"] is None
+    # the ace-d runs' records say which mode they ran (another version's default): the
+    # table names it as the default they are, not this version's
+    for seed in range(2):
+        path = root / "ace-d" / f"seed{seed}" / "config.json"
+        saved = json.loads(path.read_text())
+        path.write_text(json.dumps({**saved, "resolved_settings": {"aw_mode": "one_plus"}}))
+    variants = build_report(root)["aw_variants"]
+    assert variants["rows"]["ace-d"]["mode"] == variants["default"]["mode"] == "one_plus"
 
 
 def test_ace_d_against_the_non_paper_baselines(tmp_path):

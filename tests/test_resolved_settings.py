@@ -38,12 +38,16 @@ def test_a_run_records_what_its_method_read_and_is_held_to_it(tmp_path, monkeypa
     with pytest.raises(ConfigError, match=rf"started with other options \({moved}\)"):
         plan("ablation", "ace-d", "0", tmp_path, **TINY)
     assert method_fields(saved)["aw_mode"] == ran  # a report reads what ran
-    # the mode it ran, named, is this run's folder (a plan reads the record; the resume
-    # itself reads config.json's null, and refuses as above)
-    (again,) = plan("ablation", f"ace-d:aw_mode={ran}", "0", tmp_path, **TINY)
-    assert (again.label, again.action) == ("ace-d", "resume")
+    # the mode it ran, named, finds this run's folder; its resume reads config.json's null,
+    # so the plan refuses it as the resume would (it planned a resume that then failed)
+    with pytest.raises(ConfigError, match=rf"\({moved}\): a default changed.*the version that"):
+        plan("ablation", f"ace-d:aw_mode={ran}", "0", tmp_path, **TINY)
     monkeypatch.undo()
-    assert Run.resume(job.run_dir).run().summary["episodes"] == 60
+    summary = Run.resume(job.run_dir).run().summary
+    assert summary["episodes"] == 60
+    # finished, its resume computes nothing: handed back, whatever the default now is
+    monkeypatch.setattr(objectives, "DEFAULT_AW_MODE", "one_plus")
+    assert Run.resume(job.run_dir).run().summary == summary
 
 
 def test_a_method_is_held_only_to_the_options_it_reads(tmp_path, monkeypatch):
@@ -59,3 +63,8 @@ def test_a_method_is_held_only_to_the_options_it_reads(tmp_path, monkeypatch):
 def test_a_record_from_before_the_field_reads_as_before():
     saved = {"method": "ace-d", "aw_mode": None, "batch_size": 64}
     assert method_fields(saved)["aw_mode"] == objectives.DEFAULT_AW_MODE
+    # a method this process does not know (a plugin's, not imported): the options its record
+    # does not name are resolved as in a record from before, so the two seeds compare alike
+    plugin = {"method": "my-ace", "aw_mode": None, "per_alpha": None, "batch_size": 64}
+    recorded = {**plugin, "resolved_settings": {"aw_mode": objectives.DEFAULT_AW_MODE}}
+    assert method_fields(recorded) == method_fields(plugin)

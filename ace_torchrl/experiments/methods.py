@@ -30,6 +30,7 @@ __all__ = [
     "METHODS",
     "RESOLVED_RECORDS",
     "Method",
+    "check_settings_held",
     "get_method",
     "method_settings",
     "register",
@@ -157,6 +158,22 @@ def settings_moved(saved: dict[str, Any], cfg: Any, skip: Any = ()) -> str:
         for k, v in sorted(recorded.items())
         if k in now and now[k] != v and k not in skip
     )
+
+
+def check_settings_held(saved: dict[str, Any], cfg: Any, run_dir: Any) -> None:
+    """Refuse (``ConfigError``) to go on with the run in ``run_dir``, whose ``config.json``
+    is ``saved`` and reads as ``cfg`` here, where this version resolves one of the options
+    its method read otherwise (:func:`settings_moved`): resumed, it would go on computing
+    another method than it began with."""
+    moved = settings_moved(saved, cfg)
+    if moved:
+        from ace_torchrl.experiments.config import ConfigError
+
+        raise ConfigError(
+            f"the run in {str(run_dir)!r} read its options otherwise than this version reads "
+            f"its config.json ({moved}): a default changed since it started; resume it with "
+            "the version that started it, or train it again"
+        )
 
 
 for _m in (

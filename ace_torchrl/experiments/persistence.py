@@ -45,7 +45,11 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
-from ace_torchrl.experiments.methods import RESOLVED_RECORDS, method_settings, settings_moved
+from ace_torchrl.experiments.methods import (
+    RESOLVED_RECORDS,
+    check_settings_held,
+    method_settings,
+)
 from ace_torchrl.experiments.recording import LOGGED_THROUGH_FILE
 from ace_torchrl.experiments.records import DIVERGED_FILE
 from ace_torchrl.experiments.run_records import match_threads_of, warn_of_another_platform
@@ -305,16 +309,9 @@ class Persistence:
             )
         records = {k: saved.pop(k, None) for k in RESOLVED_RECORDS if k != "schema"}
         config = TrainConfig.from_dict(saved).replace(run_dir=str(run_dir))
-        moved = settings_moved(records, config)
-        if moved:  # resumed, the run would go on computing another method than it began
-            raise ConfigError(
-                f"the run in {str(run_dir)!r} read its options otherwise than this version "
-                f"reads its config.json ({moved}): a default changed since it started; resume "
-                "it with the version that started it, or train it again"
-            )
         lock = _lock(run_dir)  # held until run() ends: nothing below races a live run
         try:
-            run = cls._resume_locked(run_dir, config, extra, match_threads)
+            run = cls._resume_locked(run_dir, config, extra, match_threads, records)
         except BaseException:
             unlock_run_dir(lock)
             raise
@@ -323,7 +320,12 @@ class Persistence:
 
     @classmethod
     def _resume_locked(
-        cls, run_dir: Path, config: TrainConfig, bookkeeping: dict[str, Any], match_threads: bool
+        cls,
+        run_dir: Path,
+        config: TrainConfig,
+        bookkeeping: dict[str, Any],
+        match_threads: bool,
+        records: dict[str, Any],
     ) -> Persistence:
         clean_temporary(run_dir)
         ckpt = latest_checkpoint(run_dir)
@@ -367,17 +369,20 @@ class Persistence:
                 f"{k}: {state['config'].get(k)!r} -> {getattr(config, k)!r}" for k in changed
             )
             raise ConfigError(f"config.json no longer matches the run's checkpoint ({detail})")
+        # a finished run's resume computes nothing: it hands back its summary
+        finished = (
+            config.episodes is not None
+            and state["counters"]["episodes"] >= config.episodes
+            and (run_dir / "summary.json").exists()
+        )
+        if not finished:
+            check_settings_held(records, config, run_dir)
         rewrite = any(getattr(config, k) != v for k, v in bookkeeping.items())
         if rewrite:
             config = config.replace(**bookkeeping)
             validate(config)
         run = cls(config, _resuming=True)
         threads = torch.get_num_threads()  # set back if the resume is refused
-        # a finished run's resume computes nothing: it hands back its summary
-        finished = (
-            state["counters"]["episodes"] >= run.schedule.num_episodes
-            and (run_dir / "summary.json").exists()
-        )
         stretches = [] if finished else list(state.get("platforms") or [])
         try:  # a refused resume lets go what was built (the lock is resume()'s to let go)
             if match_threads and stretches:  # before _restore, which may evaluate

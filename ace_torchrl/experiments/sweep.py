@@ -36,7 +36,7 @@ from ace_torchrl.experiments.config import (
     schema_difference,
     validate,
 )
-from ace_torchrl.experiments.methods import RESOLVED_RECORDS, settings_moved
+from ace_torchrl.experiments.methods import RESOLVED_RECORDS, check_settings_held, settings_moved
 from ace_torchrl.experiments.records import DIVERGED_FILE, read_diverged
 from ace_torchrl.experiments.run_env import check_envs
 from ace_torchrl.experiments.sweep_local import SweepInterrupted, run_local
@@ -128,7 +128,7 @@ def plan(
             action = _train_action(run_dir)
             if action != "skip":  # a finished run is only read: a read-only archive reruns
                 check_writable_dir(run_dir, "a run's folder")  # a file at <runs_dir>/<preset>
-            _check_same_run(run_dir, config)
+            _check_same_run(run_dir, config, action)
             if action == "train":  # beside the tree's runs, as a report will read them
                 recorded = _recorded(config)
                 check_fits_tree(tree, run_dir, recorded)
@@ -226,7 +226,7 @@ def _recorded(config: TrainConfig) -> dict[str, Any]:
     return out
 
 
-def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
+def _check_same_run(run_dir: Path, config: TrainConfig, action: str) -> None:
     """Refuse to skip or resume a run that was started with other options (a rerun of the
     sweep with another ``--episodes``, say): its results would silently not be this sweep's."""
     path = run_dir / "config.json"
@@ -256,6 +256,14 @@ def _check_same_run(run_dir: Path, config: TrainConfig) -> None:
             f"{run_dir} holds a run started with other options ({detail}): delete it, or "
             "sweep into another --runs-dir"
         )
+    if action == "resume":  # as its resume reads it: its own config.json
+        try:
+            own = TrainConfig.from_dict(
+                {k: v for k, v in saved.items() if k not in RESOLVED_RECORDS}
+            )
+        except (ValueError, TypeError, AttributeError, KeyError):
+            return  # not a config this version reads: the resume refuses it, naming why
+        check_settings_held(saved, own, run_dir)
 
 
 #: The fields a sweep sets for each run itself, and the sweep option that sets them.

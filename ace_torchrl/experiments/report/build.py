@@ -324,7 +324,9 @@ def _aw_variants(
             "TR_vs_default": cross_play_versus_default(label, "TR", "hunters"),
             "RT_vs_default": cross_play_versus_default(label, "RT", "prey"),
         }
-    return {"default": {"mode": DEFAULT_AW_MODE, "rew_i": DEFAULT_AW_REWARD}, "rows": rows}
+    # the default the ace-d runs ran (what their records say), else this version's
+    ran = rows.get("ace-d", {"mode": DEFAULT_AW_MODE, "rew_i": DEFAULT_AW_REWARD})
+    return {"default": {"mode": ran["mode"], "rew_i": ran["rew_i"]}, "rows": rows}
 
 
 def _platforms(records: list[RunRecord]) -> dict[str, Any]:

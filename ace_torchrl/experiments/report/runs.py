@@ -267,12 +267,11 @@ def method_fields(config: dict[str, Any]) -> dict[str, Any]:
     from ace_torchrl.experiments.methods import METHODS, unread_options
 
     out = {k: v for k, v in config.items() if k not in _PER_SEED and k not in PROTOCOL_FIELDS}
+    view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
+    out.update({**aw_settings(view), **buffer_settings(view)})  # type: ignore[arg-type]
     recorded = config.get("resolved_settings")
     if isinstance(recorded, dict):  # what the run read (a record from before: today's defaults)
         out.update(recorded)
-    else:
-        view = SimpleNamespace(**{**dict.fromkeys((*_RESOLVED, "batch_size")), **config})
-        out.update({**aw_settings(view), **buffer_settings(view)})  # type: ignore[arg-type]
     unread = unread_options(METHODS.get(config.get("method")), out)
     return {k: v for k, v in out.items() if k not in unread}
 
