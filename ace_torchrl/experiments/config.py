@@ -4,8 +4,9 @@ Defaults follow the original MADDPG's ``simple_tag`` settings (Lowe et al. 2017,
 ``openai/maddpg``): 2x64 MLPs, Adam with lr 1e-2, batch 1024, gamma 0.95, tau 0.01, a 1e6
 buffer, one update per 100 environment steps, updates from 1024 x 25 transitions on,
 gradient norms clipped at 0.5 (here one norm over every agent's actor, one over every
-critic; ``openai/maddpg`` clips each variable of each agent on its own). Exploration is Gaussian noise on the actions, annealed
-linearly (MADDPG used Gumbel-softmax on discrete actions; continuous actions need noise).
+critic; ``openai/maddpg`` clips each variable of each agent on its own). Exploration is
+Gaussian noise on the actions, annealed linearly (MADDPG used Gumbel-softmax on discrete
+actions; continuous actions need noise).
 """
 
 from __future__ import annotations

@@ -145,7 +145,7 @@ class Records:
         (a resume on another CPU, torch or thread count): ``summary.json``'s ``platforms``."""
         now = platform_info()
         last = self._platforms[-1] if self._platforms else None
-        if last is None or {k: last.get(k) for k in now} != now:
+        if last is None or platform_change(last, now):
             self._platforms.append({"from_episode": self.episodes, **now})
 
     # ------------------------------------------------------------------- summary

@@ -161,15 +161,23 @@ def _label_in_tree(root: Path, seed: int, same: str) -> str | None:
 def _saved_computes(saved: dict[str, Any]) -> str | None:
     """:func:`_what_it_computes` of a run's saved ``config.json`` (``None``: not a config
     this version reads)."""
-    fields = {k: v for k, v in saved.items() if k not in RESOLVED_RECORDS}
-    try:
-        computed = json.loads(_what_it_computes(TrainConfig.from_dict(fields)))
-    except (ValueError, TypeError, AttributeError, KeyError):
+    config = _saved_config(saved)
+    if config is None:
         return None
+    computed = json.loads(_what_it_computes(config))
     recorded = saved.get("resolved_settings")
     if isinstance(recorded, dict):  # what the run read, whatever this version's defaults are
         computed.update(recorded)
     return json.dumps(computed, sort_keys=True)
+
+
+def _saved_config(saved: dict[str, Any]) -> TrainConfig | None:
+    """A run's saved ``config.json`` as the config its resume reads (``None``: not a config
+    this version reads)."""
+    try:
+        return TrainConfig.from_dict({k: v for k, v in saved.items() if k not in RESOLVED_RECORDS})
+    except (ValueError, TypeError, AttributeError, KeyError):
+        return None
 
 
 def _what_it_computes(config: TrainConfig) -> str:
@@ -256,13 +264,8 @@ def _check_same_run(run_dir: Path, config: TrainConfig, action: str) -> None:
             f"{run_dir} holds a run started with other options ({detail}): delete it, or "
             "sweep into another --runs-dir"
         )
-    if action == "resume":  # as its resume reads it: its own config.json
-        try:
-            own = TrainConfig.from_dict(
-                {k: v for k, v in saved.items() if k not in RESOLVED_RECORDS}
-            )
-        except (ValueError, TypeError, AttributeError, KeyError):
-            return  # not a config this version reads: the resume refuses it, naming why
+    own = _saved_config(saved) if action == "resume" else None  # as its resume reads it
+    if own is not None:  # (None: not a config this version reads; the resume says why)
         check_settings_held(saved, own, run_dir)
 
 

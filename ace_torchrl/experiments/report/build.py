@@ -12,7 +12,7 @@ import numpy as np
 from ace_torchrl.experiments.report.baselines import MIN_VERDICT_SEEDS, baselines, cross_play
 from ace_torchrl.experiments.report.pairing import pairing
 from ace_torchrl.experiments.report.paper import PAPER
-from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs
+from ace_torchrl.experiments.report.runs import TEAMS, RunRecord, load_runs, method_fields
 from ace_torchrl.metrics import (
     iqm,
     kaplan_meier,
@@ -305,9 +305,8 @@ def _aw_variants(
     for label, runs in sorted(by_label.items()):
         if not all(r.config.get("method") == "ace-d" for r in runs) or not tables:
             continue
-        ran = runs[0].config.get("resolved_settings") or {}  # (absent from older records)
-        mode = runs[0].config.get("aw_mode") or ran.get("aw_mode") or DEFAULT_AW_MODE
-        reward = runs[0].config.get("aw_reward") or ran.get("aw_reward") or DEFAULT_AW_REWARD
+        fields = method_fields(runs[0].config)  # what the runs read (their records' own)
+        mode, reward = fields["aw_mode"], fields["aw_reward"]
         t = tables[0]["teams"]
         ev = final_eval.get(label, {})
         rows[label] = {
